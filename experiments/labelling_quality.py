@@ -4,7 +4,10 @@
 
 Renders sessions x poses frames (default 200) once, then labels every frame with the
 hand-eye calibration perturbed by increasing errors, with and without the ICP
-correction. Writes DIR/results.json, DIR/table.md and DIR/labelling_quality.png.
+correction. The labeller's settings are the dataset config's ``labelling`` block; at the
+default calibration every frame is also labelled with the earlier fixed-gate test
+(``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending or clean-up) for a comparison
+on the same frames. Writes DIR/results.json, DIR/table.md and DIR/labelling_quality.png.
 """
 
 from __future__ import annotations
@@ -16,13 +19,14 @@ from pathlib import Path
 import numpy as np
 
 ERRORS = [(0.0, 0.0), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0)]  # (deg, mm)
+PLAIN_TEST = dict(smooth_px=5, noise_mm_at_500=0.0, detrend=False, fill_outside_mm=None, min_component_px=0)
 
 
 def main():
     from tqdm import tqdm
 
     from mreg.config import load_config
-    from mreg.data.labelling import LabellingError, auto_label, mask_iou
+    from mreg.data.labelling import LabellingError, auto_label, label_kwargs, mask_iou
     from mreg.data.make import session_plan
     from mreg.sim import capture, motion, scene, tracker
 
@@ -35,9 +39,10 @@ def main():
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_config(Path(__file__).parent / "configs" / "dataset.py", [f"seed={args.seed}"])
+    lab = {k: v for k, v in label_kwargs(cfg.labelling).items() if k != "icp"}
     iou = {(e, icp): [] for e in range(len(ERRORS)) for icp in (False, True)}
     failures = {k: 0 for k in iou}
-    default_iou = []
+    default_iou, plain_iou = [], []
     bar = tqdm(total=args.sessions * args.poses, desc="labelling quality", unit="frame")
     for s in range(args.sessions):
         flexion, exposure = session_plan(cfg, s)
@@ -54,14 +59,16 @@ def main():
         for i, p in enumerate(poses):
             f = capture.capture_frame(b, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]), raycaster=rc)
             gt = f["label"] == 1
-            try:
-                default_iou.append(mask_iou(auto_label(f, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated).mask, gt, f["valid"]))
-            except LabellingError:
-                pass
+            for out_list, kw in ((default_iou, lab), (plain_iou, dict(lab, **PLAIN_TEST))):
+                try:
+                    out_list.append(mask_iou(auto_label(f, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated, **kw).mask,
+                                             gt, f["valid"]))
+                except LabellingError:
+                    pass
             for e, T_cal in enumerate(calibs):
                 for icp in (False, True):
                     try:
-                        m = auto_label(f, b.probe_points_femurMarker, T_cal, icp=icp).mask
+                        m = auto_label(f, b.probe_points_femurMarker, T_cal, icp=icp, **lab).mask
                         iou[(e, icp)].append(mask_iou(m, gt, f["valid"]))
                     except LabellingError:
                         failures[(e, icp)] += 1
@@ -76,10 +83,18 @@ def main():
     res = {"n_frames": len(default_iou), "auto_label_iou_mean_default_calibration": float(np.mean(default_iou)),
            "auto_label_iou_sd_default_calibration": float(np.std(default_iou, ddof=1)), "target": 0.95,
            "default_calibration_error": [float(cfg.tracker.calib_rot_err_deg), float(cfg.tracker.calib_trans_err_mm)],
+           "labelling": lab, "plain_test": PLAIN_TEST, "n_frames_plain_test": len(plain_iou),
+           "plain_test_iou_mean_default_calibration": float(np.mean(plain_iou)),
+           "plain_test_iou_sd_default_calibration": float(np.std(plain_iou, ddof=1)),
+           "per_frame_iou_default_calibration": [float(x) for x in default_iou],
            "by_calibration_error": rows}
     (out / "results.json").write_text(json.dumps(res, indent=2))
     lines = ["| calibration error | IoU without ICP | IoU with ICP |", "|---|---|---|"]
     lines += [f"| {r['calib_rot_err_deg']}° / {r['calib_trans_err_mm']} mm | {r['iou_without_icp']:.3f} | {r['iou_with_icp']:.3f} |" for r in rows]
+    lines += ["", f"default calibration ({res['default_calibration_error'][0]}° / {res['default_calibration_error'][1]} mm), "
+              f"{res['n_frames']} frames: IoU {res['auto_label_iou_mean_default_calibration']:.3f} ± "
+              f"{res['auto_label_iou_sd_default_calibration']:.3f}; earlier fixed-gate test on the same frames "
+              f"{res['plain_test_iou_mean_default_calibration']:.3f} ± {res['plain_test_iou_sd_default_calibration']:.3f}"]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

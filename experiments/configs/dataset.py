@@ -25,6 +25,15 @@ def get_config():
 
     c.labelling = ml_collections.ConfigDict()
     c.labelling.icp = True
-    c.labelling.label_distance_mm = 3.0
+    c.labelling.label_distance_mm = 3.0  # tangential reach of the probe surface (nearest probe point)
+    c.labelling.outside_mm = 0.5  # smallest gate above the probe surface (tissue on the bone lies above it)
+    c.labelling.inside_mm = 3.0  # gate below it
+    c.labelling.min_normal_cos = 0.7  # point-map normal vs probe-surface normal (drops wound walls)
+    c.labelling.smooth_px = 7  # window over which the signed offset is averaged
+    c.labelling.noise_mm_at_500 = 0.45  # window-averaged depth noise at 500 mm (z^2 law): widens the gate with range
+    c.labelling.noise_k = 1.0  # gate = max(outside_mm, noise_k * noise(z))
+    c.labelling.detrend = True  # remove a robust image-plane fit of the offsets (camera bias, residual tilt)
+    c.labelling.fill_outside_mm = 2.5  # fill the mask's holes whose pixels lie within this of the surface
+    c.labelling.min_component_px = 50  # drop smaller connected components
     c.labelling.min_valid_fraction = 0.05  # of the 160x160 ROI, else the capture is skipped
     return c

@@ -6,7 +6,9 @@
 2. The residual misalignment (calibration and tracking error) is corrected by
    ICP of ``P_c`` against the frame's point map.
 3. Depth pixels whose points lie within ``label_distance_mm`` of the aligned
-   probe surface are labelled femur.
+   probe surface, on it within a range-dependent gate (depth noise grows with z^2),
+   with a point-map normal that agrees with the surface's, are labelled femur; the
+   mask is cleaned (specks dropped, the noise's holes inside the bone filled).
 
 NumPy/Open3D at the edge of the data pipeline (not jitted).
 """
@@ -87,17 +89,79 @@ def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations
     return T, float(result.fitness), float(result.inlier_rmse)
 
 
+def _box_mean(values, weights, k):
+    """Mean of ``values`` over a k x k window, weighted by ``weights`` (both (H, W) float32)."""
+    import cv2
+
+    num = cv2.boxFilter(values * weights, -1, (k, k), normalize=False)
+    den = cv2.boxFilter(weights, -1, (k, k), normalize=False)
+    return num / np.maximum(den, 1e-6), den
+
+
+def detrend_offsets(s, rows, cols, width, *, core_mm=1.5, tukey_mm=1.0, iterations=4):
+    """Signed offsets ``s`` (M,) minus a robust plane a + b u + c v fitted over the image.
+
+    What is left after ICP is a smooth offset between the probe surface and the point map
+    (the depth camera's low-order bias, residual tilt): a Tukey-weighted least-squares plane
+    in image coordinates, started from the pixels within ``core_mm`` of the surface, removes
+    it, so that tissue lying on the bone shows as a positive residual. Returns s unchanged
+    when fewer than 3 core pixels exist.
+    """
+    s = np.asarray(s, np.float64)
+    w = (np.abs(s) < core_mm).astype(np.float64)
+    if w.sum() < 3:
+        return s
+    A = np.stack([np.ones_like(s), np.asarray(cols) / width, np.asarray(rows) / width], 1)
+    coef = np.zeros(3)
+    for _ in range(iterations):
+        coef = np.linalg.lstsq(A * w[:, None], s * w, rcond=None)[0]
+        r = s - A @ coef
+        w = np.where(np.abs(r) < tukey_mm, (1 - (r / tukey_mm) ** 2) ** 2, 0.0)
+        if w.sum() < 3:
+            break
+    return s - A @ coef
+
+
+def clean_mask(mask, *, min_component_px=0, fill=None):
+    """Morphological clean-up of a label mask (H, W) bool.
+
+    Connected components (4-connected) smaller than ``min_component_px`` are dropped (specks on
+    wound walls and instruments); then the holes of the mask (background regions it encloses)
+    are filled where ``fill`` (H, W) bool allows it (pixels that pass a looser surface test: the
+    depth noise's blobs inside the bone). A clean mask comes back unchanged.
+    """
+    from scipy import ndimage
+
+    mask = np.asarray(mask, bool).copy()
+    if min_component_px > 0 and mask.any():
+        lab, n = ndimage.label(mask)
+        small = np.bincount(lab.ravel(), minlength=n + 1) < int(min_component_px)
+        small[0] = False
+        mask &= ~small[lab]
+    if fill is not None:
+        mask |= ndimage.binary_fill_holes(mask) & np.asarray(fill, bool)
+    return mask
+
+
 def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_normals=None, outside_mm=None,
-                       inside_mm=None, min_normal_cos=0.5, smooth_px=5):
+                       inside_mm=None, min_normal_cos=0.5, smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0,
+                       detrend=False, fill_outside_mm=None, min_component_px=0):
     """(H, W) bool: valid pixels whose point lies on the probed surface.
 
     Without ``surface_normals``: every valid pixel within ``max_dist_mm`` of a surface point.
     With them (unit, (N, 3), facing the camera) the test is per pixel on the nearest probe
     point q with normal n: the signed distance s = n . (p - q), averaged over a
     ``smooth_px`` window of neighbouring candidates to beat the depth noise, must lie in
-    [-inside_mm, outside_mm] (tissue left on the bone sits outside it), and the point
+    [-inside_mm, outside] (tissue left on the bone sits outside it), and the point
     map's normal must agree with n (cos >= min_normal_cos; this drops the wound walls that
     meet the bone at the rim).
+
+    ``outside`` = max(outside_mm, noise_k * noise_mm_at_500 * (z / 500 mm)^2): the depth
+    noise of a stereo camera grows with z^2, so the gate widens with range (``noise_mm_at_500``
+    is the window-averaged noise at 500 mm; 0 keeps a fixed gate). ``detrend`` removes a
+    robust image-plane fit from s first (``detrend_offsets``). ``fill_outside_mm`` fills the
+    mask's holes whose pixels pass [-inside_mm, fill_outside_mm]; ``min_component_px`` drops
+    smaller components (``clean_mask``).
     """
     from scipy.spatial import cKDTree
 
@@ -114,30 +178,36 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     if surface_normals is None:
         mask.reshape(-1)[idx[near]] = True
         return mask
-    import cv2
-
     outside_mm = max_dist_mm if outside_mm is None else outside_mm
     inside_mm = max_dist_mm if inside_mm is None else inside_mm
     cand, jn = idx[near], j[near]
+    if cand.size == 0:
+        return mask
     n_q = np.asarray(surface_normals)[jn]
     s_val = np.sum(n_q * (pts[near] - np.asarray(surface_points)[jn]), axis=1)
     s_map = np.zeros(H * W, np.float32)
     w_map = np.zeros(H * W, np.float32)
     s_map[cand], w_map[cand] = s_val, 1.0
-    k = (int(smooth_px), int(smooth_px))
-    s_sum = cv2.boxFilter(s_map.reshape(H, W), -1, k, normalize=False)
-    w_sum = cv2.boxFilter(w_map.reshape(H, W), -1, k, normalize=False)
-    s_smooth = (s_sum / np.maximum(w_sum, 1e-6)).reshape(-1)[cand]
+    k = int(smooth_px)
+    s_smooth = _box_mean(s_map.reshape(H, W), w_map.reshape(H, W), k)[0].reshape(-1)[cand]
+    if detrend:
+        s_smooth = detrend_offsets(s_smooth, cand // W, cand % W, W)
     # normals of a box-smoothed point map (noise at 640x360 makes per-pixel normals rough)
-    vf = valid.astype(np.float32)
-    num = cv2.boxFilter(np.where(valid[..., None], xyz, 0).astype(np.float32), -1, k, normalize=False)
-    den = cv2.boxFilter(vf, -1, k, normalize=False)
-    xyz_s = num / np.maximum(den, 1e-6)[..., None]
-    n_img, ok = point_map_normals(xyz_s, valid & (den > 0.5 * k[0] * k[1]))
+    xyz_s = np.stack([_box_mean(np.where(valid, xyz[..., c], 0).astype(np.float32), valid.astype(np.float32), 5)[0]
+                      for c in range(3)], -1)
+    den = _box_mean(valid.astype(np.float32), np.ones((H, W), np.float32), 5)[0]
+    n_img, ok = point_map_normals(xyz_s, valid & (den > 0.5))
     cos = np.abs(np.sum(n_img.reshape(-1, 3)[cand] * n_q, axis=1))
-    keep = (s_smooth <= outside_mm) & (s_smooth >= -inside_mm) & (~ok.reshape(-1)[cand] | (cos >= min_normal_cos))
+    z = pts[near, 2]
+    gate = np.maximum(outside_mm, noise_k * noise_mm_at_500 * (z / 500.0) ** 2)
+    keep = (s_smooth <= gate) & (s_smooth >= -inside_mm) & (~ok.reshape(-1)[cand] | (cos >= min_normal_cos))
     mask.reshape(-1)[cand[keep]] = True
-    return mask
+    fill = None
+    if fill_outside_mm is not None:
+        fill = np.zeros(H * W, bool)
+        fill[cand[(s_smooth <= fill_outside_mm) & (s_smooth >= -inside_mm)]] = True
+        fill = fill.reshape(H, W)
+    return clean_mask(mask, min_component_px=min_component_px, fill=fill)
 
 
 def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
@@ -151,11 +221,13 @@ def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
 
 
 def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distance_mm=3.0, outside_mm=0.5,
-               inside_mm=3.0, min_normal_cos=0.7, max_dist_mm=(5.0, 3.0, 1.5), min_fitness=0.1):
+               inside_mm=3.0, min_normal_cos=0.7, max_dist_mm=(5.0, 3.0, 1.5), min_fitness=0.1, smooth_px=7,
+               noise_mm_at_500=0.45, noise_k=1.0, detrend=True, fill_outside_mm=2.5, min_component_px=50):
     """Label the femur pixels of one frame record. Returns LabelResult.
 
     ``T_camMarker_cam`` is the hand-eye calibration as the bench knows it (with its
     error); ``icp=False`` labels straight from eq. 1 (to show what ICP buys).
+    The per-pixel test and its keys are ``label_from_surface``'s (data_specs/dataset.md).
     Raises LabellingError for a frame without usable depth near the femur.
     """
     xyz, valid = frame["xyz"], frame["valid"]
@@ -169,10 +241,21 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
             raise LabellingError(f"probe surface does not match the depth (ICP fitness {fitness:.2f} < {min_fitness})")
     P_aligned = P_c @ T[:3, :3].T + T[:3, 3]
     mask = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=surface_normals(P_aligned),
-                              outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos)
+                              outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
+                              smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
+                              fill_outside_mm=fill_outside_mm, min_component_px=min_component_px)
     if not mask.any():
         raise LabellingError("no depth pixel lies on the probed femur surface (femur not in view?)", reason="empty_label")
     return LabelResult(mask=mask, T_correction=T, fitness=fitness, rmse_mm=rmse, n_labelled=int(mask.sum()))
+
+
+LABEL_KEYS = ("icp", "label_distance_mm", "outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500",
+              "noise_k", "detrend", "fill_outside_mm", "min_component_px")
+
+
+def label_kwargs(cfg_labelling):
+    """auto_label keyword arguments from a dataset config's ``labelling`` block (keys it lacks keep their defaults)."""
+    return {k: cfg_labelling[k] for k in LABEL_KEYS if k in cfg_labelling}
 
 
 def mask_iou(pred, truth, valid=None):

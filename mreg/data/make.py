@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mreg.data import dataset as ds
-from mreg.data.labelling import LabellingError, auto_label, mask_iou
+from mreg.data.labelling import LabellingError, auto_label, label_kwargs, mask_iou
 from mreg.io.frames import LABELS, FrameError, validate_frame
 
 
@@ -44,7 +44,7 @@ def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg):
         return None, "no_valid_depth"
     lab = cfg.labelling
     try:
-        res = auto_label(frame, P_femurMarker, T_camMarker_cam, icp=bool(lab.icp), label_distance_mm=float(lab.label_distance_mm))
+        res = auto_label(frame, P_femurMarker, T_camMarker_cam, **label_kwargs(lab))
     except LabellingError as e:
         return None, e.reason
     rows, cols = np.nonzero(res.mask)

@@ -1,0 +1,93 @@
+"""Automatic labelling (mreg.data.labelling): the per-pixel surface test and its clean-up."""
+
+import numpy as np
+
+from mreg.data.labelling import clean_mask, detrend_offsets, label_from_surface, mask_iou
+
+
+def _plane_scene(z0=500.0, H=90, W=120, f=460.0, bump_mm=0.0, noise_mm=0.0, seed=0):
+    """Point map of a fronto-parallel plane at z0 with a raised square patch; probe points on the plane."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    z = np.full((H, W), z0)
+    patch = (np.abs(u - 80) < 12) & (np.abs(v - 45) < 12)
+    z = z - bump_mm * patch + noise_mm * rng.standard_normal((H, W))  # the patch stands towards the camera
+    xyz = np.stack([(u - W / 2) / f * z, (v - H / 2) / f * z, z], -1).astype(np.float32)
+    valid = np.ones((H, W), bool)
+    g = np.arange(-40.0, 40.0, 1.0) * z0 / 460.0
+    gx, gy = np.meshgrid(g, g)
+    P = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0)], 1)
+    N = np.tile([0.0, 0.0, -1.0], (len(P), 1))
+    return xyz, valid, P, N, patch
+
+
+def test_mask_iou_counts_valid_pixels_only():
+    a = np.zeros((4, 4), bool)
+    a[:2] = True
+    b = np.zeros((4, 4), bool)
+    b[:1] = True
+    assert mask_iou(a, b) == 0.5
+    valid = np.ones((4, 4), bool)
+    valid[1] = False
+    assert mask_iou(a, b, valid) == 1.0
+    assert mask_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
+
+
+def test_clean_mask_keeps_a_clean_label_unchanged():
+    v, u = np.mgrid[0:60, 0:80]
+    disc = (u - 40) ** 2 + (v - 30) ** 2 < 15**2
+    out = clean_mask(disc, min_component_px=50, fill=np.ones_like(disc))
+    np.testing.assert_array_equal(out, disc)
+
+
+def test_clean_mask_drops_specks_and_fills_only_allowed_holes():
+    v, u = np.mgrid[0:60, 0:80]
+    disc = (u - 40) ** 2 + (v - 30) ** 2 < 15**2
+    noisy = disc.copy()
+    noisy[28:32, 38:42] = False  # a hole inside the bone
+    noisy[25:27, 30:32] = False  # another one, not allowed to fill
+    noisy[2:4, 2:4] = True  # a speck on the wound wall
+    fill = np.ones_like(disc)
+    fill[25:27, 30:32] = False
+    out = clean_mask(noisy, min_component_px=20, fill=fill)
+    assert not out[2:4, 2:4].any()
+    assert out[28:32, 38:42].all()
+    assert not out[25:27, 30:32].any()
+    assert (out ^ disc).sum() == 4
+
+
+def test_detrend_offsets_removes_a_plane_and_keeps_a_bump():
+    rng = np.random.default_rng(0)
+    rows, cols = np.mgrid[0:50, 0:80]
+    rows, cols = rows.ravel(), cols.ravel()
+    bump = ((rows - 25) ** 2 + (cols - 40) ** 2 < 36).astype(float) * 2.0
+    s = 0.3 + 0.6 * cols / 80 - 0.4 * rows / 80 + bump + 0.05 * rng.standard_normal(rows.size)
+    r = detrend_offsets(s, rows, cols, 80)
+    assert np.abs(np.median(r[bump == 0])) < 0.02
+    assert np.std(r[bump == 0]) < 0.07
+    assert np.all(np.abs(r[bump > 0] - 2.0) < 0.25)
+
+
+def test_surface_test_rejects_tissue_on_the_bone_and_keeps_the_bone():
+    xyz, valid, P, N, patch = _plane_scene(bump_mm=2.0, noise_mm=0.3)
+    m = label_from_surface(xyz, valid, P, 3.0, surface_normals=N, outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.7,
+                           smooth_px=7, noise_mm_at_500=0.45, detrend=True, fill_outside_mm=1.0, min_component_px=50)
+    inner = np.zeros_like(patch)
+    inner[40:50, 75:85] = True
+    assert not m[inner].any()  # the raised patch's middle is not bone
+    bone = ~patch
+    bone[:, :22] = bone[:, -22:] = False  # the probe surface covers the middle of the image
+    bone[:8] = bone[-8:] = False
+    edge = np.zeros_like(patch)
+    edge[30:61, 65:96] = True  # the window straddles the patch's edge
+    assert m[bone & ~edge].mean() > 0.99
+
+
+def test_gate_widens_with_range_as_z_squared():
+    for z0, expected in ((300.0, False), (900.0, True)):
+        xyz, valid, P, N, patch = _plane_scene(z0=z0, bump_mm=1.0)
+        m = label_from_surface(xyz, valid, P, 3.0 * z0 / 500, surface_normals=N, outside_mm=0.5, inside_mm=3.0,
+                               smooth_px=3, noise_mm_at_500=0.45)
+        # 1 mm above the surface: outside the 0.5 mm gate at 300 mm, inside 0.45 (900/500)^2 = 1.46 mm at 900 mm
+        assert bool(m[40:50, 75:85].all()) is expected
+        assert m[40:50, 40:50].all()
