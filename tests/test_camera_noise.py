@@ -292,6 +292,44 @@ def test_flying_pixels_only_at_depth_edges_and_between_the_surfaces():
     assert 0.2 < drop[:, 39:41].mean() < 0.4  # edge_invalid_prob = 0.3
 
 
+def _depth_edges_reference(z, jump_mm=10.0, jump_rel=0.02):
+    """depth_edges as first written: edge-padded copy, four full-image passes."""
+    P = np.pad(z, 1, mode="edge")
+    H, W = z.shape
+    best, other = np.zeros_like(z), z.copy()
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        nb = P[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+        step = np.where((nb > 0) & (z > 0), np.abs(nb - z), 0.0)
+        take = step > best
+        best, other = np.where(take, step, best), np.where(take, nb, other)
+    return best > np.maximum(jump_mm, jump_rel * z), other.astype(np.float32)
+
+
+def test_depth_edges_equal_the_padded_reference():
+    rng = np.random.default_rng(4)
+    z = rng.uniform(300, 900, (37, 53)).astype(np.float32)
+    z[rng.random(z.shape) < 0.2] = 0.0
+    z[:, 20:] = np.round(z[:, 20:] / 50) * 50  # plateaus: ties between neighbours
+    edge, other = C.depth_edges(z)
+    ref_edge, ref_other = _depth_edges_reference(z)
+    np.testing.assert_array_equal(edge, ref_edge)
+    np.testing.assert_array_equal(other, ref_other)
+
+
+def test_box_muller_normals_and_random_pixels_have_the_right_distribution():
+    rng = np.random.default_rng(5)
+    n = C.standard_normal_f32(rng, (999, 1001))  # odd count: half of a pair unused
+    assert n.dtype == np.float32 and n.shape == (999, 1001)
+    x = n.ravel().astype(np.float64)
+    assert abs(x.mean()) < 0.005 and abs(x.std() - 1) < 0.005 and abs(np.mean(x ** 4) - 3) < 0.05
+    np.testing.assert_allclose(np.percentile(x, [2.5, 16, 50, 84, 97.5]), [-1.96, -0.994, 0.0, 0.994, 1.96], atol=0.02)
+    # neighbours (cos and sin halves) are uncorrelated
+    assert abs(np.corrcoef(x[:-1], x[1:])[0, 1]) < 0.005 and abs(np.corrcoef(x[: x.size // 2], x[x.size // 2: 2 * (x.size // 2)])[0, 1]) < 0.005
+    m = C.random_pixels(rng, (1000, 1000), 0.002)
+    assert abs(m.sum() - 2000) < 5 * np.sqrt(2000)
+    assert not C.random_pixels(rng, (10, 10), 0.0).any() and C.random_pixels(rng, (10, 10), 1.0).all()
+
+
 def test_capture_combines_masks_and_disabled_noise_gives_exact_depth():
     cam = C.d415()
     scene = scene_of(((-1500, -1500, 700), (1500, 1500, 710)), ((-40, -40, 450), (40, 40, 500)))

@@ -7,7 +7,8 @@ import pytest
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.io.frames import LABELS
 from mreg.sim.anatomy import Mesh, load_bone
-from mreg.sim.render import FIELDS, RenderError, SceneRaycaster, look_at, render_view, render_views, visible_from
+from mreg.sim.render import (FIELDS, RenderError, SceneRaycaster, blocked_segments, look_at, render_view, render_views,
+                              visible_from)
 from mreg.sim.scene import SceneMesh
 from mreg.sim.shading import SurgicalLight, shade_rgb
 
@@ -140,6 +141,26 @@ def test_visible_from_finds_an_occluder():
     without = SceneRaycaster([SceneMesh(target, 0, "table")])
     np.testing.assert_array_equal(visible_from(with_occ, origin, pts), [False, False, True, False])
     np.testing.assert_array_equal(visible_from(without, origin, pts), [True, True, True, False])
+
+
+def test_blocked_segments_agree_with_the_first_hit_along_each_segment(femur):
+    """The any-hit query on the shortened segment equals 'first hit nearer than dist - tol' of a closest-hit cast."""
+    rc, T, _ = _two_view_scene(femur)
+    r = render_view(rc, K160, T, 160, 120)
+    p_world, _, _ = world_points(r, T)
+    T_cam_world = np.linalg.inv(T)
+    p_cam = (p_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]).astype(np.float32)
+    origin_cam = np.array([40.0, 0.0, 0.0])  # a second imager 40 mm to the right: an occlusion band
+    blocked = blocked_segments(rc, T, origin_cam, p_cam, tol_mm=0.5)
+    o_w = T[:3, :3] @ origin_cam + T[:3, 3]
+    d = p_world - o_w
+    dist = np.linalg.norm(d, axis=1)
+    t = rc.cast(np.broadcast_to(o_w, d.shape), d / dist[:, None])["t_hit"]
+    reference = t < dist - 0.5
+    assert 50 < reference.sum() < 0.5 * len(reference)  # both kinds of segment occur
+    assert (blocked != reference).sum() <= 0.001 * len(reference)  # float32 round-off at the threshold only
+    np.testing.assert_array_equal(visible_from(rc, o_w, p_world), ~blocked_segments(rc, np.eye(4), o_w, p_world))
+    assert not blocked_segments(rc, T, origin_cam, origin_cam[None] + [[0.0, 0.0, 0.3]]).any()  # within tol
 
 
 def test_bad_inputs_raise_clear_errors(femur):

@@ -147,3 +147,34 @@ def test_occlusion_band_from_candidates_equals_casting_every_pixel(bench):
     assert not (fast & ~brute).any()  # never flags a visible point
     # it can miss points hidden only by an occluder thinner than a pixel (no depth sample on it)
     assert (brute & ~fast).sum() <= 0.01 * brute.sum()
+
+
+def test_noise_off_point_map_is_the_colour_cameras_own_hits(bench):
+    """With noise off every valid pixel's point is exactly its colour-camera hit, z (xn, yn, 1)."""
+    from mreg.sim.render import camera_grid, render_view
+
+    cfg, b = bench
+    cam = b.cam
+    rc = capture.raycaster_for(b, np.eye(4))
+    spec = protocol_frames(b, cfg)[0]
+    f = capture.capture_frame(b, spec["T_world_cam"], np.eye(4), rng=np.random.default_rng(0), raycaster=rc)
+    cv = render_view(rc, cam.K_colour, spec["T_world_cam"], cam.colour.width, cam.colour.height, fields=())
+    xn, yn = camera_grid(cam.K_colour, cam.colour.width, cam.colour.height)
+    z = cv["depth_mm"]
+    expected = np.stack([xn[None, :] * z, yn[:, None] * z, z], -1)
+    v = f["valid"]
+    assert v.mean() > 0.2 and not (v & ~cv["hit"]).any()
+    np.testing.assert_array_equal(f["xyz"][v], expected[v])
+    assert not f["xyz"][~v].any()
+
+
+def test_capture_frame_is_deterministic_with_its_colour_worker_thread():
+    cfg = load_config(CFG, ["tracker.probe_points=200"])
+    b = capture.make_bench(cfg, 0)
+    spec = protocol_frames(b, load_config(CFG, ["static.n_poses=1", "static.frames_per_pose=1"]))[0]
+    rc = capture.raycaster_for(b, np.eye(4))
+    a, c = (capture.capture_frame(b, spec["T_world_cam"], np.eye(4), rng=np.random.default_rng(3), raycaster=rc, shade_seed=3)
+            for _ in range(2))
+    for k in ("rgb", "xyz", "valid", "label", "T_tracker_camMarker"):
+        np.testing.assert_array_equal(a[k], c[k], err_msg=k)
+    assert 0.2 < a["valid"].mean() < 0.95

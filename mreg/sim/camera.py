@@ -280,6 +280,9 @@ def axial_rms_mm(z_mm, fx_px, baseline_mm=55.0, subpixel=0.08):
     return z * z * subpixel / (fx_px * baseline_mm)
 
 
+_BLOCK_PIXELS = 1 << 15  # pixels per row block of memory-bound per-pixel arithmetic
+
+
 @functools.lru_cache(maxsize=32)
 def _unit_field(height, width, seed, rows, cols):
     """Smooth zero-mean unit-RMS field (H, W) float32: a (rows x cols) N(0,1) grid, cubic-upsampled."""
@@ -312,9 +315,34 @@ def bias_field_mm(height, width, cfg=None, time_s=0.0):
     return f.astype(np.float32)
 
 
+def standard_normal_f32(rng, shape):
+    """Independent N(0, 1) samples, float32 array of ``shape``, by the Box-Muller transform.
+
+    Two uniforms per pair (``rng.random`` float32): r = sqrt(-2 ln(1 - u1)), n = r cos(2 pi u2)
+    for the first half of the samples and r sin(2 pi u2) for the second. Exactly normal up to
+    float32 resolution (|n| <= 5.8, i.e. a tail beyond it of probability 1e-8 is cut), and about
+    twice as fast as ``rng.standard_normal(dtype=np.float32)``.
+    """
+    n = int(np.prod(shape))
+    h = (n + 1) // 2
+    u = rng.random(2 * h, dtype=np.float32)
+    r, a = u[:h], u[h:]
+    np.subtract(np.float32(1.0), r, out=r)  # (0, 1]
+    np.log(r, out=r)
+    r *= np.float32(-2.0)
+    np.sqrt(r, out=r)
+    a *= np.float32(2 * np.pi)
+    out = np.empty(2 * h, np.float32)
+    np.cos(a, out=out[:h])
+    np.sin(a, out=out[h:])
+    out[:h] *= r
+    out[h:] *= r
+    return out[:n].reshape(shape)
+
+
 def correlated_normal(rng, shape, sigma_px):
     """N(0, 1) per pixel, (H, W) float32, Gaussian-correlated with ``sigma_px`` (0: white)."""
-    n = rng.standard_normal(shape, dtype=np.float32)
+    n = standard_normal_f32(rng, shape)
     if sigma_px <= 0:
         return n
     k = cv2.getGaussianKernel(2 * int(np.ceil(3 * sigma_px)) + 1, sigma_px).astype(np.float64)
@@ -340,16 +368,20 @@ def apply_depth_noise(depth_mm, cam, rng, cfg=None, time_s=0.0):
         raise CameraError(f"apply_depth_noise needs an np.random.Generator (got {type(rng).__name__})")
     fb = np.float32(cam.focal_baseline)
     has = z > 0
-    d = np.where(has, fb / np.where(has, z, 1.0), 0.0).astype(np.float32)
+    d = np.divide(fb, z, out=np.zeros_like(z), where=has)
     H, W = z.shape
     zr = np.float32(c.bias_ref_depth_mm)
     if c.bias_rms_mm or c.bias_drift_rms_mm:
         # dz = -z^2/(fB) dd: a disparity offset fB*b/zr^2 gives a depth bias b*(z/zr)^2
-        d = d - bias_field_mm(H, W, c, time_s) * (fb / (zr * zr))
+        bias_d = bias_field_mm(H, W, c, time_s)
+        bias_d *= fb / (zr * zr)
+        d -= bias_d
     if c.subpixel_rms_px:
-        d = d + np.float32(c.subpixel_rms_px) * correlated_normal(rng, (H, W), c.noise_corr_sigma_px)
-    ok = has & (d > 0)
-    out = np.where(ok, fb / np.where(ok, d, 1.0), 0.0).astype(np.float32)
+        n = correlated_normal(rng, (H, W), c.noise_corr_sigma_px)
+        n *= np.float32(c.subpixel_rms_px)
+        d += n
+    ok = np.greater(d, 0, out=has, where=has)
+    out = np.divide(fb, d, out=np.zeros_like(d), where=ok)
     if c.quantise:
         out = quantise_depth(out, cam.depth_unit_mm)
     return out
@@ -357,6 +389,11 @@ def apply_depth_noise(depth_mm, cam, rng, cfg=None, time_s=0.0):
 
 def quantise_depth(depth_mm, unit_mm):
     """Round to multiples of the z16 depth unit (values above 65535 units become 0)."""
+    z = np.asarray(depth_mm)
+    if unit_mm == 1.0 and z.dtype == np.float32:  # the default unit: float32 rounding is exact
+        q = np.rint(z)
+        q[q > 65535] = 0
+        return q
     q = np.rint(np.asarray(depth_mm, np.float64) / unit_mm)
     q[q > 65535] = 0
     return (q * unit_mm).astype(np.float32)
@@ -408,16 +445,22 @@ def incidence_cos(depth_mm, normals_cam, cam):
     """(H, W) float32 |cos| of the angle between the surface normal and the viewing ray (1 where no depth)."""
     z = _depth_array(depth_mm, cam)
     n = _image3(normals_cam, z.shape, "normals_cam")
-    nx, ny, nz = (n[..., i].astype(np.float32) for i in range(3))
     K = cam.K_depth
     u = ((np.arange(z.shape[1]) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
     v = ((np.arange(z.shape[0]) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
-    dot = np.abs(nx * u + ny * v + nz)
-    norm2 = (u * u + v * v + np.float32(1.0)) * np.maximum(nx * nx + ny * ny + nz * nz, np.float32(1e-24))
-    dot /= np.sqrt(norm2)
-    np.minimum(dot, np.float32(1.0), out=dot)
-    dot[z <= 0] = 1.0
-    return dot
+    out = np.empty(z.shape, np.float32)
+    rows = max(1, _BLOCK_PIXELS // max(z.shape[1], 1))
+    for r0 in range(0, z.shape[0], rows):  # row blocks: the temporaries stay in cache
+        r1 = min(z.shape[0], r0 + rows)
+        nx, ny, nz = (n[r0:r1, :, i].astype(np.float32) for i in range(3))
+        vb = v[r0:r1]
+        dot = np.abs(nx * u + ny * vb + nz)
+        norm2 = (u * u + vb * vb + np.float32(1.0)) * np.maximum(nx * nx + ny * ny + nz * nz, np.float32(1e-24))
+        dot /= np.sqrt(norm2)
+        np.minimum(dot, np.float32(1.0), out=dot)
+        out[r0:r1] = dot
+    out[z <= 0] = 1.0
+    return out
 
 
 def incidence_angle(depth_mm, normals_cam, cam):
@@ -453,10 +496,11 @@ def material_specularity(material, cfg=None):
     """(H, W) float32 specularity per pixel from material ids via cfg.material_specularity."""
     c = resolve_noise_config(cfg)
     m = np.asarray(material)
-    table = np.asarray(tuple(c.material_specularity) or (0.0,), np.float32)
-    idx = m.astype(np.int64)
-    inside = (idx >= 0) & (idx < table.size)
-    return np.where(inside, table[np.clip(idx, 0, table.size - 1)], 0.0).astype(np.float32)
+    table = np.asarray(tuple(c.material_specularity), np.float32)
+    padded = np.concatenate([[0.0], table, [0.0]]).astype(np.float32)  # id -1 (and below) and ids past the table: 0
+    idx = m.astype(np.intp)
+    idx += 1
+    return np.take(padded, idx, mode="clip")
 
 
 def _specular_hits(z, n, spec, vs, us, light_pos_cam, cam, c):
@@ -524,18 +568,29 @@ def depth_edges(depth_mm, cfg=None):
     """
     c = resolve_noise_config(cfg)
     z = _depth_array(depth_mm)
-    P = np.pad(z, 1, mode="edge")
+    has = z > 0
     H, W = z.shape
+    # |step| to the right and downward neighbour (0 unless both have depth); each serves two directions
+    right = np.subtract(z[:, 1:], z[:, :-1])
+    np.abs(right, out=right)
+    right *= has[:, 1:] & has[:, :-1]
+    down = np.subtract(z[1:], z[:-1])
+    np.abs(down, out=down)
+    down *= has[1:] & has[:-1]
     best = np.zeros_like(z)
     other = z.copy()
-    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-        nb = P[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
-        step = np.where((nb > 0) & (z > 0), np.abs(nb - z), 0.0)
-        take = step > best
-        best = np.where(take, step, best)
-        other = np.where(take, nb, other)
-    edge = best > np.maximum(c.edge_jump_mm, c.edge_jump_rel * z)
-    return edge, other.astype(np.float32)
+    take = np.empty(z.shape, bool)
+    # neighbours (0, +1), (0, -1), (+1, 0), (-1, 0) in this order (ties keep the earlier one);
+    # pixels outside the image count as the pixel itself (no step)
+    for st, me, nb in ((right, np.s_[:, :W - 1], np.s_[:, 1:]), (right, np.s_[:, 1:], np.s_[:, :W - 1]),
+                       (down, np.s_[:H - 1], np.s_[1:]), (down, np.s_[1:], np.s_[:H - 1])):
+        tk = take[me]
+        np.greater(st, best[me], out=tk)
+        np.copyto(best[me], st, where=tk)
+        np.copyto(other[me], z[nb], where=tk)
+    thr = np.multiply(z, np.float32(c.edge_jump_rel))
+    np.maximum(thr, np.float32(c.edge_jump_mm), out=thr)
+    return best > thr, other
 
 
 def flying_pixels(depth_mm, rng, cfg=None):
@@ -548,11 +603,15 @@ def flying_pixels(depth_mm, rng, cfg=None):
     c = resolve_noise_config(cfg)
     z = _depth_array(depth_mm)
     edge, other = depth_edges(z, c)
-    r = rng.random(z.shape, dtype=np.float32)
-    w = rng.random(z.shape, dtype=np.float32)
-    fly = edge & (r < c.edge_flying_prob)
-    drop = edge & (r >= c.edge_flying_prob) & (r < c.edge_flying_prob + c.edge_invalid_prob)
-    out = np.where(fly, z + w * (other - z), z).astype(np.float32)
+    ie = np.flatnonzero(edge)  # random numbers for the edge pixels only, in raster order
+    r = rng.random(ie.size, dtype=np.float32)
+    w = rng.random(ie.size, dtype=np.float32)
+    fly = r < c.edge_flying_prob
+    drop = np.zeros(z.shape, bool)
+    drop.ravel()[ie[~fly & (r < c.edge_flying_prob + c.edge_invalid_prob)]] = True
+    out = z.copy()
+    zf, fi = z.ravel()[ie[fly]], ie[fly]
+    out.ravel()[fi] = zf + w[fly] * (other.ravel()[fi] - zf)
     return out, drop
 
 
@@ -575,8 +634,21 @@ def invalid_masks(depth_mm, normals_cam, cam, visible_fn, rng, cfg=None, specula
         m["specular"] = specular_invalid(z, normals_cam, specularity, light_pos_cam, cam, c)
     else:
         m["specular"] = empty
-    m["dropout"] = (z > 0) & (rng.random(z.shape, dtype=np.float32) < c.dropout_rate) if stochastic else empty
+    m["dropout"] = (z > 0) & random_pixels(rng, z.shape, c.dropout_rate) if stochastic else empty
     return m
+
+
+def random_pixels(rng, shape, rate):
+    """(H, W) bool, each pixel True independently with probability ``rate``.
+
+    Drawn as a Binomial(H W, rate) count of distinct pixels chosen uniformly: the same
+    distribution as one uniform number per pixel, at the cost of the chosen few.
+    """
+    n = int(np.prod(shape))
+    out = np.zeros(n, bool)
+    if rate > 0 and n:
+        out[rng.choice(n, size=int(rng.binomial(n, min(float(rate), 1.0))), replace=False)] = True
+    return out.reshape(shape)
 
 
 # --------------------------------------------------------------------------- capture

@@ -9,6 +9,7 @@ re-sampled onto the colour pixels, as ``rs.align(rs.stream.color)`` gives it.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 
 import cv2
@@ -17,7 +18,7 @@ import numpy as np
 from mreg.geometry.camera import deproject_depth
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, camera as d415cam, scene as scenelib, tracker as trk
-from mreg.sim.render import SceneRaycaster, render_view, visible_from
+from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
 from mreg.sim.shading import shade_rgb
 
 
@@ -127,58 +128,68 @@ def occlusion_mask(rc, T_world_depth, depth_exact, cam):
     v, u = np.nonzero(cand)
     if len(v) == 0:
         return out
-    K = cam.K_depth
-    z = depth_exact[v, u].astype(np.float64)
-    p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
-    R, t = T_world_depth[:3, :3], T_world_depth[:3, 3]
-    o_w = R @ np.asarray(cam.right_imager_origin_mm, np.float64) + t
-    p_w = p[:, :1] * R[:, 0] + p[:, 1:2] * R[:, 1] + p[:, 2:3] * R[:, 2] + t
-    out[v, u] = ~visible_from(rc, o_w, p_w, tol_mm=0.5)
+    xn, yn = camera_grid(cam.K_depth, cam.depth.width, cam.depth.height)
+    z = depth_exact[v, u].astype(np.float32, copy=False)
+    p = np.empty((len(v), 3), np.float32)  # depth-frame points of the candidates
+    np.multiply(xn[u], z, out=p[:, 0])
+    np.multiply(yn[v], z, out=p[:, 1])
+    p[:, 2] = z
+    out[v, u] = blocked_segments(rc, T_world_depth, cam.right_imager_origin_mm, p, tol_mm=0.5)
     return out
+
+
+_BLOCK_PIXELS = 1 << 15  # colour pixels per row block of the re-sampling (temporaries stay in cache)
 
 
 def _resample_to_colour(colour_view, depth_exact, depth_meas, valid_d, cam, visible_tol_mm=2.0):
     """Depth measured by the depth imager, re-sampled at the surface points the colour pixels see.
 
-    Each colour pixel's surface point is moved into the depth frame and looked up at its
-    nearest depth pixel: valid if that pixel is valid and sees the same surface (not
-    occluded from the depth imager); the pixel's measurement error (measured - exact z)
-    is applied along the depth ray. With noise off this is exact.
+    Each colour pixel's surface point P_c = z (xn, yn, 1) (colour frame) is moved into the depth
+    frame, P_d = R P_c + t (``T_depth_colour``), and looked up at its nearest depth pixel: valid
+    if that pixel is valid and sees the same surface (not occluded from the depth imager). The
+    pixel's measurement error (measured - exact z) is applied along the depth ray:
+    P_meas = s P_d with s = 1 + err / z_d, i.e. P_c + (s - 1) (P_c - c) in the colour frame, c the
+    depth imager's centre there (``T_colour_depth``'s translation). With noise off (err = 0) the
+    point is the colour pixel's exact hit. Row blocks, float32 (~1e-4 mm at 1 m).
     Returns (xyz_colour (H, W, 3) float32, valid (H, W) bool).
     """
-    Hc, Wc = colour_view["hit"].shape
-    idx = np.flatnonzero(colour_view["hit"])
-    zc = colour_view["depth_mm"].reshape(-1)[idx]  # float32 throughout: ~1e-4 mm at 1 m
-    Kc, Kd = cam.K_colour.astype(np.float32), cam.K_depth.astype(np.float32)
-    uc, vc = (idx % Wc).astype(np.float32), (idx // Wc).astype(np.float32)
-    xc = (uc - Kc[0, 2]) / Kc[0, 0] * zc
-    yc = (vc - Kc[1, 2]) / Kc[1, 1] * zc
-    T = cam.T_depth_colour.astype(np.float32)
-    xd = T[0, 0] * xc + T[0, 1] * yc + T[0, 2] * zc + T[0, 3]
-    yd = T[1, 0] * xc + T[1, 1] * yc + T[1, 2] * zc + T[1, 3]
-    zd = T[2, 0] * xc + T[2, 1] * yc + T[2, 2] * zc + T[2, 3]
+    f32 = np.float32
+    hit_all, z_all = colour_view["hit"], colour_view["depth_mm"]
+    Hc, Wc = hit_all.shape
     Hd, Wd = depth_exact.shape
-    zs = np.where(zd > 1e-6, zd, np.nan)
-    with np.errstate(invalid="ignore"):
-        u = np.rint(xd / zs * Kd[0, 0] + Kd[0, 2])
-        v = np.rint(yd / zs * Kd[1, 1] + Kd[1, 2])
-        inside = (u >= 0) & (u < Wd) & (v >= 0) & (v < Hd)
-    pix = np.where(inside, v * Wd + u, 0).astype(np.int64)
-    z_ex = depth_exact.reshape(-1)[pix]
-    # the depth pixel sees this surface point, not a nearer occluder (slope allowance for the
-    # up-to-half-pixel offset between the point and the depth pixel's centre)
-    ok = inside & (np.abs(z_ex - zd) < visible_tol_mm + 0.004 * zd) & valid_d.reshape(-1)[pix]
-    scale = np.where(ok, 1.0 + (depth_meas.reshape(-1)[pix] - z_ex) / np.where(ok, zd, 1.0), 0.0)
-    # along the depth ray: P_meas = scale * P_depth, back into the colour frame
-    Ti = cam.T_colour_depth.astype(np.float32)
-    xd, yd, zd = xd * scale, yd * scale, zd * scale
-    xyz = np.zeros((Hc * Wc, 3), np.float32)
-    sel = idx[ok]
-    for i in range(3):
-        xyz[sel, i] = (Ti[i, 0] * xd + Ti[i, 1] * yd + Ti[i, 2] * zd + Ti[i, 3])[ok]
-    valid = np.zeros(Hc * Wc, bool)
-    valid[sel] = True
-    return xyz.reshape(Hc, Wc, 3), valid.reshape(Hc, Wc)
+    xn, yn = camera_grid(cam.K_colour, Wc, Hc)
+    T, Kd = cam.T_depth_colour, cam.K_depth
+    R, t = [[f32(x) for x in row] for row in T[:3, :3]], [f32(x) for x in T[:3, 3]]
+    c = [f32(x) for x in cam.T_colour_depth[:3, 3]]
+    fx, cx, fy, cy = f32(Kd[0, 0]), f32(Kd[0, 2]), f32(Kd[1, 1]), f32(Kd[1, 2])
+    z_ex_all, z_meas_all, valid_all = depth_exact.reshape(-1), depth_meas.reshape(-1), valid_d.reshape(-1)
+    xyz = np.zeros((Hc, Wc, 3), np.float32)
+    valid = np.zeros((Hc, Wc), bool)
+    rows = max(1, _BLOCK_PIXELS // max(Wc, 1))
+    for r0 in range(0, Hc, rows):
+        r1 = min(Hc, r0 + rows)
+        zc, yb = z_all[r0:r1], yn[r0:r1, None]
+        xc, yc = xn[None, :] * zc, yb * zc
+        pd = [xc * R[i][0] + yc * R[i][1] + zc * R[i][2] + t[i] for i in range(3)]  # depth frame
+        zd = pd[2]
+        zs = np.where(zd > 1e-6, zd, f32(np.nan))
+        with np.errstate(invalid="ignore"):
+            u = np.rint(pd[0] / zs * fx + cx)
+            v = np.rint(pd[1] / zs * fy + cy)
+            inside = hit_all[r0:r1] & (u >= 0) & (u < Wd) & (v >= 0) & (v < Hd)
+        pix = np.where(inside, v * f32(Wd) + u, f32(0.0)).astype(np.intp)
+        z_ex = z_ex_all[pix]
+        # the depth pixel sees this surface point, not a nearer occluder (slope allowance for the
+        # up-to-half-pixel offset between the point and the depth pixel's centre)
+        ok = inside & (np.abs(z_ex - zd) < f32(visible_tol_mm) + f32(0.004) * zd) & valid_all[pix]
+        ds = (z_meas_all[pix] - z_ex) / np.where(ok, zd, f32(1.0))  # s - 1
+        out = xyz[r0:r1]
+        for i, p_i in enumerate((xc, yc, zc)):
+            q = (p_i - c[i]) * ds
+            q += p_i
+            np.copyto(out[..., i], q, where=ok)
+        valid[r0:r1] = ok
+    return xyz, valid
 
 
 def _measure_markers(bench, T_world_cam, T_world_femur, rng):
@@ -188,6 +199,22 @@ def _measure_markers(bench, T_world_cam, T_world_femur, rng):
     m_cam = trk.measure_marker(T_tracker_camMarker, bench.camera_marker, bench.tracker_model, rng)
     m_fem = trk.measure_marker(T_tracker_femurMarker, bench.femur_marker, bench.tracker_model, rng)
     return np.asarray(m_cam, np.float64), np.asarray(m_fem, np.float64)
+
+
+_WORKER = []
+
+
+def _worker():
+    """The one worker thread of this process that renders and shades the colour view (created on first use)."""
+    if not _WORKER:
+        _WORKER.append(concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mreg-colour"))
+    return _WORKER[0]
+
+
+def _colour_view_and_rgb(rc, cam, T_world_cam, shade_seed):
+    """(render_view dict of the colour camera with COLOUR_FIELDS, its shaded RGB (H, W, 3) uint8)."""
+    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS)
+    return cv, shade_rgb(cv, T_world_cam, seed=shade_seed)
 
 
 def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, raycaster=None,
@@ -202,23 +229,29 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     T_world_cam = np.asarray(T_world_cam, np.float64)
     T_world_femur = np.asarray(T_world_femur, np.float64)
     rc = raycaster if raycaster is not None else raycaster_for(bench, T_world_femur)
-    T_world_depth = T_world_cam @ cam.T_colour_depth
-    dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS)
-    light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
-    # stereo occlusion computed here (ray casts for candidate pixels only) rather than by
-    # capture_depth's visible_fn over every pixel: the same mask, a fraction of the casts
-    occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam)
-    depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
-                                                bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
-    valid_d &= ~occluded
-    depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
-    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS)
+    # The colour camera's view and its shading run on a worker thread while this thread renders
+    # the depth imager and applies the D415 model (Embree, NumPy and OpenCV release the GIL):
+    # the two chains are independent until the re-sampling, and results do not depend on timing.
+    colour_job = _worker().submit(_colour_view_and_rgb, rc, cam, T_world_cam, int(shade_seed))
+    try:
+        T_world_depth = T_world_cam @ cam.T_colour_depth
+        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS)
+        light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
+        # stereo occlusion computed here (ray casts for candidate pixels only) rather than by
+        # capture_depth's visible_fn over every pixel: the same mask, a fraction of the casts
+        occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam)
+        depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
+                                                    bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
+        valid_d &= ~occluded
+        depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
+    finally:  # never leave the worker running past this frame (e.g. on an error here)
+        concurrent.futures.wait([colour_job])
+    cv, rgb = colour_job.result()
     if bench.align == "rs_align":
         aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
         xyz = d415cam.colour_point_map(aligned, cam)
     else:
         xyz, valid = _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
-    rgb = shade_rgb(cv, T_world_cam, seed=int(shade_seed))
     T_tc, T_tf = _measure_markers(bench, T_world_cam, T_world_femur if T_world_femur_tracker is None else T_world_femur_tracker, rng)
     T_cam_world = np.linalg.inv(T_world_cam)
     knee = bench.knee

@@ -5,7 +5,8 @@
 mapped into the scene frame, so re-posing the scene (``posed``) costs nothing.
 ``render_view`` builds one ray per pixel with pixel centres at integer coordinates
 (``x = (u - cx) / fx * z``, not Open3D's +0.5) and returns z-depth, normals, labels,
-materials and barycentric coordinates. ``visible_from`` tests segments for occlusion.
+materials and barycentric coordinates. ``blocked_segments`` / ``visible_from`` test segments
+for occlusion.
 """
 
 from __future__ import annotations
@@ -89,6 +90,9 @@ class SceneRaycaster:
         self._ray_cache = {}
         self.T_world_scene = _check_T(np.eye(4) if T_world_scene is None else T_world_scene, "T_world_scene")
         self.T_scene_world = _inv(self.T_world_scene)
+        # Open3D commits the scene (builds the BVH) lazily on the first query; do it now, so that
+        # queries from several threads (capture_frame's colour worker) never race on it.
+        self._scene.test_occlusions(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
 
     def posed(self, T_world_scene):
         """The same scene under another pose (shares the Open3D scene; no rebuild)."""
@@ -348,18 +352,47 @@ def look_at(eye, target, up):
     return T
 
 
+def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5):
+    """(N,) bool: True where a surface lies on the segment from ``origin`` (3,) to a point (N, 3)
+    more than ``tol_mm`` before the point (so a point on a surface sees past its own triangle).
+
+    ``origin`` and ``points`` (mm, float32 or float64) are in the frame that ``T_world_frame``
+    (4, 4) places in the world. One Embree any-hit query per segment (``test_occlusions``: it
+    stops at the first surface found): the ray runs along the segment shortened by ``tol_mm``,
+    with that length as its direction's, and ``tfar = 1``. Points within ``tol_mm`` of the
+    origin are never blocked.
+    """
+    import open3d as o3d
+
+    o = np.asarray(origin, np.float64).reshape(-1)
+    p = np.asarray(points)
+    if o.shape != (3,) or p.ndim != 2 or p.shape[1] != 3:
+        raise RenderError(f"origin must be (3,) and points (N, 3), got {o.shape} and {p.shape}")
+    T = raycaster.T_scene_world @ _check_T(T_world_frame, "T_world_frame")
+    d = np.asarray(p - (o if p.dtype == np.float64 else o.astype(np.float32)), np.float32)
+    dist = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
+    far = dist > np.float32(tol_mm)
+    out = np.zeros(len(p), bool)
+    if not far.any():
+        return out
+    idx = None if far.all() else np.flatnonzero(far)
+    if idx is not None:
+        d, dist = d[idx], dist[idx]
+    d *= ((dist - np.float32(tol_mm)) / dist)[:, None]
+    rays = np.empty((len(d), 6), np.float32)
+    rays[:, :3] = (T[:3, :3] @ o + T[:3, 3]).astype(np.float32)
+    _rotate_rows(d, T[:3, :3], out=rays[:, 3:])
+    hit = raycaster.open3d_scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=1.0).numpy()
+    if idx is None:
+        return hit.astype(bool, copy=False)
+    out[idx] = hit
+    return out
+
+
 def visible_from(raycaster, origin_world, points_world, tol_mm=0.5):
     """(N,) bool: True where the segment from ``origin_world`` (3,) to each point (N, 3) is unobstructed.
 
-    A point counts as visible when the first hit along the segment lies no nearer than
-    ``tol_mm`` before the point (so a point on a surface sees past its own triangle).
+    A point counts as visible when no surface lies on the segment more than ``tol_mm`` before
+    the point (so a point on a surface sees past its own triangle); see ``blocked_segments``.
     """
-    o = np.asarray(origin_world, np.float64).reshape(-1)
-    p = np.asarray(points_world, np.float64)
-    if o.shape != (3,) or p.ndim != 2 or p.shape[1] != 3:
-        raise RenderError(f"origin must be (3,) and points (N, 3), got {o.shape} and {p.shape}")
-    d = p - o
-    dist = np.linalg.norm(d, axis=1)
-    safe = np.where(dist > 1e-9, dist, 1.0)
-    out = raycaster.cast(np.broadcast_to(o, p.shape), d / safe[:, None])
-    return (out["t_hit"] >= dist - tol_mm) | (dist <= tol_mm)
+    return ~blocked_segments(raycaster, np.eye(4), origin_world, points_world, tol_mm=tol_mm)

@@ -194,7 +194,7 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
     tex_table, spec_table, lut = _texture_table(), _spec_table(), _gamma_table()
     sigma_lut = (f32(noise_dn) + f32(0.08) * np.sqrt(lut)).astype(np.float32)
     noise = _noise_bank(H * W * 3)[noise_off:noise_off + H * W * 3].reshape(H, W, 3)
-    xn, yn_all, V_all, bg_all = _view_grid(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
+    xn_all, yn_all, V_all, bg_all = _view_grid(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
     m_all = render_out["material"].astype(np.intp)
     m_all += 1  # table row; 0 = miss
     # Where blood may be: wound tissue, and bone/cartilage/skin within ~1.2 % of the width of it.
@@ -218,13 +218,17 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
     ci, co = np.cos(np.radians(light.inner_deg)), np.cos(np.radians(light.outer_deg))
     chan_scale = [f32(gain * wb[c] * (_GAMMA_Q - 1)) for c in range(3)]
     has_ns = "normal_scene" in render_out
+    tints = [f32(1.0), f32(1.05), f32(1.1)]
+    tints_row, scale_row = np.array(tints, np.float32), np.array(chan_scale, np.float32)  # (3,): channels
     out = np.empty((H, W, 3), np.uint8)
 
-    def shade_rows(r0, r1):
-        z = z_all[r0:r1]
-        yn, bg, V = yn_all[r0:r1], bg_all[r0:r1], [v[r0:r1] for v in V_all]
-        m = m_all[r0:r1]
-        N = render_out["normal_cam"][r0:r1]
+    def shade_span(r0, r1, c0, c1):
+        """Linear RGB (r1 - r0, c1 - c0, 3) float32, in gamma-table units, of the pixels in rows r0:r1, columns c0:c1."""
+        px_ = np.s_[r0:r1, c0:c1]
+        z = z_all[px_]
+        xn, yn, V = xn_all[:, c0:c1], yn_all[r0:r1], [v[px_] for v in V_all]
+        m = m_all[px_]
+        N = render_out["normal_cam"][px_]
         Nx, Ny, Nz = N[..., 0], N[..., 1], N[..., 2]
 
         def scene_coord(i):
@@ -235,7 +239,7 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
 
         # The plane the normal faces most (scene frame) carries the texture.
         if has_ns:
-            Ns = render_out["normal_scene"][r0:r1]
+            Ns = render_out["normal_scene"][px_]
             ax, ay, az = np.abs(Ns[..., 0]), np.abs(Ns[..., 1]), np.abs(Ns[..., 2])
         else:
             ax, ay, az = (np.abs(Nx * f32(R[i, 0]) + Ny * f32(R[i, 1]) + Nz * f32(R[i, 2])) for i in range(3))
@@ -252,7 +256,7 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
         a += off[0]
         b += off[1]
         blood = np.take(blood_tile, _tile_index(a, b, f32(1.0 / 1.6)))
-        blood *= bloody_all[r0:r1]
+        blood *= bloody_all[px_]
         for c in range(3):
             albedo[c] += blood * (_BLOOD[c] - albedo[c])
         ks = np.take(_KS, m)
@@ -315,21 +319,42 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
         E += f32(light.ambient)  # diffuse + ambient factor
 
         # Gain and white balance fold into the gamma table's index; then read + shot noise.
-        miss = ~render_out["hit"][r0:r1]
+        miss = ~render_out["hit"][px_]
         lin = np.empty(z.shape + (3,), np.float32)
-        for c, tint in enumerate((1.0, 1.05, 1.1)):
+        for c in range(3):
             ch = lin[..., c]
             np.multiply(albedo[c], E, out=ch)
             ch += spec
-            np.copyto(ch, bg * f32(tint), where=miss)  # background: dim theatre, slight vertical gradient
+            np.copyto(ch, bg_all[r0:r1] * tints[c], where=miss)  # background: dim theatre, slight vertical gradient
             ch *= chan_scale[c]
-        lin += f32(0.5)
-        gi = lin.astype(np.intp)
-        img = np.take(lut, gi, mode="clip")
-        sig = np.take(sigma_lut, gi, mode="clip")
-        sig *= noise[r0:r1]
-        img += sig
+        return lin
+
+    def shade_rows(r0, r1):
+        # Only the columns between the block's first and last hit are shaded; outside them every
+        # pixel is background, one gamma-table entry per row and channel (the same arithmetic as a
+        # miss inside the span), plus the sensor noise.
+        cols = np.flatnonzero(render_out["hit"][r0:r1].any(axis=0))
+        c0, c1 = (int(cols[0]), int(cols[-1]) + 1) if cols.size else (0, 0)
         n = r1 - r0
+        noise_b = noise[r0:r1]
+        img = np.empty((n, W, 3), np.float32)
+        if c1 - c0 < W:
+            lin_bg = bg_all[r0:r1, :, None] * tints_row
+            lin_bg *= scale_row
+            lin_bg += f32(0.5)
+            gi = lin_bg.astype(np.intp)
+            lut_bg, sig_bg = np.take(lut, gi, mode="clip"), np.take(sigma_lut, gi, mode="clip")
+            for cs in (np.s_[:, :c0], np.s_[:, c1:]):
+                np.multiply(sig_bg, noise_b[cs], out=img[cs])
+                img[cs] += lut_bg
+        if c1 > c0:
+            lin = shade_span(r0, r1, c0, c1)
+            lin += f32(0.5)
+            gi = lin.astype(np.intp)
+            sig = np.take(sigma_lut, gi, mode="clip")
+            sig *= noise_b[:, c0:c1]
+            sig += np.take(lut, gi, mode="clip")
+            img[:, c0:c1] = sig
         out[r0:r1] = cv2.add(img.reshape(n, W * 3), 0.0, dtype=cv2.CV_8U).reshape(n, W, 3)
 
     rows = max(8, _CHUNK_PIXELS // max(W, 1))  # row blocks small enough for the temporaries to stay in cache
