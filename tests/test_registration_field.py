@@ -112,3 +112,18 @@ def test_kernel_weights():
     np.testing.assert_allclose(K.kernel_weight(r, "geman_mcclure", 1.0), 1 / (1 + r ** 2) ** 2, rtol=1e-6)
     with pytest.raises(K.KernelError):
         K.kernel_weight(r, "cauchyy")
+
+
+def test_bricked_table_round_trips_and_lookups_index_the_row_major_grid():
+    rng = np.random.default_rng(4)
+    shape = (5, 7, 9)  # no axis a multiple of the brick edge: exercises the padding
+    table = rng.normal(size=(int(np.prod(shape)), 6)).astype(np.float32)
+    fld = F.make_field(table, np.array([-3.0, 2.0, 10.0]), 1.5, shape)
+    np.testing.assert_array_equal(F.rowmajor_table(fld), table)
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    x = np.asarray(fld.origin) + 1.5 * ijk + rng.uniform(-0.7, 0.7, ijk.shape)  # within each voxel
+    q, n, inside = F.lookup_nearest(fld, jnp.asarray(x, jnp.float32))
+    flat = (ijk[:, 0] * shape[1] + ijk[:, 1]) * shape[2] + ijk[:, 2]
+    assert np.all(np.asarray(inside))
+    np.testing.assert_array_equal(np.asarray(q), table[flat, :3])
+    np.testing.assert_array_equal(np.asarray(n), table[flat, 3:])

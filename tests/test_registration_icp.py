@@ -207,3 +207,25 @@ def test_gradients_match_finite_differences(mesh):
         # unrolled fixed steps agree with the implicit gradient once converged
         gu = jax.grad(lambda p: loss(D.unrolled_pose(model, p, w, T0, cfg._replace(max_iterations=12))))(P)
         np.testing.assert_allclose(gu, gp, rtol=1e-3, atol=1e-6 * float(jnp.max(jnp.abs(gp))) + 1e-9)
+
+
+def test_closed_form_smallest_eigenvalue_matches_numpy():
+    rng = np.random.default_rng(5)
+    for scale in ([30.0, 20.0, 10.0], [40.0, 25.0, 1e-3], [5.0, 5.0, 5.0]):  # generic, nearly planar, isotropic
+        Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        A = Q @ np.diag(np.square(scale)) @ Q.T
+        got = float(I._min_eig_sym3(jnp.asarray(A, jnp.float32)))
+        assert abs(got - np.linalg.eigvalsh(A)[0]) <= 1e-6 * np.trace(A) + 1e-6
+
+
+def test_statistics_belong_to_the_returned_pose(field, view):
+    pts, T_true, c = view
+    P = jnp.asarray(pts, jnp.float32)
+    T0 = jnp.asarray(S.perturb(T_true, np.radians(3.0), 3.0, c, np.random.default_rng(11)), jnp.float32)
+    r = I.icp(field, P, None, T0, cfg=I.ICPConfig(max_iterations=4, step_tol_mm=0.0, step_tol_rad=0.0))
+    # a zero-iteration run at the returned pose evaluates there and nowhere else
+    z = I.icp(field, P, None, r.pose, cfg=I.ICPConfig(max_iterations=0))
+    assert int(r.iterations) == 4 and int(z.iterations) == 0
+    assert int(r.n_inliers) == int(z.n_inliers)
+    np.testing.assert_allclose(float(r.rmse_mm), float(z.rmse_mm), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(r.hessian), np.asarray(z.hessian), rtol=1e-3, atol=1e-3 * float(np.abs(z.hessian).max()))

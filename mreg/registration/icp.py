@@ -15,10 +15,13 @@ centred on their weighted centroid (better conditioning in float32); the returne
 Hessian and covariance are for a right perturbation of the returned pose,
 ``pose @ exp(delta)``, in the (v, w) ordering.
 
-Stopping: ``|delta_v| < step_tol_mm`` and ``|delta_w| < step_tol_rad``, or
-``max_iterations``, in a lax.while_loop (under vmap the batch runs until all have
-stopped, each one frozen once it has). ``fixed_iterations=True`` runs all iterations
-with masked updates in a scan, so that reverse-mode autodiff can unroll it.
+Stopping: when the pending step has ``|delta_v| < step_tol_mm`` and ``|delta_w| <
+step_tol_rad`` (that last step is not applied), or after ``max_iterations`` steps, in a
+lax.while_loop (under vmap the batch runs until all have stopped, each one frozen once it
+has). Every applied step is followed by one evaluation at the new pose, so the returned
+pose, Hessian, residual statistics and inliers all belong to the same pose, and a run of
+k steps costs k + 1 evaluations. ``fixed_iterations=True`` runs all iterations with
+masked updates in a fori_loop, so that reverse-mode autodiff can unroll it.
 """
 
 from __future__ import annotations
@@ -179,6 +182,17 @@ def _hip_terms(A, hip, centroid):
     return Jh.T @ L @ Jh, Jh.T @ (L @ e), e @ L @ e
 
 
+class _Evaluation(NamedTuple):
+    """One Gauss-Newton evaluation at a pose: normal equations and the per-point terms behind them."""
+
+    H: jax.Array       # (6, 6) J^T W J (+ hip term)
+    g: jax.Array       # (6,) J^T W r (+ hip term)
+    r: jax.Array       # (N,) point-to-plane residual (0 off the gate)
+    w: jax.Array       # (N,) total weight (0 off the gate)
+    gate: jax.Array    # (N,) bool, inlier
+    inside: jax.Array  # (N,) bool, inside the field
+
+
 def _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg):
     M, w, gate, inside = _evaluate(correspond, model, A, pc, w0, valid, cfg)
     MtM = jnp.sum((M * w[None, :])[:, None, :] * M[None, :, :], -1)  # (7, 7): H and g; a fused reduce
@@ -186,7 +200,7 @@ def _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg):
     if hip is not None:
         Hh, gh, _ = _hip_terms(A, hip, centroid)
         H, g = H + Hh, g + gh
-    return H, g, (M[6], w, gate, inside)
+    return _Evaluation(H, g, M[6], w, gate, inside)
 
 
 def _step(H, g, cfg):
@@ -200,86 +214,126 @@ def _small(delta, cfg):
     return (jnp.linalg.norm(delta[:3]) < cfg.step_tol_mm) & (jnp.linalg.norm(delta[3:]) < cfg.step_tol_rad)
 
 
+def _point_sums(rows, dtype):
+    """Sums over the point axis of a list of (N,) arrays (bools count as 0/1), as one matrix-vector
+    product (K,). XLA on CPU runs one dot far faster than a chain of separate 1-D reductions."""
+    Q = jnp.stack([jnp.asarray(x).astype(dtype) for x in rows], 0)
+    return Q @ jnp.ones(Q.shape[1], Q.dtype)
+
+
+class _Prepared(NamedTuple):
+    """Input points made ready for the loop: centred, masked, with their summary statistics."""
+
+    pc: jax.Array         # (3, N) points minus the weighted centroid (0 where not valid)
+    w0: jax.Array         # (N,) input weights (0 where not valid)
+    valid: jax.Array      # (N,) bool: weight > 0 and finite
+    centroid: jax.Array   # (3,) weighted centroid (mm)
+    T0: jax.Array         # (4, 4) initial pose (identity if it was not finite)
+    nan_flag: jax.Array   # () bool: NaN/inf among the used inputs
+    n_valid: jax.Array    # () int32
+    thickness: jax.Array  # () smallest weighted standard deviation of the points (mm; 0 for a plane)
+    radius: jax.Array     # () weighted RMS distance from the centroid (mm)
+
+
 def _prepare(points, weights, T_init):
     points = jnp.asarray(points)
     dtype = points.dtype if points.dtype in (jnp.float32, jnp.float64) else jnp.float32
-    points = points.astype(dtype)
-    n = points.shape[0]
+    pT = points.astype(dtype).T  # (3, N)
+    n = pT.shape[1]
     weights = jnp.ones(n, dtype) if weights is None else jnp.asarray(weights, dtype)
     T_init = jnp.eye(4, dtype=dtype) if T_init is None else jnp.asarray(T_init, dtype)
-    finite_p = jnp.all(jnp.isfinite(points), -1)
+    finite_p = jnp.isfinite(pT[0]) & jnp.isfinite(pT[1]) & jnp.isfinite(pT[2])
     finite_w = jnp.isfinite(weights)
     valid = finite_p & finite_w & (weights > 0)
-    nan_flag = jnp.any((~finite_p & finite_w & (weights > 0)) | ~finite_w) | ~jnp.all(jnp.isfinite(T_init))
     w0 = jnp.where(valid, weights, 0.0)
-    p = jnp.where(valid[:, None], points, 0.0)
-    wsum = jnp.sum(w0)
-    centroid = jnp.sum(w0[:, None] * p, 0) / jnp.maximum(wsum, 1e-30)
-    pc = jnp.where(valid[:, None], p - centroid, 0.0)
-    T0 = jnp.where(jnp.all(jnp.isfinite(T_init)), T_init, jnp.eye(4, dtype=dtype))
-    return pc.T, w0, valid, centroid, T0, nan_flag  # points as (3, N)
+    p = jnp.where(valid[None, :], pT, 0.0)
+    bad = (~finite_p & finite_w & (weights > 0)) | ~finite_w
+    s = _point_sums([w0, w0 * p[0], w0 * p[1], w0 * p[2], bad, valid], dtype)
+    wsum = jnp.maximum(s[0], 1e-30)
+    centroid = s[1:4] / wsum
+    pc = jnp.where(valid[None, :], p - centroid[:, None], 0.0)
+    cov = (pc * w0[None, :]) @ pc.T / wsum
+    T_ok = jnp.all(jnp.isfinite(T_init))
+    return _Prepared(pc=pc, w0=w0, valid=valid, centroid=centroid, T0=jnp.where(T_ok, T_init, jnp.eye(4, dtype=dtype)),
+                     nan_flag=(s[4] > 0) | ~T_ok, n_valid=s[5].astype(jnp.int32),
+                     thickness=jnp.sqrt(jnp.maximum(_min_eig_sym3(cov), 0.0)), radius=jnp.sqrt(jnp.trace(cov)))
 
 
-def _thickness(pcT, w0):
-    """Smallest standard deviation (mm) of the weighted centred points (3, N) (0 for a plane), and RMS radius."""
-    wsum = jnp.maximum(jnp.sum(w0), 1e-30)
-    cov = (pcT * w0[None, :]) @ pcT.T / wsum
-    return jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(cov)[0], 0.0)), jnp.sqrt(jnp.trace(cov))
+def _min_eig_sym3(A):
+    """Smallest eigenvalue of a symmetric 3x3 matrix in closed form (trigonometric method).
+
+    On the CPU this is much cheaper inside the jitted solver than a LAPACK eigvalsh call;
+    absolute error ~1e-7 x trace(A) in float32.
+    """
+    a, b, c, d, e, f = A[0, 0], A[1, 1], A[2, 2], A[0, 1], A[0, 2], A[1, 2]
+    q = (a + b + c) / 3.0
+    p2 = (a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2.0 * (d * d + e * e + f * f)
+    p = jnp.sqrt(jnp.maximum(p2 / 6.0, 1e-30))
+    B = (A - q * jnp.eye(3, dtype=A.dtype)) / p
+    det = (B[0, 0] * (B[1, 1] * B[2, 2] - B[1, 2] * B[2, 1]) - B[0, 1] * (B[1, 0] * B[2, 2] - B[1, 2] * B[2, 0])
+           + B[0, 2] * (B[1, 0] * B[2, 1] - B[1, 1] * B[2, 0]))
+    phi = jnp.arccos(jnp.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    return q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
 
 
-def solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg):
-    """The Gauss-Newton loop on the centred pose A (T p = A (p - centroid)). Returns (A, iterations, converged)."""
+def solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg, enough=True):
+    """The Gauss-Newton loop on the centred pose A (T p = A (p - centroid)).
+
+    Each iteration applies the pending step and evaluates the new pose; the loop stops when
+    the pending step is below tolerance (that step is not applied), so the returned pose and
+    its evaluation (Hessian, residuals, inliers) belong together and no evaluation is wasted.
+    Returns (A, evaluation at A, iterations = steps applied, converged).
+    """
+    ev0 = _normal_equations(correspond, model, A0, pc, w0, valid, hip, centroid, cfg)
+    delta0 = jnp.where(enough, _step(ev0.H, ev0.g, cfg), 0.0)
 
     def body(state):
-        A, it, done = state
-        H, g, _ = _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg)
-        delta = _step(H, g, cfg)
-        A_new = A @ se3.exp(delta)
-        A = jnp.where(done, A, A_new)
-        it = jnp.where(done, it, it + 1)
-        return A, it, done | _small(delta, cfg)
+        A, ev, delta, it = state
+        stop = _small(delta, cfg)  # always False under the while_loop; masks the fixed-count loop
+        A = jnp.where(stop, A, A @ se3.exp(delta))
+        ev = _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg)
+        return A, ev, _step(ev.H, ev.g, cfg), it + jnp.where(stop, 0, 1).astype(jnp.int32)
 
-    state = (A0, jnp.int32(0), jnp.bool_(False))
+    state = (A0, ev0, delta0, jnp.int32(0))
     if cfg.fixed_iterations:
         state = jax.lax.fori_loop(0, cfg.max_iterations, lambda i, s: body(s), state)
     else:
-        state = jax.lax.while_loop(lambda s: (s[1] < cfg.max_iterations) & ~s[2], body, state)
-    return state
+        state = jax.lax.while_loop(lambda s: (s[3] < cfg.max_iterations) & ~_small(s[2], cfg), body, state)
+    A, ev, delta, it = state
+    return A, ev, it, _small(delta, cfg)
 
 
 def _icp(correspond, model, points, weights, T_init, hip, cfg):
-    pc, w0, valid, centroid, T0, nan_flag = _prepare(points, weights, T_init)
+    pp = _prepare(points, weights, T_init)
+    pc, w0, valid, centroid, n_valid = pp.pc, pp.w0, pp.valid, pp.centroid, pp.n_valid
     dtype = pc.dtype
-    A0 = T0 @ _translation(centroid)
-    n_valid = jnp.sum(valid).astype(jnp.int32)
+    A0 = pp.T0 @ _translation(centroid)
     enough = n_valid >= cfg.min_points
-    A, iters, conv = solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg)
-    A = jnp.where(enough, A, A0)
+    A, ev, iters, conv = solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg, enough)
+    H, r, w, gate = ev.H, ev.r, ev.w, ev.gate
 
-    H, _, (r, w, gate, inside) = _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg)
-    n_inl = jnp.sum(gate).astype(jnp.int32)
-    n_out = jnp.sum(valid & ~inside).astype(jnp.int32)
+    s = _point_sums([gate, valid & ~ev.inside, r * r, w, w * r * r], dtype)
+    n_inl = s[0].astype(jnp.int32)
+    n_out = s[1].astype(jnp.int32)
     fitness = n_inl / jnp.maximum(n_valid, 1)
-    rmse = jnp.sqrt(jnp.sum(jnp.where(gate, r * r, 0.0)) / jnp.maximum(n_inl, 1))
+    rmse = jnp.sqrt(s[2] / jnp.maximum(n_inl, 1))  # r is 0 off the gate
 
     # Hessian for a right perturbation of pose = A @ Tr(-c): delta_A = Ad(Tr(-c)) delta_pose
     Ad = se3.adjoint(_translation(-centroid))
     H_pose = Ad.T @ H @ Ad
-    wsum = jnp.maximum(jnp.sum(w), 1e-30)
-    sigma2 = jnp.sum(w * r * r) / wsum * n_inl / jnp.maximum(n_inl - 6, 1)
+    sigma2 = s[4] / jnp.maximum(s[3], 1e-30) * n_inl / jnp.maximum(n_inl - 6, 1)
     # invert the well-conditioned centred Hessian, then map: cov_pose = Ad^-1 cov_A Ad^-T
     Adinv = se3.adjoint(_translation(centroid))
     cov_A = sigma2 * jnp.linalg.inv(H + 1e-12 * jnp.trace(H) * jnp.eye(6, dtype=dtype))
     cov = Adinv @ cov_A @ Adinv.T
 
-    thick, radius = _thickness(pc, w0)
-    L = jnp.maximum(radius, 1e-6)
+    L = jnp.maximum(pp.radius, 1e-6)
     S = jnp.concatenate([jnp.ones(3, dtype), jnp.full(3, 1.0, dtype) / L])
-    ev = jnp.linalg.eigvalsh(H * S[:, None] * S[None, :])
-    cond = ev[-1] / jnp.maximum(ev[0], ev[-1] * 1e-30 + 1e-30)
-    degenerate = (thick < cfg.min_thickness_mm) | (cond > cfg.max_condition) | ~jnp.all(jnp.isfinite(ev))
+    ev_s = jnp.linalg.eigvalsh(H * S[:, None] * S[None, :])
+    cond = ev_s[-1] / jnp.maximum(ev_s[0], ev_s[-1] * 1e-30 + 1e-30)
+    degenerate = (pp.thickness < cfg.min_thickness_mm) | (cond > cfg.max_condition) | ~jnp.all(jnp.isfinite(ev_s))
 
-    status = (jnp.where(enough, 0, TOO_FEW_POINTS) | jnp.where(nan_flag, NAN_INPUT, 0)
+    status = (jnp.where(enough, 0, TOO_FEW_POINTS) | jnp.where(pp.nan_flag, NAN_INPUT, 0)
               | jnp.where(enough & degenerate, DEGENERATE, 0)
               | jnp.where(n_out > cfg.max_outside_fraction * n_valid, OUTSIDE_FIELD, 0)
               | jnp.where(enough & ~conv, NOT_CONVERGED, 0)
