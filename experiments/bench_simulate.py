@@ -2,8 +2,10 @@
 
     python experiments/bench_simulate.py --out DIR     -> DIR/results.json
 
-Single process, after warm-up, median of the repeats; also the per-stage split.
-Target (issue 2): <= 0.25 s per 1280x720 frame on the 2-core machine.
+Single process (capture_frame runs its independent stages on two worker threads), after
+warm-up, median and minimum of the repeats, with the 1-minute load average before and after
+(the machine is shared: compare runs at similar load). Target (issue 2): <= 0.25 s per
+1280x720 frame on the 2-core machine.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ def main():
     res = {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
     for w, h in ((1280, 720), (640, 360)):
         res[f"{w}x{h}"] = bench_mode(w, h, args.repeats)
+    res["load_avg_1min_after"] = os.getloadavg()[0]
     res["seconds_per_frame_1280x720"] = res["1280x720"]["median_s"]
     res["target_s_1280x720"] = 0.25
     res["meets_target"] = res["seconds_per_frame_1280x720"] <= 0.25

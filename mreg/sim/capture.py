@@ -130,10 +130,7 @@ def occlusion_mask(rc, T_world_depth, depth_exact, cam):
         return out
     xn, yn = camera_grid(cam.K_depth, cam.depth.width, cam.depth.height)
     z = depth_exact[v, u].astype(np.float32, copy=False)
-    p = np.empty((len(v), 3), np.float32)  # depth-frame points of the candidates
-    np.multiply(xn[u], z, out=p[:, 0])
-    np.multiply(yn[v], z, out=p[:, 1])
-    p[:, 2] = z
+    p = (xn[u] * z, yn[v] * z, z)  # depth-frame points of the candidates, as columns
     out[v, u] = blocked_segments(rc, T_world_depth, cam.right_imager_origin_mm, p, tol_mm=0.5)
     return out
 
@@ -205,9 +202,9 @@ _WORKER = []
 
 
 def _worker():
-    """The one worker thread of this process that renders and shades the colour view (created on first use)."""
+    """This process's two worker threads for capture_frame's independent stages (created on first use)."""
     if not _WORKER:
-        _WORKER.append(concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mreg-colour"))
+        _WORKER.append(concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="mreg-capture"))
     return _WORKER[0]
 
 
@@ -229,24 +226,25 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     T_world_cam = np.asarray(T_world_cam, np.float64)
     T_world_femur = np.asarray(T_world_femur, np.float64)
     rc = raycaster if raycaster is not None else raycaster_for(bench, T_world_femur)
-    # The colour camera's view and its shading run on a worker thread while this thread renders
-    # the depth imager and applies the D415 model (Embree, NumPy and OpenCV release the GIL):
-    # the two chains are independent until the re-sampling, and results do not depend on timing.
-    colour_job = _worker().submit(_colour_view_and_rgb, rc, cam, T_world_cam, int(shade_seed))
+    # Independent stages run on worker threads (Embree, NumPy and OpenCV release the GIL): the
+    # colour camera's view and its shading from the start; the stereo occlusion queries once the
+    # depth imager is rendered, while this thread applies the D415 model. Results do not depend
+    # on the timing (each stage is deterministic; only capture_depth draws from ``rng``).
+    jobs = [_worker().submit(_colour_view_and_rgb, rc, cam, T_world_cam, int(shade_seed))]
     try:
         T_world_depth = T_world_cam @ cam.T_colour_depth
         dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS)
         light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
         # stereo occlusion computed here (ray casts for candidate pixels only) rather than by
         # capture_depth's visible_fn over every pixel: the same mask, a fraction of the casts
-        occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam)
+        jobs.append(_worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam))
         depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
                                                     bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
-        valid_d &= ~occluded
-        depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
-    finally:  # never leave the worker running past this frame (e.g. on an error here)
-        concurrent.futures.wait([colour_job])
-    cv, rgb = colour_job.result()
+    finally:  # never leave a worker running past this frame (e.g. on an error here)
+        concurrent.futures.wait(jobs)
+    (cv, rgb), occluded = (j.result() for j in jobs)
+    valid_d &= ~occluded
+    depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
     if bench.align == "rs_align":
         aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
         xyz = d415cam.colour_point_map(aligned, cam)

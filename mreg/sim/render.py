@@ -215,26 +215,41 @@ def _view_rays(raycaster, K, T_world_cam, width, height, out):
     T_scene_cam = raycaster.T_scene_world @ T_world_cam
     R, t = T_scene_cam[:3, :3], T_scene_cam[:3, 3]
     xn, yn = raycaster._camera_grid(K, width, height)
-    out[:, :3] = t.astype(np.float32)
-    for i in range(3):  # d_scene[i] = R[i,0] xn[u] + R[i,1] yn[v] + R[i,2]: an outer sum, no (N,3)@(3,3)
-        col = out[:, 3 + i].reshape(height, width)
-        np.add((xn * np.float32(R[i, 0]))[None, :], (yn * np.float32(R[i, 1]) + np.float32(R[i, 2]))[:, None], out=col)
+    xs = [(xn * np.float32(R[i, 0]))[None, :] for i in range(3)]
+    ys = [(yn * np.float32(R[i, 1]) + np.float32(R[i, 2]))[:, None] for i in range(3)]
+    rows = max(1, _BLOCK_ROWS_PIXELS // max(width, 1))
+    for r0 in range(0, height, rows):  # row blocks: the strided column writes stay in cache
+        r1 = min(height, r0 + rows)
+        blk = out[r0 * width:r1 * width]
+        blk[:, :3] = t.astype(np.float32)
+        for i in range(3):  # d_scene[i] = R[i,0] xn[u] + R[i,1] yn[v] + R[i,2]: an outer sum, no (N,3)@(3,3)
+            np.add(xs[i], ys[i][r0:r1], out=blk[:, 3 + i].reshape(r1 - r0, width))
     return R, xn, yn
 
 
 _BLOCK_ROWS_PIXELS = 1 << 15  # pixels per block of the per-pixel arithmetic (temporaries stay in cache)
 
 
-def _normals_cam(ns, R, xn, yn):
-    """(H, W, 3) float32 camera-frame normals R^T n of scene normals ``ns`` (H, W, 3), flipped to face the camera."""
+def _normals_cam(ns, R, xn, yn, hit):
+    """(H, W, 3) float32 camera-frame normals R^T n of scene normals ``ns`` (H, W, 3), flipped to face the camera.
+
+    Zero where ``hit`` (H, W) is False; per row block only the columns between the first and the
+    last hit are computed.
+    """
     H, W = ns.shape[:2]
     out = np.empty((H, W, 3), np.float32)
     Rt = np.asarray(R, np.float32)  # n_cam[i] = sum_j R[j, i] n_scene[j]
     rows = max(1, _BLOCK_ROWS_PIXELS // max(W, 1))
     for r0 in range(0, H, rows):
         r1 = min(H, r0 + rows)
-        n = ns[r0:r1]
-        o = out[r0:r1]
+        hit_cols = np.flatnonzero(hit[r0:r1].any(axis=0))
+        c0, c1 = (int(hit_cols[0]), int(hit_cols[-1]) + 1) if hit_cols.size else (0, 0)
+        out[r0:r1, :c0] = 0.0
+        out[r0:r1, c1:] = 0.0
+        if c1 <= c0:
+            continue
+        n = ns[r0:r1, c0:c1]
+        o = out[r0:r1, c0:c1]
         n0, n1, n2 = n[..., 0], n[..., 1], n[..., 2]
         cols = []
         for i in range(3):
@@ -243,7 +258,7 @@ def _normals_cam(ns, R, xn, yn):
             c += n2 * Rt[2, i]
             cols.append(c)
         # Face the camera: n . d < 0 with d = (xn[u], yn[v], 1).
-        s = cols[0] * xn[None, :]
+        s = cols[0] * xn[None, c0:c1]
         s += cols[1] * yn[r0:r1, None]
         s += cols[2]
         flip = s > 0
@@ -268,7 +283,7 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
             res["material"] = material.reshape(H, W)
     ns = raw["primitive_normals"]  # scene frame, zero on a miss
     if "normal_cam" in fields:
-        res["normal_cam"] = _normals_cam(ns.reshape(H, W, 3), R, xn, yn)
+        res["normal_cam"] = _normals_cam(ns.reshape(H, W, 3), R, xn, yn, res["hit"])
     if "normal_scene" in fields:
         res["normal_scene"] = ns.reshape(H, W, 3)
     if "uv" in fields:
@@ -353,35 +368,52 @@ def look_at(eye, target, up):
 
 
 def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5):
-    """(N,) bool: True where a surface lies on the segment from ``origin`` (3,) to a point (N, 3)
+    """(N,) bool: True where a surface lies on the segment from ``origin`` (3,) to a point
     more than ``tol_mm`` before the point (so a point on a surface sees past its own triangle).
 
-    ``origin`` and ``points`` (mm, float32 or float64) are in the frame that ``T_world_frame``
-    (4, 4) places in the world. One Embree any-hit query per segment (``test_occlusions``: it
-    stops at the first surface found): the ray runs along the segment shortened by ``tol_mm``,
-    with that length as its direction's, and ``tfar = 1``. Points within ``tol_mm`` of the
-    origin are never blocked.
+    ``origin`` and ``points`` (mm) are in the frame that ``T_world_frame`` (4, 4) places in the
+    world; ``points`` is (N, 3) (float32 or float64) or a tuple of its three (N,) columns. One
+    Embree any-hit query per segment (``test_occlusions``: it stops at the first surface found):
+    the ray runs along the segment shortened by ``tol_mm``, with that length as its direction's,
+    and ``tfar = 1``. Points within ``tol_mm`` of the origin are never blocked.
     """
     import open3d as o3d
 
     o = np.asarray(origin, np.float64).reshape(-1)
-    p = np.asarray(points)
-    if o.shape != (3,) or p.ndim != 2 or p.shape[1] != 3:
-        raise RenderError(f"origin must be (3,) and points (N, 3), got {o.shape} and {p.shape}")
+    cols = tuple(points) if isinstance(points, tuple) else None
+    if cols is None:
+        p = np.asarray(points)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise RenderError(f"points must be (N, 3) or three (N,) columns, got shape {p.shape}")
+        cols = (p[:, 0], p[:, 1], p[:, 2])
+    if o.shape != (3,) or len(cols) != 3 or any(np.shape(c) != np.shape(cols[0]) or np.ndim(c) != 1 for c in cols):
+        raise RenderError(f"origin must be (3,) and points (N, 3) or three (N,) columns, got {o.shape}")
     T = raycaster.T_scene_world @ _check_T(T_world_frame, "T_world_frame")
-    d = np.asarray(p - (o if p.dtype == np.float64 else o.astype(np.float32)), np.float32)
-    dist = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
+    # segment vectors in float32 (a float64 input is differenced first: world coordinates can be large)
+    d = [np.asarray(np.asarray(c) - (o[i] if np.asarray(c).dtype == np.float64 else np.float32(o[i])), np.float32)
+         for i, c in enumerate(cols)]
+    dist = d[0] * d[0]
+    dist += d[1] * d[1]
+    dist += d[2] * d[2]
+    np.sqrt(dist, out=dist)
     far = dist > np.float32(tol_mm)
-    out = np.zeros(len(p), bool)
+    out = np.zeros(len(dist), bool)
     if not far.any():
         return out
     idx = None if far.all() else np.flatnonzero(far)
     if idx is not None:
-        d, dist = d[idx], dist[idx]
-    d *= ((dist - np.float32(tol_mm)) / dist)[:, None]
-    rays = np.empty((len(d), 6), np.float32)
+        d, dist = [c[idx] for c in d], dist[idx]
+    k = np.subtract(dist, np.float32(tol_mm))
+    k /= dist  # direction = k * segment: length dist - tol
+    rays = np.empty((len(dist), 6), np.float32)
     rays[:, :3] = (T[:3, :3] @ o + T[:3, 3]).astype(np.float32)
-    _rotate_rows(d, T[:3, :3], out=rays[:, 3:])
+    R = T[:3, :3].astype(np.float32)
+    for i in range(3):
+        col = d[0] * R[i, 0]
+        col += d[1] * R[i, 1]
+        col += d[2] * R[i, 2]
+        col *= k
+        rays[:, 3 + i] = col
     hit = raycaster.open3d_scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=1.0).numpy()
     if idx is None:
         return hit.astype(bool, copy=False)
