@@ -265,3 +265,19 @@ def test_shininess_table_matches_power():
     for i, m in enumerate(MATERIALS):
         ref = x ** _MAT[m][4]
         assert np.abs(tab[i + 1, q] - ref).max() < 0.02, m
+
+
+def test_hit_column_span_and_render_outputs_outside_it():
+    from mreg.sim.blocks import hit_column_span
+
+    h = np.zeros((3, 10), bool)
+    assert hit_column_span(h) == (0, 0)
+    h[1, 4], h[2, 7] = True, True
+    assert hit_column_span(h) == (4, 8)
+    # a view whose left part misses everything: normals there are zero, as at every miss
+    rc = SceneRaycaster([SceneMesh(plane(half=40.0), LABELS["background"], "table")])
+    T = look_at(np.array([-60.0, 0.0, 300.0]), np.array([-60.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    r = render_view(rc, K160, T, 160, 120, fields=("normal_cam",))
+    assert r["hit"].any() and not r["hit"][:, :40].any()
+    assert not r["normal_cam"][~r["hit"]].any()
+    np.testing.assert_allclose(np.linalg.norm(r["normal_cam"][r["hit"]], axis=-1), 1.0, atol=1e-5)

@@ -32,6 +32,7 @@ import ml_collections
 import numpy as np
 
 from mreg.geometry.camera import deproject_depth, intrinsics_matrix
+from mreg.sim.blocks import block_rows, hit_column_span
 
 
 class CameraError(ValueError):
@@ -280,9 +281,6 @@ def axial_rms_mm(z_mm, fx_px, baseline_mm=55.0, subpixel=0.08):
     return z * z * subpixel / (fx_px * baseline_mm)
 
 
-_BLOCK_PIXELS = 1 << 15  # pixels per row block of memory-bound per-pixel arithmetic
-
-
 @functools.lru_cache(maxsize=32)
 def _unit_field(height, width, seed, rows, cols):
     """Smooth zero-mean unit-RMS field (H, W) float32: a (rows x cols) N(0,1) grid, cubic-upsampled."""
@@ -448,18 +446,20 @@ def incidence_cos(depth_mm, normals_cam, cam):
     K = cam.K_depth
     u = ((np.arange(z.shape[1]) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
     v = ((np.arange(z.shape[0]) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
-    out = np.empty(z.shape, np.float32)
-    rows = max(1, _BLOCK_PIXELS // max(z.shape[1], 1))
-    for r0 in range(0, z.shape[0], rows):  # row blocks: the temporaries stay in cache
+    out = np.ones(z.shape, np.float32)
+    has = z > 0
+    rows = block_rows(z.shape[1])
+    for r0 in range(0, z.shape[0], rows):  # row blocks (columns between the first and last depth)
         r1 = min(z.shape[0], r0 + rows)
-        nx, ny, nz = (n[r0:r1, :, i].astype(np.float32) for i in range(3))
-        vb = v[r0:r1]
-        dot = np.abs(nx * u + ny * vb + nz)
-        norm2 = (u * u + vb * vb + np.float32(1.0)) * np.maximum(nx * nx + ny * ny + nz * nz, np.float32(1e-24))
+        c0, c1 = hit_column_span(has[r0:r1])
+        nx, ny, nz = (n[r0:r1, c0:c1, i].astype(np.float32) for i in range(3))
+        ub, vb = u[:, c0:c1], v[r0:r1]
+        dot = np.abs(nx * ub + ny * vb + nz)
+        norm2 = (ub * ub + vb * vb + np.float32(1.0)) * np.maximum(nx * nx + ny * ny + nz * nz, np.float32(1e-24))
         dot /= np.sqrt(norm2)
         np.minimum(dot, np.float32(1.0), out=dot)
-        out[r0:r1] = dot
-    out[z <= 0] = 1.0
+        out[r0:r1, c0:c1] = dot
+    out[~has] = 1.0
     return out
 
 
@@ -679,8 +679,10 @@ def capture_depth(render_depth, normals, material, cam, visible_fn, rng, cfg=Non
         z_meas = apply_depth_noise(z_meas, cam, rng, c, time_s=time_s)
     else:
         z_meas = z.copy()
-    valid = (z > 0) & (z_meas > 0) & ~invalid
-    return np.where(valid, z_meas, 0.0).astype(np.float32), valid
+    valid = ~invalid
+    valid &= z_meas > 0
+    valid &= z > 0
+    return np.where(valid, z_meas, np.float32(0.0)), valid
 
 
 # --------------------------------------------------------------------------- alignment

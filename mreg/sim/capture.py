@@ -18,6 +18,7 @@ import numpy as np
 from mreg.geometry.camera import deproject_depth
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, camera as d415cam, scene as scenelib, tracker as trk
+from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
 from mreg.sim.shading import shade_rgb
 
@@ -135,9 +136,6 @@ def occlusion_mask(rc, T_world_depth, depth_exact, cam):
     return out
 
 
-_BLOCK_PIXELS = 1 << 15  # colour pixels per row block of the re-sampling (temporaries stay in cache)
-
-
 def _resample_to_colour(colour_view, depth_exact, depth_meas, valid_d, cam, visible_tol_mm=2.0):
     """Depth measured by the depth imager, re-sampled at the surface points the colour pixels see.
 
@@ -147,7 +145,8 @@ def _resample_to_colour(colour_view, depth_exact, depth_meas, valid_d, cam, visi
     pixel's measurement error (measured - exact z) is applied along the depth ray:
     P_meas = s P_d with s = 1 + err / z_d, i.e. P_c + (s - 1) (P_c - c) in the colour frame, c the
     depth imager's centre there (``T_colour_depth``'s translation). With noise off (err = 0) the
-    point is the colour pixel's exact hit. Row blocks, float32 (~1e-4 mm at 1 m).
+    point is the colour pixel's exact hit. Row blocks (only the columns between the block's first
+    and last hit), float32 (~1e-4 mm at 1 m).
     Returns (xyz_colour (H, W, 3) float32, valid (H, W) bool).
     """
     f32 = np.float32
@@ -162,30 +161,34 @@ def _resample_to_colour(colour_view, depth_exact, depth_meas, valid_d, cam, visi
     z_ex_all, z_meas_all, valid_all = depth_exact.reshape(-1), depth_meas.reshape(-1), valid_d.reshape(-1)
     xyz = np.zeros((Hc, Wc, 3), np.float32)
     valid = np.zeros((Hc, Wc), bool)
-    rows = max(1, _BLOCK_PIXELS // max(Wc, 1))
+    rows = block_rows(Wc)
     for r0 in range(0, Hc, rows):
         r1 = min(Hc, r0 + rows)
-        zc, yb = z_all[r0:r1], yn[r0:r1, None]
-        xc, yc = xn[None, :] * zc, yb * zc
+        c0, c1 = hit_column_span(hit_all[r0:r1])
+        if c1 <= c0:
+            continue
+        px_ = np.s_[r0:r1, c0:c1]
+        zc = z_all[px_]
+        xc, yc = xn[None, px_[1]] * zc, yn[r0:r1, None] * zc
         pd = [xc * R[i][0] + yc * R[i][1] + zc * R[i][2] + t[i] for i in range(3)]  # depth frame
         zd = pd[2]
         zs = np.where(zd > 1e-6, zd, f32(np.nan))
         with np.errstate(invalid="ignore"):
             u = np.rint(pd[0] / zs * fx + cx)
             v = np.rint(pd[1] / zs * fy + cy)
-            inside = hit_all[r0:r1] & (u >= 0) & (u < Wd) & (v >= 0) & (v < Hd)
-        pix = np.where(inside, v * f32(Wd) + u, f32(0.0)).astype(np.intp)
+            inside = hit_all[px_] & (u >= 0) & (u < Wd) & (v >= 0) & (v < Hd)
+        pix = np.where(inside, v * f32(Wd) + u, f32(0.0)).astype(np.intp)  # exact: H W < 2**24
         z_ex = z_ex_all[pix]
         # the depth pixel sees this surface point, not a nearer occluder (slope allowance for the
         # up-to-half-pixel offset between the point and the depth pixel's centre)
         ok = inside & (np.abs(z_ex - zd) < f32(visible_tol_mm) + f32(0.004) * zd) & valid_all[pix]
         ds = (z_meas_all[pix] - z_ex) / np.where(ok, zd, f32(1.0))  # s - 1
-        out = xyz[r0:r1]
+        out = xyz[px_]
         for i, p_i in enumerate((xc, yc, zc)):
             q = (p_i - c[i]) * ds
             q += p_i
             np.copyto(out[..., i], q, where=ok)
-        valid[r0:r1] = ok
+        valid[px_] = ok
     return xyz, valid
 
 

@@ -15,6 +15,8 @@ import copy
 
 import numpy as np
 
+from mreg.sim.blocks import block_rows, hit_column_span
+
 INVALID_ID = np.uint32(0xFFFFFFFF)
 
 
@@ -217,7 +219,7 @@ def _view_rays(raycaster, K, T_world_cam, width, height, out):
     xn, yn = raycaster._camera_grid(K, width, height)
     xs = [(xn * np.float32(R[i, 0]))[None, :] for i in range(3)]
     ys = [(yn * np.float32(R[i, 1]) + np.float32(R[i, 2]))[:, None] for i in range(3)]
-    rows = max(1, _BLOCK_ROWS_PIXELS // max(width, 1))
+    rows = block_rows(width)
     for r0 in range(0, height, rows):  # row blocks: the strided column writes stay in cache
         r1 = min(height, r0 + rows)
         blk = out[r0 * width:r1 * width]
@@ -225,9 +227,6 @@ def _view_rays(raycaster, K, T_world_cam, width, height, out):
         for i in range(3):  # d_scene[i] = R[i,0] xn[u] + R[i,1] yn[v] + R[i,2]: an outer sum, no (N,3)@(3,3)
             np.add(xs[i], ys[i][r0:r1], out=blk[:, 3 + i].reshape(r1 - r0, width))
     return R, xn, yn
-
-
-_BLOCK_ROWS_PIXELS = 1 << 15  # pixels per block of the per-pixel arithmetic (temporaries stay in cache)
 
 
 def _normals_cam(ns, R, xn, yn, hit):
@@ -239,11 +238,10 @@ def _normals_cam(ns, R, xn, yn, hit):
     H, W = ns.shape[:2]
     out = np.empty((H, W, 3), np.float32)
     Rt = np.asarray(R, np.float32)  # n_cam[i] = sum_j R[j, i] n_scene[j]
-    rows = max(1, _BLOCK_ROWS_PIXELS // max(W, 1))
+    rows = block_rows(W)
     for r0 in range(0, H, rows):
         r1 = min(H, r0 + rows)
-        hit_cols = np.flatnonzero(hit[r0:r1].any(axis=0))
-        c0, c1 = (int(hit_cols[0]), int(hit_cols[-1]) + 1) if hit_cols.size else (0, 0)
+        c0, c1 = hit_column_span(hit[r0:r1])
         out[r0:r1, :c0] = 0.0
         out[r0:r1, c1:] = 0.0
         if c1 <= c0:

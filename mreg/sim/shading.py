@@ -16,6 +16,7 @@ import functools
 
 import numpy as np
 
+from mreg.sim.blocks import hit_column_span
 from mreg.sim.scene import MATERIALS
 
 TILE = 256
@@ -333,8 +334,7 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
         # Only the columns between the block's first and last hit are shaded; outside them every
         # pixel is background, one gamma-table entry per row and channel (the same arithmetic as a
         # miss inside the span), plus the sensor noise.
-        cols = np.flatnonzero(render_out["hit"][r0:r1].any(axis=0))
-        c0, c1 = (int(cols[0]), int(cols[-1]) + 1) if cols.size else (0, 0)
+        c0, c1 = hit_column_span(render_out["hit"][r0:r1])
         n = r1 - r0
         noise_b = noise[r0:r1]
         img = np.empty((n, W, 3), np.float32)
