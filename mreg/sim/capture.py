@@ -117,7 +117,7 @@ def occlusion_candidates(depth_exact, cam, slack_px=1.0):
     return (z > 0) & (max_right > e - np.float32(slack_px))
 
 
-def occlusion_mask(rc, T_world_depth, depth_exact, cam):
+def occlusion_mask(rc, T_world_depth, depth_exact, cam, nthreads=0):
     """(H, W) bool: depth pixels hidden from the right imager (the stereo occlusion band).
 
     Only ``occlusion_candidates`` are ray cast (right imager -> point). The image-space
@@ -132,7 +132,7 @@ def occlusion_mask(rc, T_world_depth, depth_exact, cam):
     xn, yn = camera_grid(cam.K_depth, cam.depth.width, cam.depth.height)
     z = depth_exact[v, u].astype(np.float32, copy=False)
     p = (xn[u] * z, yn[v] * z, z)  # depth-frame points of the candidates, as columns
-    out[v, u] = blocked_segments(rc, T_world_depth, cam.right_imager_origin_mm, p, tol_mm=0.5)
+    out[v, u] = blocked_segments(rc, T_world_depth, cam.right_imager_origin_mm, p, tol_mm=0.5, nthreads=nthreads)
     return out
 
 
@@ -211,9 +211,16 @@ def _worker():
     return _WORKER[0]
 
 
+# Embree threads per query in capture_frame: the two views' casts run side by side on one thread
+# each; the occlusion queries, the last stage to finish, may use every core (0)
+_RAY_THREADS = 1
+_OCCLUSION_RAY_THREADS = 0
+
+
 def _colour_view_and_rgb(rc, cam, T_world_cam, shade_seed):
     """(render_view dict of the colour camera with COLOUR_FIELDS, its shaded RGB (H, W, 3) uint8)."""
-    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS)
+    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS,
+                     nthreads=_RAY_THREADS)
     return cv, shade_rgb(cv, T_world_cam, seed=shade_seed)
 
 
@@ -236,11 +243,12 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     jobs = [_worker().submit(_colour_view_and_rgb, rc, cam, T_world_cam, int(shade_seed))]
     try:
         T_world_depth = T_world_cam @ cam.T_colour_depth
-        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS)
+        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
+                         nthreads=_RAY_THREADS)
         light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
         # stereo occlusion computed here (ray casts for candidate pixels only) rather than by
         # capture_depth's visible_fn over every pixel: the same mask, a fraction of the casts
-        jobs.append(_worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam))
+        jobs.append(_worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, _OCCLUSION_RAY_THREADS))
         depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
                                                     bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
     finally:  # never leave a worker running past this frame (e.g. on an error here)

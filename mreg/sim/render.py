@@ -107,12 +107,15 @@ class SceneRaycaster:
     def open3d_scene(self):
         return self._scene
 
-    def _cast_raw(self, rays_scene):
-        """Cast (N, 6) float32 rays given in the scene frame; Open3D's result as NumPy views (no copies)."""
+    def _cast_raw(self, rays_scene, nthreads=0):
+        """Cast (N, 6) float32 rays given in the scene frame; Open3D's result as NumPy views (no copies).
+
+        ``nthreads``: Embree threads (0: Open3D's default, all cores).
+        """
         import open3d as o3d
 
         rays_scene = np.ascontiguousarray(rays_scene, np.float32)
-        out = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays_scene))
+        out = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays_scene), nthreads=int(nthreads))
         return {k: out[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_ids", "primitive_normals", "primitive_uvs")}
 
     def _lookup(self, gid):
@@ -294,12 +297,13 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
     return res
 
 
-def render_views(raycaster, views, fields=None):
+def render_views(raycaster, views, fields=None, nthreads=0):
     """Render several pinhole views with ONE Open3D ray cast (e.g. the D415 depth imager and its colour camera).
 
     ``views``: sequence of (K, T_world_cam, width, height) as for ``render_view``. ``fields``: None
     (all of ``FIELDS``), one collection of field names for every view, or a list with one
-    collection (or None) per view. Returns a list of ``render_view`` dicts, in order.
+    collection (or None) per view. ``nthreads``: Embree threads (0: all cores). Returns a list of
+    ``render_view`` dicts, in order.
     """
     views = list(views)
     if not views:
@@ -324,7 +328,7 @@ def render_views(raycaster, views, fields=None):
     offs = np.concatenate([[0], np.cumsum(n)])
     rays = np.empty((int(offs[-1]), 6), np.float32)
     geo = [_view_rays(raycaster, K, T, w, h, rays[a:b]) for (K, T, w, h), a, b in zip(checked, offs[:-1], offs[1:])]
-    raw = raycaster._cast_raw(rays)
+    raw = raycaster._cast_raw(rays, nthreads)
     out = []
     for (K, T, w, h), (R, xn, yn), a, b, f in zip(checked, geo, offs[:-1], offs[1:], per_view):
         part = {k: v[a:b] for k, v in raw.items()}
@@ -332,7 +336,7 @@ def render_views(raycaster, views, fields=None):
     return out
 
 
-def render_view(raycaster, K, T_world_cam, width, height, fields=None):
+def render_view(raycaster, K, T_world_cam, width, height, fields=None, nthreads=0):
     """Render one pinhole view of the scene.
 
     K (3, 3) intrinsics (pixel centres at integer coordinates, no skew), T_world_cam (4, 4) camera
@@ -343,9 +347,9 @@ def render_view(raycaster, K, T_world_cam, width, height, fields=None):
     same normals in the scene frame, as stored (outward, not flipped); label uint8 (H, W);
     material int16 (H, W) (-1 on a miss); uv float32 (H, W, 2) barycentric coordinates within
     the hit triangle; geometry_id int32 (H, W) (-1 on a miss) and primitive_id; always K,
-    T_world_cam and T_world_scene (float64) for the shader.
+    T_world_cam and T_world_scene (float64) for the shader. ``nthreads``: Embree threads (0: all cores).
     """
-    return render_views(raycaster, [(K, T_world_cam, width, height)], fields=[fields])[0]
+    return render_views(raycaster, [(K, T_world_cam, width, height)], fields=[fields], nthreads=nthreads)[0]
 
 
 def look_at(eye, target, up):
@@ -365,7 +369,7 @@ def look_at(eye, target, up):
     return T
 
 
-def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5):
+def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5, nthreads=0):
     """(N,) bool: True where a surface lies on the segment from ``origin`` (3,) to a point
     more than ``tol_mm`` before the point (so a point on a surface sees past its own triangle).
 
@@ -373,7 +377,8 @@ def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5):
     world; ``points`` is (N, 3) (float32 or float64) or a tuple of its three (N,) columns. One
     Embree any-hit query per segment (``test_occlusions``: it stops at the first surface found):
     the ray runs along the segment shortened by ``tol_mm``, with that length as its direction's,
-    and ``tfar = 1``. Points within ``tol_mm`` of the origin are never blocked.
+    and ``tfar = 1``. Points within ``tol_mm`` of the origin are never blocked. ``nthreads``:
+    Embree threads (0: all cores).
     """
     import open3d as o3d
 
@@ -412,7 +417,8 @@ def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5):
         col += d[2] * R[i, 2]
         col *= k
         rays[:, 3 + i] = col
-    hit = raycaster.open3d_scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=1.0).numpy()
+    hit = raycaster.open3d_scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=1.0,
+                                                 nthreads=int(nthreads)).numpy()
     if idx is None:
         return hit.astype(bool, copy=False)
     out[idx] = hit
