@@ -4,7 +4,8 @@
 
 Renders sessions x poses frames (default 200) once, then labels every frame with the
 hand-eye calibration perturbed by increasing errors, with and without the ICP
-correction. The labeller's settings are the dataset config's ``labelling`` block; at the
+correction. The labeller's settings are the dataset config's ``labelling`` block (the ICP
+prior, the calibration's expected error, is each level's, not below the default); at the
 default calibration every frame is also labelled with the earlier fixed-gate test
 (``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending or clean-up) for a comparison
 on the same frames. Writes DIR/results.json, DIR/table.md and DIR/labelling_quality.png.
@@ -68,7 +69,10 @@ def main():
             for e, T_cal in enumerate(calibs):
                 for icp in (False, True):
                     try:
-                        m = auto_label(f, b.probe_points_femurMarker, T_cal, icp=icp, **lab).mask
+                        # the lab knows its calibration's expected error: the ICP prior is the level's (not below the default)
+                        kw = dict(lab, prior_rot_deg=max(ERRORS[e][0], lab["prior_rot_deg"]),
+                                  prior_trans_mm=max(ERRORS[e][1], lab["prior_trans_mm"]))
+                        m = auto_label(f, b.probe_points_femurMarker, T_cal, icp=icp, **kw).mask
                         iou[(e, icp)].append(mask_iou(m, gt, f["valid"]))
                     except LabellingError:
                         failures[(e, icp)] += 1

@@ -91,3 +91,57 @@ def test_gate_widens_with_range_as_z_squared():
         # 1 mm above the surface: outside the 0.5 mm gate at 300 mm, inside 0.45 (900/500)^2 = 1.46 mm at 900 mm
         assert bool(m[40:50, 75:85].all()) is expected
         assert m[40:50, 40:50].all()
+
+
+def _incision_scene(lift_mm, window_mm=12.0, seed=0):
+    """A curved bone surface seen through a round incision; outside it the tissue stands ``lift_mm`` above
+    the bone, the wound wall a 2 mm ramp at the rim. Returns (xyz, valid, probe points over the whole
+    surface, as a probe scan at full exposure: the true placement)."""
+    rng = np.random.default_rng(seed)
+    surf = lambda x, y: 500.0 + x**2 / 80 + y**2 / 30 + 2 * np.sin(x / 6) * np.cos(y / 7)  # noqa: E731
+    g = np.arange(-28.0, 28.0, 0.6)
+    X, Y = np.meshgrid(g, g)
+    rr = np.hypot(X, Y)
+    z = surf(X, Y) - lift_mm * np.clip((rr - window_mm) / 2.0, 0, 1) + 0.2 * rng.standard_normal(X.shape)
+    xyz = np.stack([X, Y, z], -1).astype(np.float32)
+    r, a = 25 * np.sqrt(rng.uniform(size=1500)), rng.uniform(0, 2 * np.pi, 1500)
+    px, py = r * np.cos(a), r * np.sin(a)
+    P = np.stack([px, py, surf(px, py)], 1) + 0.25 * rng.standard_normal((1500, 3))
+    return xyz, rr < 27, P
+
+
+def _misplace(P):
+    """P moved by a calibration-like error (0.34 deg about the camera, 1.3 mm), and that transform."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.radians([0.2, -0.25, 0.1])).as_matrix()
+    T[:3, 3] = [0.8, -0.6, 0.9]
+    return P @ T[:3, :3].T + T[:3, 3]
+
+
+def _alignment_error(P_true, P_c, T):
+    return float(np.linalg.norm(P_c @ T[:3, :3].T + T[:3, 3] - P_true, axis=1).mean())
+
+
+def test_refine_alignment_recovers_a_calibration_error_on_a_fully_visible_surface():
+    from mreg.data.labelling import refine_alignment
+
+    xyz, valid, P = _incision_scene(lift_mm=0.0)
+    P_c = _misplace(P)
+    assert _alignment_error(P, P_c, np.eye(4)) > 2.0
+    T, fitness, _ = refine_alignment(P_c, xyz, valid)
+    assert _alignment_error(P, P_c, T) < 0.2 and fitness > 0.9
+
+
+def test_refine_alignment_is_not_pulled_onto_the_wound_wall_of_a_small_incision():
+    # Most of the probe scan lies under tissue; the wound wall and skin around the small window
+    # attract plain ICP (no prior, no normal gate, symmetric kernel); the robust alignment recovers the offset.
+    from mreg.data.labelling import refine_alignment
+
+    xyz, valid, P = _incision_scene(lift_mm=20.0)
+    P_c = _misplace(P)
+    T, _, _ = refine_alignment(P_c, xyz, valid)
+    T_plain, _, _ = refine_alignment(P_c, xyz, valid, prior_rot_deg=None, min_normal_cos=0.0, behind_mm=None)
+    assert _alignment_error(P, P_c, T) < 0.3
+    assert _alignment_error(P, P_c, T_plain) > 0.8

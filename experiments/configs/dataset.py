@@ -35,5 +35,10 @@ def get_config():
     c.labelling.detrend = True  # remove a robust image-plane fit of the offsets (camera bias, residual tilt)
     c.labelling.fill_outside_mm = 2.5  # fill the mask's holes whose pixels lie within this of the surface
     c.labelling.min_component_px = 50  # drop smaller connected components
+    c.labelling.prior_rot_deg = c.tracker.calib_rot_err_deg  # ICP prior: the calibration's expected error (rotation)
+    c.labelling.prior_trans_mm = c.tracker.calib_trans_err_mm  # and translation
+    c.labelling.icp_noise_mm = 4.0  # residual scale of the alignment's data term against the prior
+    c.labelling.icp_min_normal_cos = 0.9  # probe-surface normal vs point-map normal for an ICP correspondence
+    c.labelling.icp_behind_mm = 1.5  # ICP kernel width for probe points behind the depth surface (may be hidden under tissue)
     c.labelling.min_valid_fraction = 0.05  # of the 160x160 ROI, else the capture is skipped
     return c

@@ -4,7 +4,8 @@
    camera frame through the tracker readings and the hand-eye calibration
    (paper eq. 1): ``P_c = T_cam_camMarker @ inv(T_tracker_camMarker) @ T_tracker_femurMarker @ P_f``.
 2. The residual misalignment (calibration and tracking error) is corrected by
-   ICP of ``P_c`` against the frame's point map.
+   ICP of ``P_c`` against the frame's point map (occlusion-aware, normal-gated, with a
+   prior on the calibration error: ``refine_alignment``).
 3. Depth pixels whose points lie within ``label_distance_mm`` of the aligned
    probe surface, on it within a range-dependent gate (depth noise grows with z^2),
    with a point-map normal that agrees with the surface's, are labelled femur; the
@@ -60,15 +61,35 @@ def _points_near(xyz, valid, P, margin_mm):
     return pts[keep]
 
 
-def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations=30, voxel_mm=1.0, tukey_mm=1.5):
-    """ICP of the probe points onto the point map. Returns (T_correction, fitness, rmse_mm).
+def _tukey(r, c):
+    return np.where(np.abs(r) < c, (1.0 - (r / c) ** 2) ** 2, 0.0)
 
-    Point-to-plane ICP (Open3D) with a coarse-to-fine correspondence gate and a Tukey
-    kernel: the probe scan (taken at maximum exposure) covers more bone than a smaller
-    incision shows, and its unseen part must not be pulled onto the skin. The target's
-    normals are estimated from the point map's points near the probe.
+
+def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations=10, voxel_mm=1.0, min_normal_cos=0.9,
+                     prior_rot_deg=0.5, prior_trans_mm=1.0, noise_mm=4.0, behind_mm=1.5):
+    """MAP alignment of the probe points onto the point map. Returns (T_correction, fitness, rmse_mm).
+
+    Point-to-plane ICP (Gauss-Newton on the camera-frame twist of the correction, coarse-to-fine
+    correspondence gates ``max_dist_mm``, Tukey kernel as wide as the gate) made robust to the
+    small incision, where the probe scan (taken at maximum exposure) covers much more bone than
+    the frame shows and plain ICP swings it several degrees about the bone until its unseen part
+    lies on the skin, wound walls and remnants:
+
+    - occlusion-aware kernel: a probe point behind the depth surface may be hidden under tissue
+      (consistent), one in front of it is in free space (the bone is opaque, so it must come
+      back); behind the surface the kernel is only ``behind_mm`` wide, in front the gate's width;
+    - normal compatibility: a probe point pairs only with a depth point whose normal agrees with
+      the probe surface's (|cos| >= ``min_normal_cos``), so walls at other orientations do not attract;
+    - Gaussian prior on the correction (MAP rather than pure ICP): what eq. 1 leaves is the
+      hand-eye calibration's error, a rotation of about ``prior_rot_deg`` about the camera and a
+      translation of about ``prior_trans_mm``, against data residuals of scale ``noise_mm``.
+      ``prior_rot_deg=None`` drops the prior.
+
+    ``fitness`` is the fraction of probe points with a depth point within the last gate.
     """
     import open3d as o3d
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
 
     target_pts = _points_near(xyz, valid, P_c, max(max_dist_mm) * 2)
     if len(target_pts) < 50:
@@ -78,15 +99,42 @@ def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations
         target = target.voxel_down_sample(voxel_mm)
     target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0, max_nn=30))
     target.orient_normals_towards_camera_location(np.zeros(3))
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P_c, np.float64)))
-    T = np.eye(4)
-    est = o3d.pipelines.registration.TransformationEstimationPointToPlane(o3d.pipelines.registration.TukeyLoss(k=tukey_mm))
-    crit = o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=iterations)
-    result = None
+    tp, tn = np.asarray(target.points), np.asarray(target.normals)
+    tree = cKDTree(tp)
+    P = np.asarray(P_c, np.float64)
+    N = surface_normals(P)
+    if prior_rot_deg is None:
+        prior = np.zeros(6)
+    else:
+        prior = np.r_[np.full(3, (noise_mm / np.radians(max(prior_rot_deg, 1e-3))) ** 2),
+                      np.full(3, (noise_mm / max(prior_trans_mm, 1e-3)) ** 2)]
+    R, t = np.eye(3), np.zeros(3)
+    w = r = None
     for d in max_dist_mm:
-        result = o3d.pipelines.registration.registration_icp(source, target, d, T, est, crit)
-        T = np.asarray(result.transformation)
-    return T, float(result.fitness), float(result.inlier_rmse)
+        for _ in range(iterations):
+            Q, Nq = P @ R.T + t, N @ R.T
+            dist, j = tree.query(Q, k=1, distance_upper_bound=d)
+            ok = np.isfinite(dist)
+            jj = np.where(ok, j, 0)
+            n_t = tn[jj]
+            ok &= np.abs(np.sum(Nq * n_t, 1)) >= min_normal_cos
+            r = np.sum(n_t * (Q - tp[jj]), 1)
+            w = np.where(ok, _tukey(r, d if behind_mm is None else np.where(r < 0, min(d, behind_mm), d)), 0.0)
+            J = np.concatenate([np.cross(Q, n_t), n_t], 1)
+            A = (J * w[:, None]).T @ J + np.diag(prior)
+            x = np.r_[Rotation.from_matrix(R).as_rotvec(), t]
+            g = (J * w[:, None]).T @ r + prior * x
+            dx = -np.linalg.solve(A + 1e-9 * np.eye(6), g)
+            dR = Rotation.from_rotvec(dx[:3]).as_matrix()
+            R, t = dR @ R, dR @ t + dx[3:]
+            if np.linalg.norm(dx[:3]) < 1e-6 and np.linalg.norm(dx[3:]) < 1e-4:
+                break
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    inl = w > 0
+    fitness = float(np.isfinite(tree.query(P @ R.T + t, k=1, distance_upper_bound=max_dist_mm[-1])[0]).mean())
+    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
+    return T, fitness, rmse
 
 
 def _box_mean(values, weights, k):
@@ -222,11 +270,15 @@ def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
 
 def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distance_mm=3.0, outside_mm=0.5,
                inside_mm=3.0, min_normal_cos=0.7, max_dist_mm=(5.0, 3.0, 1.5), min_fitness=0.1, smooth_px=7,
-               noise_mm_at_500=0.45, noise_k=1.0, detrend=True, fill_outside_mm=2.5, min_component_px=50):
+               noise_mm_at_500=0.45, noise_k=1.0, detrend=True, fill_outside_mm=2.5, min_component_px=50,
+               prior_rot_deg=0.5, prior_trans_mm=1.0, icp_noise_mm=4.0, icp_min_normal_cos=0.9, icp_behind_mm=1.5):
     """Label the femur pixels of one frame record. Returns LabelResult.
 
     ``T_camMarker_cam`` is the hand-eye calibration as the bench knows it (with its
-    error); ``icp=False`` labels straight from eq. 1 (to show what ICP buys).
+    error); ``icp=False`` labels straight from eq. 1 (to show what ICP buys). ``prior_rot_deg`` /
+    ``prior_trans_mm`` are that calibration's expected error, ``icp_noise_mm`` / ``icp_min_normal_cos``
+    the alignment's residual scale and normal gate, ``icp_behind_mm`` its kernel behind the depth
+    surface (``refine_alignment``).
     The per-pixel test and its keys are ``label_from_surface``'s (data_specs/dataset.md).
     Raises LabellingError for a frame without usable depth near the femur.
     """
@@ -236,7 +288,9 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     P_c = probe_points_in_camera(P_femurMarker, frame["T_tracker_camMarker"], frame["T_tracker_femurMarker"], T_camMarker_cam)
     T, fitness, rmse = np.eye(4), float("nan"), float("nan")
     if icp:
-        T, fitness, rmse = refine_alignment(P_c, xyz, valid, max_dist_mm=max_dist_mm)
+        T, fitness, rmse = refine_alignment(P_c, xyz, valid, max_dist_mm=max_dist_mm, min_normal_cos=icp_min_normal_cos,
+                                            prior_rot_deg=prior_rot_deg, prior_trans_mm=prior_trans_mm, noise_mm=icp_noise_mm,
+                                            behind_mm=icp_behind_mm)
         if fitness < min_fitness:
             raise LabellingError(f"probe surface does not match the depth (ICP fitness {fitness:.2f} < {min_fitness})")
     P_aligned = P_c @ T[:3, :3].T + T[:3, 3]
@@ -250,7 +304,8 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
 
 
 LABEL_KEYS = ("icp", "label_distance_mm", "outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500",
-              "noise_k", "detrend", "fill_outside_mm", "min_component_px")
+              "noise_k", "detrend", "fill_outside_mm", "min_component_px", "prior_rot_deg", "prior_trans_mm", "icp_noise_mm",
+              "icp_min_normal_cos", "icp_behind_mm")
 
 
 def label_kwargs(cfg_labelling):
