@@ -392,9 +392,10 @@ def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5, nthre
     if o.shape != (3,) or len(cols) != 3 or any(np.shape(c) != np.shape(cols[0]) or np.ndim(c) != 1 for c in cols):
         raise RenderError(f"origin must be (3,) and points (N, 3) or three (N,) columns, got {o.shape}")
     T = raycaster.T_scene_world @ _check_T(T_world_frame, "T_world_frame")
-    # segment vectors in float32 (a float64 input is differenced first: world coordinates can be large)
-    d = [np.asarray(np.asarray(c) - (o[i] if np.asarray(c).dtype == np.float64 else np.float32(o[i])), np.float32)
-         for i, c in enumerate(cols)]
+    d = []  # segment vectors, float32; a float64 input is differenced in float64 (world coordinates can be large)
+    for c, o_i in zip(cols, o):
+        c = np.asarray(c)
+        d.append((c - (o_i if c.dtype == np.float64 else np.float32(o_i))).astype(np.float32, copy=False))
     dist = d[0] * d[0]
     dist += d[1] * d[1]
     dist += d[2] * d[2]
