@@ -217,11 +217,22 @@ _RAY_THREADS = 1
 _OCCLUSION_RAY_THREADS = 0
 
 
-def _colour_view_and_rgb(rc, cam, T_world_cam, shade_seed):
-    """(render_view dict of the colour camera with COLOUR_FIELDS, its shaded RGB (H, W, 3) uint8)."""
+def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed):
+    """(render_view dict of the colour camera with COLOUR_FIELDS, a future of its shaded RGB (H, W, 3) uint8).
+
+    The shading is queued on the worker threads, so that the re-sampling can use the colour view
+    while it runs.
+    """
     cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS,
                      nthreads=_RAY_THREADS)
-    return cv, shade_rgb(cv, T_world_cam, seed=shade_seed)
+    return cv, _worker().submit(shade_rgb, cv, T_world_cam, seed=shade_seed)
+
+
+def _wait_all(jobs):
+    """Wait for futures and for the shading future a finished colour job returned (no worker outlives a frame)."""
+    concurrent.futures.wait(jobs)
+    inner = [j.result()[1] for j in jobs[:1] if j.exception() is None]
+    concurrent.futures.wait(inner)
 
 
 def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, raycaster=None,
@@ -237,10 +248,11 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     T_world_femur = np.asarray(T_world_femur, np.float64)
     rc = raycaster if raycaster is not None else raycaster_for(bench, T_world_femur)
     # Independent stages run on worker threads (Embree, NumPy and OpenCV release the GIL): the
-    # colour camera's view and its shading from the start; the stereo occlusion queries once the
-    # depth imager is rendered, while this thread applies the D415 model. Results do not depend
-    # on the timing (each stage is deterministic; only capture_depth draws from ``rng``).
-    jobs = [_worker().submit(_colour_view_and_rgb, rc, cam, T_world_cam, int(shade_seed))]
+    # colour camera's view from the start, then its shading; the stereo occlusion queries once the
+    # depth imager is rendered, while this thread applies the D415 model and then re-samples.
+    # Results do not depend on the timing (each stage is deterministic; only capture_depth draws
+    # from ``rng``).
+    jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed))]
     try:
         T_world_depth = T_world_cam @ cam.T_colour_depth
         dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
@@ -251,16 +263,17 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
         jobs.append(_worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, _OCCLUSION_RAY_THREADS))
         depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
                                                     bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
+        (cv, shade_job), occluded = (j.result() for j in jobs)
+        valid_d &= ~occluded
+        depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
+        if bench.align == "rs_align":
+            aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
+            xyz = d415cam.colour_point_map(aligned, cam)
+        else:
+            xyz, valid = _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
     finally:  # never leave a worker running past this frame (e.g. on an error here)
-        concurrent.futures.wait(jobs)
-    (cv, rgb), occluded = (j.result() for j in jobs)
-    valid_d &= ~occluded
-    depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
-    if bench.align == "rs_align":
-        aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
-        xyz = d415cam.colour_point_map(aligned, cam)
-    else:
-        xyz, valid = _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
+        _wait_all(jobs)
+    rgb = shade_job.result()
     T_tc, T_tf = _measure_markers(bench, T_world_cam, T_world_femur if T_world_femur_tracker is None else T_world_femur_tracker, rng)
     T_cam_world = np.linalg.inv(T_world_cam)
     knee = bench.knee
