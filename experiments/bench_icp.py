@@ -6,6 +6,12 @@ iteration count (30) and correspondence gate. Writes DIR/results.json with jax_m
 speedup (= open3d_ms / jax_ms), pose_diff_mm / pose_diff_deg (between the two results, at the
 distal centre), batch_registrations_per_s (64 initial poses vmapped) and more.
 
+Each CPU placement is measured in a fresh child process (XLA sizes its CPU thread pool from the
+process's CPU affinity at start-up, see mreg/cpu.py): pinned to one core and free on all cores.
+The headline figures take each library at its own best placement (JAX: one core, XLA's
+cross-core hand-offs cost more than they gain at this size; Open3D: all cores, its OpenMP
+correspondence search gains from them); ``by_cpus`` holds every measurement.
+
     python experiments/bench_icp.py --out runs/bench_icp
 """
 
@@ -13,12 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import platform
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -31,7 +36,7 @@ def median_ms(fn, repeats):
     return 1e3 * float(np.median(ts))
 
 
-def main(argv=None):
+def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--points", type=int, default=3000)
@@ -45,8 +50,17 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--cache-dir", default=None)
-    args = ap.parse_args(argv)
+    ap.add_argument("--cpus", default="1,all", help="CPU placements to measure, e.g. '1,all'")
+    return ap.parse_args(argv)
 
+
+def measure(args, n_cpus):
+    """All timings and results with this process pinned to ``n_cpus`` CPUs (run in a fresh child)."""
+    from mreg.cpu import pin_to_cpus
+
+    cpus = pin_to_cpus(n_cpus)
+    import jax
+    import jax.numpy as jnp
     import open3d as o3d
 
     from mreg.registration import field as F
@@ -54,8 +68,6 @@ def main(argv=None):
     from mreg.registration import synthetic as S
     from mreg.sim.anatomy import load_bone, to_open3d
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     mesh = load_bone("femur")
     t = time.perf_counter()
     field, fpath = F.cached_field(mesh, voxel_mm=args.voxel_mm, cache_dir=args.cache_dir)
@@ -119,44 +131,94 @@ def main(argv=None):
     batch_ms = median_ms(lambda: jax.block_until_ready(batch(Tb)), 3)
     bres = batch(Tb)
 
-    results = {
+    return {
+        "cpus": cpus,
         "jax_ms": jax_ms,
         "open3d_ms": open3d_ms,
-        "speedup": open3d_ms / jax_ms,
+        "jax_ms_fixed_iterations": jax_fixed_ms,  # all max_iterations, no early stop (both sides)
+        "open3d_ms_fixed_iterations": open3d_fixed_ms,
+        "batch_ms": batch_ms,
+        "batch_registrations_per_s": args.batch / (batch_ms / 1e3),
+        "batch_converged_fraction": float(np.mean(np.asarray(bres.converged))),
         "pose_diff_mm": float(np.median(diffs[:, 0])),
         "pose_diff_deg": float(np.median(diffs[:, 1])),
-        "batch_registrations_per_s": args.batch / (batch_ms / 1e3),
         "pose_diff_exact_nn_mode_mm": float(nn_diffs[:, 0].max()),
         "pose_diff_exact_nn_mode_deg": float(nn_diffs[:, 1].max()),
-        "batch_ms": batch_ms,
-        "batch_size": args.batch,
-        "jax_ms_fixed_iterations": jax_fixed_ms,  # all max_iterations, no early stop (both sides below)
-        "open3d_ms_fixed_iterations": open3d_fixed_ms,
-        "speedup_fixed_iterations": open3d_fixed_ms / jax_fixed_ms,
         "jax_iterations_median": float(np.median([int(j.iterations) for j in jres])),
         "jax_error_mm_median": float(np.median(err_jax[:, 0])),
         "jax_error_deg_median": float(np.median(err_jax[:, 1])),
         "open3d_error_mm_median": float(np.median(err_o3d[:, 0])),
         "open3d_error_deg_median": float(np.median(err_o3d[:, 1])),
-        "batch_converged_fraction": float(np.mean(np.asarray(bres.converged))),
         "n_points": int(len(pts)),
+        "field_shape": [int(s) for s in np.asarray(field.shape)],
+        "field_load_or_build_s": field_s,
+        "field_path": str(fpath),
+        "versions": {"jax": jax.__version__, "open3d": o3d.__version__},
+    }
+
+
+def _child(args, n_cpus, queue):
+    queue.put(measure(args, n_cpus))
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    from mreg.cpu import allowed_cpus
+
+    n_all = len(allowed_cpus())
+    placements = sorted({n_all if c.strip() == "all" else min(int(c), n_all) for c in args.cpus.split(",")})
+    ctx = mp.get_context("spawn")  # a fresh interpreter per placement: XLA's thread pool follows the affinity
+    by_cpus = {}
+    for n in placements:
+        q = ctx.Queue()
+        proc = ctx.Process(target=_child, args=(args, n, q))
+        proc.start()
+        by_cpus[str(n)] = q.get()
+        proc.join()
+        print(f"{n} CPU(s): JAX {by_cpus[str(n)]['jax_ms']:.3f} ms, Open3D {by_cpus[str(n)]['open3d_ms']:.3f} ms")
+    best_jax = min(by_cpus, key=lambda k: by_cpus[k]["jax_ms"])
+    best_o3d = min(by_cpus, key=lambda k: by_cpus[k]["open3d_ms"])
+    J, O = by_cpus[best_jax], by_cpus[best_o3d]
+    results = {
+        "jax_ms": J["jax_ms"],
+        "open3d_ms": O["open3d_ms"],
+        "speedup": O["open3d_ms"] / J["jax_ms"],
+        "pose_diff_mm": J["pose_diff_mm"],
+        "pose_diff_deg": J["pose_diff_deg"],
+        "batch_registrations_per_s": max(r["batch_registrations_per_s"] for r in by_cpus.values()),
+        "jax_cpus": int(best_jax),
+        "open3d_cpus": int(best_o3d),
+        "speedup_same_cpus": {k: r["open3d_ms"] / r["jax_ms"] for k, r in by_cpus.items()},
+        "speedup_fixed_iterations": O["open3d_ms_fixed_iterations"] / J["jax_ms_fixed_iterations"],
+        "pose_diff_exact_nn_mode_mm": J["pose_diff_exact_nn_mode_mm"],
+        "pose_diff_exact_nn_mode_deg": J["pose_diff_exact_nn_mode_deg"],
+        "jax_iterations_median": J["jax_iterations_median"],
+        "jax_error_mm_median": J["jax_error_mm_median"],
+        "jax_error_deg_median": J["jax_error_deg_median"],
+        "open3d_error_mm_median": O["open3d_error_mm_median"],
+        "open3d_error_deg_median": O["open3d_error_deg_median"],
+        "batch_size": args.batch,
+        "n_points": J["n_points"],
         "noise_mm": args.noise_mm,
         "max_iterations": args.iterations,
         "initial_offset_deg_mm": [args.offset_deg, args.offset_mm],
         "voxel_mm": args.voxel_mm,
-        "field_shape": [int(s) for s in np.asarray(field.shape)],
-        "field_load_or_build_s": field_s,
-        "field_path": str(fpath),
+        "field_shape": J["field_shape"],
+        "field_path": J["field_path"],
+        "by_cpus": by_cpus,
         "open3d_target": "femur mesh vertices with vertex normals (legacy KD-tree NN)",
         "note": "pose_diff_* compares the field-based JAX result (closest point on triangles) with Open3D's "
                 "(nearest vertex of a ~5 mm mesh); pose_diff_exact_nn_mode_* runs JAX with the same exact-NN "
-                "correspondences, no damping and all iterations on both sides",
+                "correspondences, no damping and all iterations on both sides. jax_ms / open3d_ms: each at its "
+                "best CPU placement (jax_cpus / open3d_cpus); speedup_same_cpus compares at equal placement.",
         "jax_correspondences": "nearest-voxel closest-point field (closest point on triangles + triangle normal)",
-        "machine": {"cpus": __import__("os").cpu_count(), "platform": platform.platform(), "jax": jax.__version__,
-                    "open3d": o3d.__version__},
+        "machine": {"cpus": n_all, "platform": platform.platform(), **J["versions"],
+                    "load_avg_1min_after": __import__("os").getloadavg()[0]},
     }
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    print(json.dumps({k: results[k] for k in list(results)[:18]}, indent=2))
+    print(json.dumps({k: results[k] for k in list(results)[:10]}, indent=2))
 
 
 if __name__ == "__main__":
