@@ -5,13 +5,19 @@
 Single process (capture_frame runs its independent stages on two worker threads), after
 warm-up, median and minimum of the repeats, with the 1-minute load average before and after
 (the machine is shared: compare runs at similar load). Target (issue 2): <= 0.25 s per
-1280x720 frame on the 2-core machine.
+1280x720 frame on the 2-core machine (the single-process latency above).
+
+Also the generation throughput (``--processes``, default one per CPU): that many fresh
+processes, each pinned to its own core, capture frames side by side, as `mreg simulate` and
+`mreg make-dataset` do with their workers; ``throughput_seconds_per_frame_*`` is the wall
+time over all their frames divided by the frame count.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
 import time
 from pathlib import Path
@@ -19,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 
-def bench_mode(width, height, repeats):
+def _setup(width, height, n_poses):
     from mreg.config import load_config
     from mreg.sim import capture, motion, scene
 
@@ -29,9 +35,15 @@ def bench_mode(width, height, repeats):
     fr = b.knee.femur_frame
     axes = scene.leg_axes(b.knee)
     rng = np.random.default_rng(0)
-    poses = motion.static_protocol(repeats + 1, 1, fr.distal_centre, rng=rng, up_world=axes.up, image_up_world=axes.thigh_up,
+    poses = motion.static_protocol(n_poses, 1, fr.distal_centre, rng=rng, up_world=axes.up, image_up_world=axes.thigh_up,
                                    distance_range_mm=(450.0, 550.0))
-    rc = capture.raycaster_for(b, np.eye(4))
+    return b, poses, capture.raycaster_for(b, np.eye(4))
+
+
+def bench_mode(width, height, repeats):
+    from mreg.sim import capture
+
+    b, poses, rc = _setup(width, height, repeats + 1)
     times = []
     for i, p in enumerate(poses):
         t0 = time.perf_counter()
@@ -40,16 +52,51 @@ def bench_mode(width, height, repeats):
     return {"median_s": float(np.median(times[1:])), "min_s": float(np.min(times[1:])), "n": len(times) - 1}
 
 
+def _worker(core, width, height, n_frames, start, results):
+    from mreg.cpu import pin_to_cpus
+    from mreg.sim import capture
+
+    pin_to_cpus(1, start=core)
+    b, poses, rc = _setup(width, height, n_frames + 1)
+    capture.capture_frame(b, poses[0]["T_world_cam"], np.eye(4), rng=np.random.default_rng(0), raycaster=rc, shade_seed=0)
+    start.wait()  # all workers warmed up: the timed part starts together
+    t0 = time.perf_counter()
+    for i, p in enumerate(poses[1:]):
+        capture.capture_frame(b, p["T_world_cam"], np.eye(4), rng=np.random.default_rng(i + 1), raycaster=rc, shade_seed=i + 1)
+    results.put((t0, time.perf_counter()))
+
+
+def bench_throughput(width, height, n_frames, processes):
+    """Wall seconds per frame with ``processes`` pinned worker processes capturing side by side."""
+    ctx = mp.get_context("spawn")
+    start, results = ctx.Barrier(processes + 1), ctx.Queue()
+    procs = [ctx.Process(target=_worker, args=(k, width, height, n_frames, start, results)) for k in range(processes)]
+    for p in procs:
+        p.start()
+    start.wait()
+    spans = [results.get() for _ in procs]
+    for p in procs:
+        p.join()
+    wall = max(t1 for _, t1 in spans) - min(t0 for t0, _ in spans)
+    return {"seconds_per_frame": wall / (n_frames * processes), "processes": processes, "frames": n_frames * processes,
+            "wall_s": wall}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--processes", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--throughput-frames", type=int, default=4, help="frames per worker process")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
     for w, h in ((1280, 720), (640, 360)):
         res[f"{w}x{h}"] = bench_mode(w, h, args.repeats)
+        if args.processes > 0:
+            res[f"throughput_{w}x{h}"] = bench_throughput(w, h, args.throughput_frames, args.processes)
+            res[f"throughput_seconds_per_frame_{w}x{h}"] = res[f"throughput_{w}x{h}"]["seconds_per_frame"]
     res["load_avg_1min_after"] = os.getloadavg()[0]
     res["seconds_per_frame_1280x720"] = res["1280x720"]["median_s"]
     res["target_s_1280x720"] = 0.25

@@ -24,8 +24,8 @@ def allowed_cpus():
     return list(range(os.cpu_count() or 1))
 
 
-def pin_to_cpus(n, check_jax=True):
-    """Restrict this process to the first ``n`` of its allowed CPUs; returns the chosen ids.
+def pin_to_cpus(n, check_jax=True, start=0):
+    """Restrict this process to ``n`` of its allowed CPUs (from the ``start``-th on); returns the chosen ids.
 
     Must run before JAX starts its CPU backend (the thread pool is sized then): with
     ``check_jax`` a process whose JAX backend is already initialised is refused.
@@ -33,8 +33,8 @@ def pin_to_cpus(n, check_jax=True):
     if not hasattr(os, "sched_setaffinity"):
         raise CPUPlacementError("CPU affinity is not supported on this platform (Linux only)")
     cpus = allowed_cpus()
-    if not 1 <= int(n) <= len(cpus):
-        raise CPUPlacementError(f"cannot pin to {n} CPUs: this process may use {len(cpus)} ({cpus})")
+    if not (1 <= int(n) and 0 <= int(start) and int(start) + int(n) <= len(cpus)):
+        raise CPUPlacementError(f"cannot pin to {n} CPUs from the {start}-th: this process may use {len(cpus)} ({cpus})")
     if check_jax:
         import sys
 
@@ -44,6 +44,6 @@ def pin_to_cpus(n, check_jax=True):
             if xla_bridge.backends_are_initialized():
                 raise CPUPlacementError("JAX's backend is already running; pin the process before its first "
                                         "JAX computation (XLA sizes its CPU thread pool at start-up)")
-    chosen = cpus[: int(n)]
+    chosen = cpus[int(start): int(start) + int(n)]
     os.sched_setaffinity(0, chosen)
     return chosen

@@ -23,6 +23,8 @@ def test_pin_refuses_bad_counts_and_a_running_backend():
     jnp.zeros(1).block_until_ready()  # this process's backend is up
     with pytest.raises(cpu.CPUPlacementError, match="cannot pin"):
         cpu.pin_to_cpus(len(cpu.allowed_cpus()) + 1, check_jax=False)
+    with pytest.raises(cpu.CPUPlacementError, match="cannot pin"):
+        cpu.pin_to_cpus(1, check_jax=False, start=len(cpu.allowed_cpus()))
     with pytest.raises(cpu.CPUPlacementError, match="already running"):
         cpu.pin_to_cpus(1)
     assert set(cpu.allowed_cpus()) == os.sched_getaffinity(0)  # nothing was changed
