@@ -211,9 +211,11 @@ def _worker():
     return _WORKER[0]
 
 
-# Embree threads per query in capture_frame: the two views' casts run side by side on one thread
-# each; the occlusion queries, the last stage to finish, may use every core (0)
-_RAY_THREADS = 1
+# Embree threads per query in capture_frame (0 = all cores). The two views' casts run side by
+# side on the worker and this thread, each allowed every core: on the 2-core machine that is
+# 0.39-0.41 s per 1280x720 frame against 0.58-0.61 s with one Embree thread per cast (quiet
+# machine, same process, interleaved).
+_RAY_THREADS = 0
 _OCCLUSION_RAY_THREADS = 0
 
 
