@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import platform
 import time
 from pathlib import Path
@@ -116,10 +117,9 @@ def measure(args, n_cpus):
     vm = C.VertexModel(jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(np.asarray(om.vertex_normals), jnp.float32))
     cfg_nn = I.ICPConfig(correspondence="vertex_nn", max_iterations=args.iterations, step_tol_mm=0.0, step_tol_rad=0.0,
                          damping=0.0, max_distance_mm=args.gate_mm)
-    crit0 = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=args.iterations)
     nn_diffs = []
     for T0 in inits[:2]:
-        o = reg.registration_icp(src, tgt, args.gate_mm, T0, est, crit0)
+        o = reg.registration_icp(src, tgt, args.gate_mm, T0, est, crit_all)
         j = I.icp(vm, P, W, jnp.asarray(T0, jnp.float32), cfg=cfg_nn)
         nn_diffs.append(S.pose_error(np.asarray(j.pose), o.transformation, c))
     nn_diffs = np.array(nn_diffs)
@@ -215,7 +215,7 @@ def main(argv=None):
                 "best CPU placement (jax_cpus / open3d_cpus); speedup_same_cpus compares at equal placement.",
         "jax_correspondences": "nearest-voxel closest-point field (closest point on triangles + triangle normal)",
         "machine": {"cpus": n_all, "platform": platform.platform(), **J["versions"],
-                    "load_avg_1min_after": __import__("os").getloadavg()[0]},
+                    "load_avg_1min_after": os.getloadavg()[0]},
     }
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(json.dumps({k: results[k] for k in list(results)[:10]}, indent=2))

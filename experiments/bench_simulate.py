@@ -8,8 +8,8 @@ warm-up, median and minimum of the repeats, with the 1-minute load average befor
 1280x720 frame on the 2-core machine (the single-process latency above).
 
 Also the generation throughput (``--processes``, default one per CPU): that many fresh
-processes, each pinned to its own core, capture frames side by side, as `mreg simulate` and
-`mreg make-dataset` do with their workers; ``throughput_seconds_per_frame_*`` is the wall
+processes, each pinned to its own core, capture frames side by side (`mreg simulate` and
+`mreg make-dataset` run such workers, unpinned); ``throughput_seconds_per_frame_*`` is the wall
 time over all their frames divided by the frame count.
 """
 

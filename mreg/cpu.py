@@ -41,7 +41,7 @@ def pin_to_cpus(n, check_jax=True, start=0):
         if "jax" in sys.modules:
             from jax._src import xla_bridge
 
-            if xla_bridge.backends_are_initialized():
+            if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
                 raise CPUPlacementError("JAX's backend is already running; pin the process before its first "
                                         "JAX computation (XLA sizes its CPU thread pool at start-up)")
     chosen = cpus[int(start): int(start) + int(n)]

@@ -143,7 +143,7 @@ def _box_mean(values, weights, k):
 
     num = cv2.boxFilter(values * weights, -1, (k, k), normalize=False)
     den = cv2.boxFilter(weights, -1, (k, k), normalize=False)
-    return num / np.maximum(den, 1e-6), den
+    return num / np.maximum(den, 1e-6)
 
 
 def detrend_offsets(s, rows, cols, width, *, core_mm=1.5, tukey_mm=1.0, iterations=4):
@@ -164,7 +164,7 @@ def detrend_offsets(s, rows, cols, width, *, core_mm=1.5, tukey_mm=1.0, iteratio
     for _ in range(iterations):
         coef = np.linalg.lstsq(A * w[:, None], s * w, rcond=None)[0]
         r = s - A @ coef
-        w = np.where(np.abs(r) < tukey_mm, (1 - (r / tukey_mm) ** 2) ** 2, 0.0)
+        w = _tukey(r, tukey_mm)
         if w.sum() < 3:
             break
     return s - A @ coef
@@ -237,14 +237,16 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     w_map = np.zeros(H * W, np.float32)
     s_map[cand], w_map[cand] = s_val, 1.0
     k = int(smooth_px)
-    s_smooth = _box_mean(s_map.reshape(H, W), w_map.reshape(H, W), k)[0].reshape(-1)[cand]
+    s_smooth = _box_mean(s_map.reshape(H, W), w_map.reshape(H, W), k).reshape(-1)[cand]
     if detrend:
         s_smooth = detrend_offsets(s_smooth, cand // W, cand % W, W)
     # normals of a box-smoothed point map (noise at 640x360 makes per-pixel normals rough)
-    xyz_s = np.stack([_box_mean(np.where(valid, xyz[..., c], 0).astype(np.float32), valid.astype(np.float32), 5)[0]
-                      for c in range(3)], -1)
-    den = _box_mean(valid.astype(np.float32), np.ones((H, W), np.float32), 5)[0]
-    n_img, ok = point_map_normals(xyz_s, valid & (den > 0.5))
+    import cv2
+
+    num = cv2.boxFilter(np.where(valid[..., None], xyz, 0).astype(np.float32), -1, (5, 5), normalize=False)
+    cnt = cv2.boxFilter(valid.astype(np.float32), -1, (5, 5), normalize=False)
+    xyz_s = num / np.maximum(cnt, 1e-6)[..., None]
+    n_img, ok = point_map_normals(xyz_s, valid & (cnt > 0.5 * 25))
     cos = np.abs(np.sum(n_img.reshape(-1, 3)[cand] * n_q, axis=1))
     z = pts[near, 2]
     gate = np.maximum(outside_mm, noise_k * noise_mm_at_500 * (z / 500.0) ** 2)

@@ -285,20 +285,20 @@ def solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg, enou
     Returns (A, evaluation at A, iterations = steps applied, converged).
     """
     ev0 = _normal_equations(correspond, model, A0, pc, w0, valid, hip, centroid, cfg)
-    delta0 = jnp.where(enough, _step(ev0.H, ev0.g, cfg), 0.0)
+    stopped = lambda delta: ~enough | _small(delta, cfg)  # noqa: E731  (too few points: never step)
 
     def body(state):
         A, ev, delta, it = state
-        stop = _small(delta, cfg)  # always False under the while_loop; masks the fixed-count loop
+        stop = stopped(delta)  # always False under the while_loop; masks the fixed-count loop
         A = jnp.where(stop, A, A @ se3.exp(delta))
         ev = _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg)
         return A, ev, _step(ev.H, ev.g, cfg), it + jnp.where(stop, 0, 1).astype(jnp.int32)
 
-    state = (A0, ev0, delta0, jnp.int32(0))
+    state = (A0, ev0, _step(ev0.H, ev0.g, cfg), jnp.int32(0))
     if cfg.fixed_iterations:
         state = jax.lax.fori_loop(0, cfg.max_iterations, lambda i, s: body(s), state)
     else:
-        state = jax.lax.while_loop(lambda s: (s[3] < cfg.max_iterations) & ~_small(s[2], cfg), body, state)
+        state = jax.lax.while_loop(lambda s: (s[3] < cfg.max_iterations) & ~stopped(s[2]), body, state)
     A, ev, delta, it = state
     return A, ev, it, _small(delta, cfg)
 

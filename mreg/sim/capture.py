@@ -211,22 +211,13 @@ def _worker():
     return _WORKER[0]
 
 
-# Embree threads per query in capture_frame (0 = all cores). The two views' casts run side by
-# side on the worker and this thread, each allowed every core: on the 2-core machine that is
-# 0.39-0.41 s per 1280x720 frame against 0.58-0.61 s with one Embree thread per cast (quiet
-# machine, same process, interleaved).
-_RAY_THREADS = 0
-_OCCLUSION_RAY_THREADS = 0
-
-
 def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed):
     """(render_view dict of the colour camera with COLOUR_FIELDS, a future of its shaded RGB (H, W, 3) uint8).
 
     The shading is queued on the worker threads, so that the re-sampling can use the colour view
     while it runs.
     """
-    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS,
-                     nthreads=_RAY_THREADS)
+    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS)
     return cv, _worker().submit(shade_rgb, cv, T_world_cam, seed=shade_seed)
 
 
@@ -253,16 +244,16 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     # colour camera's view from the start, then its shading; the stereo occlusion queries once the
     # depth imager is rendered, while this thread applies the D415 model and then re-samples.
     # Results do not depend on the timing (each stage is deterministic; only capture_depth draws
-    # from ``rng``).
+    # from ``rng``). Every cast may use all cores (Embree's default): on the 2-core machine that
+    # is 0.39-0.41 s per 1280x720 frame against 0.58-0.61 s with one Embree thread per cast.
     jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed))]
     try:
         T_world_depth = T_world_cam @ cam.T_colour_depth
-        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
-                         nthreads=_RAY_THREADS)
+        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS)
         light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
         # stereo occlusion computed here (ray casts for candidate pixels only) rather than by
         # capture_depth's visible_fn over every pixel: the same mask, a fraction of the casts
-        jobs.append(_worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, _OCCLUSION_RAY_THREADS))
+        jobs.append(_worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam))
         depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
                                                     bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
         (cv, shade_job), occluded = (j.result() for j in jobs)
