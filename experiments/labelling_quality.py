@@ -8,7 +8,15 @@ correction. The labeller's settings are the dataset config's ``labelling`` block
 prior, the calibration's expected error, is each level's, not below the default); at the
 default calibration every frame is also labelled with the earlier fixed-gate test
 (``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending or clean-up) for a comparison
-on the same frames. Writes DIR/results.json, DIR/table.md and DIR/labelling_quality.png.
+on the same frames.
+
+Ceilings (default calibration, same frames): the same per-pixel test run against the femur
+model's exact surface at the frame's true pose (``label_from_mesh``: no probe-scan gaps, no
+alignment error, so what it misses is the depth noise's doing), both labellers again on
+the frame rendered without depth noise (same scene, pose and seed), and on that noise-free
+frame the pixels within 0.2 mm of the model (``GEOMETRIC_ORACLE``: how far the ground truth
+itself is a matter of geometry). Writes DIR/results.json,
+DIR/table.md and DIR/labelling_quality.png.
 """
 
 from __future__ import annotations
@@ -20,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 ERRORS = [(0.0, 0.0), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0)]  # (deg, mm)
+GEOMETRIC_ORACLE = dict(outside_mm=0.2, inside_mm=0.2, min_normal_cos=0.0, smooth_px=1, noise_mm_at_500=0.0, detrend=False,
+                        fill_outside_mm=None, min_component_px=0)
 PLAIN_TEST = dict(smooth_px=5, noise_mm_at_500=0.0, detrend=False, fill_outside_mm=None, min_component_px=0)
 
 
@@ -27,7 +37,9 @@ def main():
     from tqdm import tqdm
 
     from mreg.config import load_config
-    from mreg.data.labelling import LabellingError, auto_label, label_kwargs, mask_iou
+    import dataclasses
+
+    from mreg.data.labelling import LabellingError, auto_label, label_from_mesh, label_kwargs, mask_iou
     from mreg.data.make import session_plan
     from mreg.sim import capture, motion, scene, tracker
 
@@ -44,6 +56,11 @@ def main():
     iou = {(e, icp): [] for e in range(len(ERRORS)) for icp in (False, True)}
     failures = {k: 0 for k in iou}
     default_iou, plain_iou = [], []
+    gate_keys = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500", "noise_k", "detrend",
+                 "fill_outside_mm", "min_component_px")
+    gates = {k: lab[k] for k in gate_keys if k in lab}
+    ceiling = {"model_true_pose": [], "noise_free_depth": [], "noise_free_model_true_pose": [],
+               "noise_free_geometric_oracle": []}
     bar = tqdm(total=args.sessions * args.poses, desc="labelling quality", unit="frame")
     for s in range(args.sessions):
         flexion, exposure = session_plan(cfg, s)
@@ -54,16 +71,28 @@ def main():
                                        distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
                                        up_world=axes.up, image_up_world=axes.thigh_up)
         rc = capture.raycaster_for(b, np.eye(4))
+        clean_noise = b.noise_cfg.copy_and_resolve_references()
+        clean_noise.enabled = False
+        b_clean = dataclasses.replace(b, noise_cfg=clean_noise)
+        fem = b.knee.meshes["femur"]
         # one error direction per session, scaled to each level
         calibs = [tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([args.seed, s, 5]))
                   for d, t in ERRORS]
         for i, p in enumerate(poses):
             f = capture.capture_frame(b, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]), raycaster=rc)
             gt = f["label"] == 1
-            for out_list, kw in ((default_iou, lab), (plain_iou, dict(lab, **PLAIN_TEST))):
+            f_clean = capture.capture_frame(b_clean, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]),
+                                            raycaster=rc)
+            for name, fr, g in (("model_true_pose", f, gates), ("noise_free_model_true_pose", f_clean, gates),
+                                ("noise_free_geometric_oracle", f_clean, GEOMETRIC_ORACLE)):
+                m = label_from_mesh(fr["xyz"], fr["valid"], fem.vertices, fem.triangles, fr["T_cam_femur"],
+                                    float(lab["label_distance_mm"]), **g)
+                ceiling[name].append(mask_iou(m, fr["label"] == 1, fr["valid"]))
+            for out_list, kw, fr in ((default_iou, lab, f), (plain_iou, dict(lab, **PLAIN_TEST), f),
+                                     (ceiling["noise_free_depth"], lab, f_clean)):
                 try:
-                    out_list.append(mask_iou(auto_label(f, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated, **kw).mask,
-                                             gt, f["valid"]))
+                    out_list.append(mask_iou(auto_label(fr, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated, **kw).mask,
+                                             fr["label"] == 1, fr["valid"]))
                 except LabellingError:
                     pass
             for e, T_cal in enumerate(calibs):
@@ -86,11 +115,14 @@ def main():
                      "failures_without_icp": failures[(e, False)], "failures_with_icp": failures[(e, True)]})
     res = {"n_frames": len(default_iou), "auto_label_iou_mean_default_calibration": float(np.mean(default_iou)),
            "auto_label_iou_sd_default_calibration": float(np.std(default_iou, ddof=1)), "target": 0.95,
+           "geometric_oracle": GEOMETRIC_ORACLE,
            "default_calibration_error": [float(cfg.tracker.calib_rot_err_deg), float(cfg.tracker.calib_trans_err_mm)],
            "labelling": lab, "plain_test": PLAIN_TEST, "n_frames_plain_test": len(plain_iou),
            "plain_test_iou_mean_default_calibration": float(np.mean(plain_iou)),
            "plain_test_iou_sd_default_calibration": float(np.std(plain_iou, ddof=1)),
            "per_frame_iou_default_calibration": [float(x) for x in default_iou],
+           "ceilings": {k: {"iou_mean": float(np.mean(v)), "iou_sd": float(np.std(v, ddof=1)), "n_frames": len(v)}
+                        for k, v in ceiling.items()},
            "by_calibration_error": rows}
     (out / "results.json").write_text(json.dumps(res, indent=2))
     lines = ["| calibration error | IoU without ICP | IoU with ICP |", "|---|---|---|"]
@@ -98,7 +130,14 @@ def main():
     lines += ["", f"default calibration ({res['default_calibration_error'][0]}° / {res['default_calibration_error'][1]} mm), "
               f"{res['n_frames']} frames: IoU {res['auto_label_iou_mean_default_calibration']:.3f} ± "
               f"{res['auto_label_iou_sd_default_calibration']:.3f}; earlier fixed-gate test on the same frames "
-              f"{res['plain_test_iou_mean_default_calibration']:.3f} ± {res['plain_test_iou_sd_default_calibration']:.3f}"]
+              f"{res['plain_test_iou_mean_default_calibration']:.3f} ± {res['plain_test_iou_sd_default_calibration']:.3f}",
+              "", "| ceiling (default calibration, same frames) | IoU |", "|---|---|",
+              f"| the labeller, as above | {res['auto_label_iou_mean_default_calibration']:.3f} |"]
+    names = {"model_true_pose": "same test against the femur model at its true pose",
+             "noise_free_depth": "the labeller on noise-free depth",
+             "noise_free_model_true_pose": "femur model at its true pose, noise-free depth",
+             "noise_free_geometric_oracle": "noise-free depth, pixels within 0.2 mm of the true model"}
+    lines += [f"| {names[k]} | {v['iou_mean']:.3f} ± {v['iou_sd']:.3f} |" for k, v in res["ceilings"].items()]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

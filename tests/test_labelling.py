@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from mreg.data.labelling import clean_mask, detrend_offsets, label_from_surface, mask_iou
+from mreg.data.labelling import clean_mask, detrend_offsets, label_from_mesh, label_from_surface, mask_iou
 
 
 def _plane_scene(z0=500.0, H=90, W=120, f=460.0, bump_mm=0.0, noise_mm=0.0, seed=0):
@@ -91,6 +91,35 @@ def test_gate_widens_with_range_as_z_squared():
         # 1 mm above the surface: outside the 0.5 mm gate at 300 mm, inside 0.45 (900/500)^2 = 1.46 mm at 900 mm
         assert bool(m[40:50, 75:85].all()) is expected
         assert m[40:50, 40:50].all()
+
+
+def _plane_mesh(z0, half_mm=60.0, n=8, flip=False):
+    """A square plane mesh at z = z0 (camera frame) made of n x n quads; ``flip`` reverses the winding."""
+    g = np.linspace(-half_mm, half_mm, n + 1)
+    X, Y = np.meshgrid(g, g)
+    V = np.stack([X.ravel(), Y.ravel(), np.full(X.size, z0)], 1)
+    i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]
+    a, b, c, d = i.ravel(), i.ravel() + 1, i.ravel() + n + 1, i.ravel() + n + 2
+    F = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return V, (F[:, ::-1] if flip else F)
+
+
+def test_mesh_test_equals_the_probe_surface_test_on_the_same_plane():
+    """The exact closest point on a plane mesh gives the same offsets and normals as dense probe points on it."""
+    xyz, valid, P, N, patch = _plane_scene(bump_mm=2.0, noise_mm=0.3)
+    gates = dict(outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.7, smooth_px=7, noise_mm_at_500=0.45, detrend=True,
+                 fill_outside_mm=1.0, min_component_px=50)
+    half = 40.0 * 500.0 / 460.0  # the probe grid's extent
+    m_probe = label_from_surface(xyz, valid, P, 3.0, surface_normals=N, **gates)
+    for flip in (False, True):  # the normal is turned to the camera whatever the winding
+        V, F = _plane_mesh(0.0, half_mm=half - 0.5, flip=flip)
+        T = np.eye(4)
+        T[2, 3] = 500.0  # mesh frame -> camera frame
+        m_mesh = label_from_mesh(xyz, valid, V, F, T, 3.0, **gates)
+        assert not m_mesh[40:50, 75:85].any()
+        # identical away from the edges of the two surfaces (the probe grid's and the mesh's extents differ)
+        np.testing.assert_array_equal(m_mesh[14:76, 28:92], m_probe[14:76, 28:92])
+        assert m_mesh[14:76, 28:92].sum() > 2500
 
 
 def _incision_scene(lift_mm, window_mm=12.0, seed=0):

@@ -213,9 +213,6 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     """
     from scipy.spatial import cKDTree
 
-    from mreg.geometry.camera import point_map_normals
-
-    H, W = valid.shape
     mask = np.zeros(valid.shape, bool)
     idx = np.flatnonzero(valid)
     if idx.size == 0:
@@ -226,13 +223,57 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     if surface_normals is None:
         mask.reshape(-1)[idx[near]] = True
         return mask
+    n_q = np.asarray(surface_normals)[j[near]]
+    s_val = np.sum(n_q * (pts[near] - np.asarray(surface_points)[j[near]]), axis=1)
+    return _gate_offsets(xyz, valid, idx[near], pts[near, 2], s_val, n_q, max_dist_mm=max_dist_mm, outside_mm=outside_mm,
+                         inside_mm=inside_mm, min_normal_cos=min_normal_cos, smooth_px=smooth_px,
+                         noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
+                         fill_outside_mm=fill_outside_mm, min_component_px=min_component_px)
+
+
+def label_from_mesh(xyz, valid, vertices, triangles, T_cam_mesh, max_dist_mm, **gates):
+    """(H, W) bool: ``label_from_surface``'s per-pixel test against a triangle mesh's exact surface.
+
+    ``vertices`` (V, 3) mm and ``triangles`` (F, 3) in the mesh's own frame, posed into the
+    camera frame by ``T_cam_mesh`` (4, 4); q and n are each pixel's closest point on the mesh
+    and that triangle's normal (turned to face the camera). ``gates`` are label_from_surface's
+    keywords from ``outside_mm`` on. With a bone model at its true pose this gives the test's
+    ceiling: what remains is the depth noise, not the probe scan or the alignment.
+    """
+    import open3d as o3d
+
+    mask = np.zeros(valid.shape, bool)
+    idx = np.flatnonzero(valid)
+    if idx.size == 0:
+        return mask
+    T = np.asarray(T_cam_mesh, np.float64)
+    V = np.asarray(vertices, np.float64) @ T[:3, :3].T + T[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    pts = xyz.reshape(-1, 3)[idx].astype(np.float64)
+    hit = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))
+    q = hit["points"].numpy().astype(np.float64)
+    n_q = hit["primitive_normals"].numpy().astype(np.float64)
+    n_q *= np.where(np.sum(n_q * q, axis=1) > 0, -1.0, 1.0)[:, None]  # face the camera at the origin
+    near = np.linalg.norm(pts - q, axis=1) < max_dist_mm
+    s_val = np.sum(n_q[near] * (pts[near] - q[near]), axis=1)
+    return _gate_offsets(xyz, valid, idx[near], pts[near, 2], s_val, n_q[near], max_dist_mm=max_dist_mm, **gates)
+
+
+def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=None, inside_mm=None, min_normal_cos=0.5,
+                  smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0, detrend=False, fill_outside_mm=None, min_component_px=0):
+    """The per-pixel test of label_from_surface on candidate pixels ``cand`` (flat indices) with
+    depth ``z``, signed offsets ``s_val`` and surface normals ``n_q`` (M, 3)."""
+    import cv2
+
+    from mreg.geometry.camera import point_map_normals
+
+    H, W = valid.shape
+    mask = np.zeros(H * W, bool)
+    if cand.size == 0:
+        return mask.reshape(H, W)
     outside_mm = max_dist_mm if outside_mm is None else outside_mm
     inside_mm = max_dist_mm if inside_mm is None else inside_mm
-    cand, jn = idx[near], j[near]
-    if cand.size == 0:
-        return mask
-    n_q = np.asarray(surface_normals)[jn]
-    s_val = np.sum(n_q * (pts[near] - np.asarray(surface_points)[jn]), axis=1)
     s_map = np.zeros(H * W, np.float32)
     w_map = np.zeros(H * W, np.float32)
     s_map[cand], w_map[cand] = s_val, 1.0
@@ -241,23 +282,20 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     if detrend:
         s_smooth = detrend_offsets(s_smooth, cand // W, cand % W, W)
     # normals of a box-smoothed point map (noise at 640x360 makes per-pixel normals rough)
-    import cv2
-
     num = cv2.boxFilter(np.where(valid[..., None], xyz, 0).astype(np.float32), -1, (5, 5), normalize=False)
     cnt = cv2.boxFilter(valid.astype(np.float32), -1, (5, 5), normalize=False)
     xyz_s = num / np.maximum(cnt, 1e-6)[..., None]
     n_img, ok = point_map_normals(xyz_s, valid & (cnt > 0.5 * 25))
     cos = np.abs(np.sum(n_img.reshape(-1, 3)[cand] * n_q, axis=1))
-    z = pts[near, 2]
-    gate = np.maximum(outside_mm, noise_k * noise_mm_at_500 * (z / 500.0) ** 2)
+    gate = np.maximum(outside_mm, noise_k * noise_mm_at_500 * (np.asarray(z) / 500.0) ** 2)
     keep = (s_smooth <= gate) & (s_smooth >= -inside_mm) & (~ok.reshape(-1)[cand] | (cos >= min_normal_cos))
-    mask.reshape(-1)[cand[keep]] = True
+    mask[cand[keep]] = True
     fill = None
     if fill_outside_mm is not None:
         fill = np.zeros(H * W, bool)
         fill[cand[(s_smooth <= fill_outside_mm) & (s_smooth >= -inside_mm)]] = True
         fill = fill.reshape(H, W)
-    return clean_mask(mask, min_component_px=min_component_px, fill=fill)
+    return clean_mask(mask.reshape(H, W), min_component_px=min_component_px, fill=fill)
 
 
 def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
