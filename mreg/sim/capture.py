@@ -93,14 +93,19 @@ def raycaster_for(bench, T_world_femur):
     return SceneRaycaster(bench.parts, T_world_scene=np.asarray(T_world_femur, np.float64))
 
 
-def occlusion_candidates(depth_exact, cam, slack_px=1.0):
+def occlusion_candidates(depth_exact, cam, slack_px=1.0, min_slack_px=0.05, kink_k=2.0):
     """(H, W) bool: depth pixels that may be hidden from the right imager (stereo occlusion).
 
     With the right imager at +x, the line of sight from the point at pixel u (disparity
     d = fB/z) to the right imager crosses pixel u + j at disparity d + j. It is blocked
     when some surface there is nearer: d_img(u + j) > d + j for a j in 1..k. With
     e(u) = d_img(u) - u this is max_j e(u + j) > e(u): one running maximum (cv2.dilate).
-    Pixels within ``slack_px`` of that condition are returned too, to be ray cast exactly.
+    Between two samples the surface may rise above the straight line through them, so each
+    sample x carries a slack: ``min_slack_px`` plus ``kink_k`` times the largest |second
+    difference| of d at x - 1, x, x + 1 (a kink or a step between samples), capped at
+    ``slack_px`` (what a step at an occluder's edge needs). Smooth surfaces thus get a small slack
+    and only depth edges and creases the full one; pixels within the slack are returned, to be ray
+    cast exactly. (A uniform 1 px slack flags about a third of a 1280x720 view, this about 5 %.)
     """
     z = np.asarray(depth_exact, np.float32)
     fb = np.float32(cam.focal_baseline)
@@ -108,13 +113,18 @@ def occlusion_candidates(depth_exact, cam, slack_px=1.0):
     H, W = z.shape
     e = d - np.arange(W, dtype=np.float32)[None, :]
     k = int(np.clip(np.ceil(d.max(initial=0.0)) + 2, 2, W))
-    kernel = np.ones((1, k + 1), np.uint8)
-    # running max of e over columns u+1 .. u+k: dilate with the anchor at the kernel's left end,
-    # over e shifted one column left
+    kink = np.full_like(d, np.float32(slack_px))  # the image's first and last columns: the full slack
+    if W > 2:
+        kink[:, 1:-1] = np.abs(d[:, 2:] - 2 * d[:, 1:-1] + d[:, :-2])
+    kink = cv2.dilate(kink, np.ones((1, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    slack = np.minimum(np.float32(min_slack_px) + np.float32(kink_k) * kink, np.float32(slack_px))
+    # running max of e + slack over columns u+1 .. u+k: dilate with the anchor at the kernel's left
+    # end, over e + slack shifted one column left
     e_next = np.full_like(e, -np.inf)
-    e_next[:, :-1] = e[:, 1:]
-    max_right = cv2.dilate(e_next, kernel, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
-    return (z > 0) & (max_right > e - np.float32(slack_px))
+    e_next[:, :-1] = e[:, 1:] + slack[:, 1:]
+    max_right = cv2.dilate(e_next, np.ones((1, k + 1), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
+                           borderValue=-np.inf)
+    return (z > 0) & (max_right > e)
 
 
 def occlusion_mask(rc, T_world_depth, depth_exact, cam, nthreads=0):
@@ -122,7 +132,8 @@ def occlusion_mask(rc, T_world_depth, depth_exact, cam, nthreads=0):
 
     Only ``occlusion_candidates`` are ray cast (right imager -> point). The image-space
     pre-test sees occluders through the depth image's samples, so a point hidden only by
-    an occluder thinner than a pixel can be missed (measured: 0.2-0.6 % of the band).
+    geometry finer than a pixel (a thin occluder, a sub-pixel bump) can be missed (measured on
+    six 1280x720 views: 0.23 % of the band, 80 pixels a frame).
     """
     cand = occlusion_candidates(depth_exact, cam)
     out = np.zeros(cand.shape, bool)
