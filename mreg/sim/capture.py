@@ -93,7 +93,7 @@ def raycaster_for(bench, T_world_femur):
     return SceneRaycaster(bench.parts, T_world_scene=np.asarray(T_world_femur, np.float64))
 
 
-def occlusion_candidates(depth_exact, cam, slack_px=1.0, min_slack_px=0.05, kink_k=2.0):
+def occlusion_candidates(depth_exact, cam, slack_px=1.0, min_slack_px=0.1, kink_k=8.0):
     """(H, W) bool: depth pixels that may be hidden from the right imager (stereo occlusion).
 
     With the right imager at +x, the line of sight from the point at pixel u (disparity
@@ -105,7 +105,7 @@ def occlusion_candidates(depth_exact, cam, slack_px=1.0, min_slack_px=0.05, kink
     difference| of d at x - 1, x, x + 1 (a kink or a step between samples), capped at
     ``slack_px`` (what a step at an occluder's edge needs). Smooth surfaces thus get a small slack
     and only depth edges and creases the full one; pixels within the slack are returned, to be ray
-    cast exactly. (A uniform 1 px slack flags about a third of a 1280x720 view, this about 5 %.)
+    cast exactly. (A uniform 1 px slack flags about a third of a view, this 5-6 %.)
     """
     z = np.asarray(depth_exact, np.float32)
     fb = np.float32(cam.focal_baseline)
@@ -133,7 +133,8 @@ def occlusion_mask(rc, T_world_depth, depth_exact, cam, nthreads=0):
     Only ``occlusion_candidates`` are ray cast (right imager -> point). The image-space
     pre-test sees occluders through the depth image's samples, so a point hidden only by
     geometry finer than a pixel (a thin occluder, a sub-pixel bump) can be missed (measured on
-    six 1280x720 views: 0.23 % of the band, 80 pixels a frame).
+    six views each: 0.09 % of the band at 1280x720, 0.32 % at 640x360; a uniform 1 px slack,
+    which casts six times as many pixels, 0.07 % / 0.25 %).
     """
     cand = occlusion_candidates(depth_exact, cam)
     out = np.zeros(cand.shape, bool)
