@@ -83,3 +83,38 @@ def test_evaluate_localiser_reports_full_resolution_pixels(tmp_path):
     ev = load_config(CONFIGS / "train_localiser.py", over + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
     e = Cm.evaluate_cmd(ev, tmp_path / "ev", argparse.Namespace(network="localiser"))
     assert {"loc_error_px_mean", "loc_error_px_sd"} <= set(e) and e["n_images"] == 4
+
+
+def _tiny_dataset(directory, n=10):
+    """A dataset folder of n captures whose automatic labels differ from the simulator's."""
+    from mreg.data import dataset as D
+
+    rng = np.random.default_rng(0)
+    recs = []
+    for i in range(n):
+        rec = {k: np.zeros(shape if shape is not None else (36, 64, 3), dtype) for k, (dtype, shape) in D.SHARD_KEYS.items()}
+        rec["valid"][:] = True
+        rec["gt_label"][40:120, 40:120] = 1  # femur
+        rec["gt_label"][:10] = 4  # soft tissue: not femur
+        rec["label"] = (rng.random((160, 160)) < 0.5).astype(np.uint8)
+        rec["session"], rec["camera_pose_id"] = np.int32(i), np.int32(0)
+        recs.append(rec)
+    (directory / "shards").mkdir(parents=True)
+    D.write_shard(directory / "shards" / "shard_00000.npz", recs)
+    (directory / "index.json").write_text(json.dumps({"shards": ["shard_00000.npz"]}))
+
+
+def test_training_data_labels_auto_or_ground_truth(tmp_path):
+    _tiny_dataset(tmp_path / "ds")
+    over = [f"data.dir='{tmp_path / 'ds'}'"]
+    auto = Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over))
+    gt = Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='ground_truth'"]))
+    from mreg.data import dataset as D
+
+    ds = D.load_dataset(tmp_path / "ds")
+    for split in ("train", "val", "test"):
+        assert len(gt[split]["label"]) == len(auto[split]["label"]) > 0
+        assert all(np.array_equal(m, (ds["gt_label"][0] == 1).astype(np.uint8)) for m in gt[split]["label"])
+        assert not any(np.array_equal(m, gt[split]["label"][0]) for m in auto[split]["label"])
+    with pytest.raises(ConfigError, match="data.labels must be 'auto' or 'ground_truth'"):
+        Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='oracle'"]))

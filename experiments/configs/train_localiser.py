@@ -25,7 +25,8 @@ def get_config():
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
                    data_parallel=False, resume=True, progress=True)
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
-                  crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256)
+                  crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256,
+                  labels="auto")  # or "ground_truth": the centre of the true femur pixels (an oracle)
     c.augment = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2, saturation=0.3)
     c.eval = dict(checkpoint="models/localiser", which="best", source="simulate", data_dir="", sim_sessions=4,
                   sim_poses=10, n_images=64, seed=12345)

@@ -11,7 +11,9 @@ Data (``cfg.data.source``):
 - ``'dataset'``: a ``mreg make-dataset`` folder ``data.dir`` read with ``mreg.data.dataset``,
   split by ``split_samples`` (``data.split_mode`` 'random' = the paper's, 'session' =
   leakage-free). Augmentation is applied online inside the train step, so the captures are used
-  directly. Localiser images are centre-cropped to ``data.crop_hw`` (the paper's 355x627) and
+  directly. ``data.labels`` 'auto' (the default: the automatic labels, the paper's protocol) or
+  'ground_truth' (every split labelled by the simulator, ``gt_arrays``: an oracle run that
+  measures what the automatic labels' errors cost the network). Localiser images are centre-cropped to ``data.crop_hw`` (the paper's 355x627) and
   downscaled by ``data.downscale`` (area mean) to ``data.input_hw``.
 
 ``EVAL_DATA_HOOK`` (``evaluation_data``) makes the test arrays for ``mreg evaluate``; the
@@ -124,7 +126,11 @@ def training_data(cfg):
         splits = D.split_samples(table, ds["session"], ds["camera_pose_id"],
                                  mode=St.cfg_get(cfg, "data.split_mode", "random"),
                                  seed=int(St.cfg_get(cfg, "data.seed", 0)))
-        return {k: _task_arrays(cfg, ds, np.sort(table["capture"][v])) for k, v in splits.items()}
+        labels = St.cfg_get(cfg, "data.labels", "auto")
+        if labels not in ("auto", "ground_truth"):
+            raise ConfigError(f"data.labels must be 'auto' or 'ground_truth', got {labels!r}")
+        arrays = gt_arrays if labels == "ground_truth" else _task_arrays
+        return {k: arrays(cfg, ds, np.sort(table["capture"][v])) for k, v in splits.items()}
     raise ConfigError(f"data.source must be 'synthetic' or 'dataset', got {src!r}")
 
 
