@@ -147,6 +147,9 @@ def test_occlusion_band_from_candidates_equals_casting_every_pixel(bench):
     assert not (fast & ~brute).any()  # never flags a visible point
     # it can miss points hidden only by an occluder thinner than a pixel (no depth sample on it)
     assert (brute & ~fast).sum() <= 0.01 * brute.sum()
+    # and it casts far fewer pixels than the image holds (smooth surfaces get a small slack)
+    cand = capture.occlusion_candidates(dv["depth_mm"], cam)
+    assert cand.sum() < 3 * brute.sum() and cand.mean() < 0.15
 
 
 def test_noise_off_point_map_is_the_colour_cameras_own_hits(bench):
