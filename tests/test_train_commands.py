@@ -94,6 +94,7 @@ def _tiny_dataset(directory, n=10):
     for i in range(n):
         rec = {k: np.zeros(shape if shape is not None else (36, 64, 3), dtype) for k, (dtype, shape) in D.SHARD_KEYS.items()}
         rec["valid"][:] = True
+        rec["valid"][60:70, 60:70] = False  # no depth on part of the femur
         rec["gt_label"][40:120, 40:120] = 1  # femur
         rec["gt_label"][:10] = 4  # soft tissue: not femur
         rec["label"] = (rng.random((160, 160)) < 0.5).astype(np.uint8)
@@ -114,7 +115,8 @@ def test_training_data_labels_auto_or_ground_truth(tmp_path):
     ds = D.load_dataset(tmp_path / "ds")
     for split in ("train", "val", "test"):
         assert len(gt[split]["label"]) == len(auto[split]["label"]) > 0
-        assert all(np.array_equal(m, (ds["gt_label"][0] == 1).astype(np.uint8)) for m in gt[split]["label"])
+        # the simulator's femur class on the valid-depth pixels
+        assert all(np.array_equal(m, ((ds["gt_label"][0] == 1) & ds["valid"][0]).astype(np.uint8)) for m in gt[split]["label"])
         assert not any(np.array_equal(m, gt[split]["label"][0]) for m in auto[split]["label"])
     with pytest.raises(ConfigError, match="data.labels must be 'auto' or 'ground_truth'"):
         Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='oracle'"]))

@@ -136,9 +136,12 @@ def training_data(cfg):
 
 def gt_arrays(cfg, ds, idx):
     """Like ``_task_arrays`` but with the simulator's ground truth: the femur class of
-    ``gt_label`` for the segmenter, the centre of the true femur pixels for the localiser."""
+    ``gt_label`` on the valid-depth pixels for the segmenter (a pixel without depth has no point
+    to segment; the automatic labels and the label IoU count valid pixels only too), the centre of
+    the true femur pixels with valid depth for the localiser."""
     if cfg.task == "segmenter":
-        return {"xyz": ds["xyz"][idx], "valid": ds["valid"][idx], "label": (ds["gt_label"][idx] == 1).astype(np.uint8)}
+        label = (ds["gt_label"][idx] == 1) & ds["valid"][idx]
+        return {"xyz": ds["xyz"][idx], "valid": ds["valid"][idx], "label": label.astype(np.uint8)}
     centre = []
     for i in idx:
         r, c = np.nonzero((ds["gt_label"][i] == 1) & ds["valid"][i])
