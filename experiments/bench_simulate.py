@@ -85,9 +85,9 @@ def bench_throughput(width, height, n_frames, processes):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--processes", type=int, default=len(os.sched_getaffinity(0)))
-    ap.add_argument("--throughput-frames", type=int, default=4, help="frames per worker process")
+    ap.add_argument("--throughput-frames", type=int, default=12, help="frames per worker process")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -15,13 +15,14 @@ model's exact surface at the frame's true pose (``label_from_mesh``: no probe-sc
 alignment error, so what it misses is the depth noise's doing), both labellers again on
 the frame rendered without depth noise (same scene, pose and seed), and on that noise-free
 frame the pixels within 0.2 mm of the model (``GEOMETRIC_ORACLE``: how far the ground truth
-itself is a matter of geometry). Writes DIR/results.json,
-DIR/table.md and DIR/labelling_quality.png.
+itself is a matter of geometry). Writes DIR/results.json, DIR/table.md and
+DIR/labelling_quality.png.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -37,9 +38,7 @@ def main():
     from tqdm import tqdm
 
     from mreg.config import load_config
-    import dataclasses
-
-    from mreg.data.labelling import LabellingError, auto_label, label_from_mesh, label_kwargs, mask_iou
+    from mreg.data.labelling import GATE_KEYS, LabellingError, auto_label, label_from_mesh, label_kwargs, mask_iou
     from mreg.data.make import session_plan
     from mreg.sim import capture, motion, scene, tracker
 
@@ -56,9 +55,7 @@ def main():
     iou = {(e, icp): [] for e in range(len(ERRORS)) for icp in (False, True)}
     failures = {k: 0 for k in iou}
     default_iou, plain_iou = [], []
-    gate_keys = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500", "noise_k", "detrend",
-                 "fill_outside_mm", "min_component_px")
-    gates = {k: lab[k] for k in gate_keys if k in lab}
+    gates = {k: lab[k] for k in GATE_KEYS if k in lab}
     ceiling = {"model_true_pose": [], "noise_free_depth": [], "noise_free_model_true_pose": [],
                "noise_free_geometric_oracle": []}
     bar = tqdm(total=args.sessions * args.poses, desc="labelling quality", unit="frame")

@@ -343,8 +343,9 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     return LabelResult(mask=mask, T_correction=T, fitness=fitness, rmse_mm=rmse, n_labelled=int(mask.sum()))
 
 
-LABEL_KEYS = ("icp", "label_distance_mm", "outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500",
-              "noise_k", "detrend", "fill_outside_mm", "min_component_px", "prior_rot_deg", "prior_trans_mm", "icp_noise_mm",
+GATE_KEYS = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500", "noise_k", "detrend",
+             "fill_outside_mm", "min_component_px")  # the per-pixel test's keywords (label_from_surface / label_from_mesh)
+LABEL_KEYS = ("icp", "label_distance_mm", *GATE_KEYS, "prior_rot_deg", "prior_trans_mm", "icp_noise_mm",
               "icp_min_normal_cos", "icp_behind_mm")
 
 

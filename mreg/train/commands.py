@@ -13,8 +13,9 @@ Data (``cfg.data.source``):
   leakage-free). Augmentation is applied online inside the train step, so the captures are used
   directly. ``data.labels`` 'auto' (the default: the automatic labels, the paper's protocol) or
   'ground_truth' (every split labelled by the simulator, ``gt_arrays``: an oracle run that
-  measures what the automatic labels' errors cost the network). Localiser images are centre-cropped to ``data.crop_hw`` (the paper's 355x627) and
-  downscaled by ``data.downscale`` (area mean) to ``data.input_hw``.
+  measures what the automatic labels' errors cost the network). Localiser images are
+  centre-cropped to ``data.crop_hw`` (the paper's 355x627) and downscaled by ``data.downscale``
+  (area mean) to ``data.input_hw``.
 
 ``EVAL_DATA_HOOK`` (``evaluation_data``) makes the test arrays for ``mreg evaluate``; the
 simulation of a fresh test set plugs in there (``eval.data_dir`` or synthetic until then).
