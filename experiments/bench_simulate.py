@@ -25,12 +25,12 @@ from pathlib import Path
 import numpy as np
 
 
-def _setup(width, height, n_poses):
+def _setup(width, height, n_poses, cast="adaptive"):
     from mreg.config import load_config
     from mreg.sim import capture, motion, scene
 
     cfg = load_config(Path(__file__).parent / "configs" / "simulate.py",
-                      [f"camera.width={width}", f"camera.height={height}", "tracker.probe_points=300"])
+                      [f"camera.width={width}", f"camera.height={height}", "tracker.probe_points=300", f"camera.cast={cast}"])
     b = capture.make_bench(cfg, 0)
     fr = b.knee.femur_frame
     axes = scene.leg_axes(b.knee)
@@ -40,10 +40,10 @@ def _setup(width, height, n_poses):
     return b, poses, capture.raycaster_for(b, np.eye(4))
 
 
-def bench_mode(width, height, repeats):
+def bench_mode(width, height, repeats, cast):
     from mreg.sim import capture
 
-    b, poses, rc = _setup(width, height, repeats + 1)
+    b, poses, rc = _setup(width, height, repeats + 1, cast)
     times = []
     for i, p in enumerate(poses):
         t0 = time.perf_counter()
@@ -52,12 +52,12 @@ def bench_mode(width, height, repeats):
     return {"median_s": float(np.median(times[1:])), "min_s": float(np.min(times[1:])), "n": len(times) - 1}
 
 
-def _worker(core, width, height, n_frames, start, results):
+def _worker(core, width, height, n_frames, cast, start, results):
     from mreg.cpu import pin_to_cpus
     from mreg.sim import capture
 
     pin_to_cpus(1, start=core)
-    b, poses, rc = _setup(width, height, n_frames + 1)
+    b, poses, rc = _setup(width, height, n_frames + 1, cast)
     capture.capture_frame(b, poses[0]["T_world_cam"], np.eye(4), rng=np.random.default_rng(0), raycaster=rc, shade_seed=0)
     start.wait()  # all workers warmed up: the timed part starts together
     t0 = time.perf_counter()
@@ -66,11 +66,11 @@ def _worker(core, width, height, n_frames, start, results):
     results.put((t0, time.perf_counter()))
 
 
-def bench_throughput(width, height, n_frames, processes):
+def bench_throughput(width, height, n_frames, processes, cast):
     """Wall seconds per frame with ``processes`` pinned worker processes capturing side by side."""
     ctx = mp.get_context("spawn")
     start, results = ctx.Barrier(processes + 1), ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(k, width, height, n_frames, start, results)) for k in range(processes)]
+    procs = [ctx.Process(target=_worker, args=(k, width, height, n_frames, cast, start, results)) for k in range(processes)]
     for p in procs:
         p.start()
     start.wait()
@@ -88,14 +88,16 @@ def main():
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--processes", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--throughput-frames", type=int, default=12, help="frames per worker process")
+    ap.add_argument("--cast", default="adaptive", choices=("adaptive", "exact"),
+                    help="camera.cast: the simulator's adaptive cast (default) or one ray per pixel")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
+    res = {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0], "cast": args.cast}
     for w, h in ((1280, 720), (640, 360)):
-        res[f"{w}x{h}"] = bench_mode(w, h, args.repeats)
+        res[f"{w}x{h}"] = bench_mode(w, h, args.repeats, args.cast)
         if args.processes > 0:
-            res[f"throughput_{w}x{h}"] = bench_throughput(w, h, args.throughput_frames, args.processes)
+            res[f"throughput_{w}x{h}"] = bench_throughput(w, h, args.throughput_frames, args.processes, args.cast)
             res[f"throughput_seconds_per_frame_{w}x{h}"] = res[f"throughput_{w}x{h}"]["seconds_per_frame"]
     res["load_avg_1min_after"] = os.getloadavg()[0]
     res["seconds_per_frame_1280x720"] = res["1280x720"]["median_s"]

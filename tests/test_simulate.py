@@ -161,7 +161,8 @@ def test_noise_off_point_map_is_the_colour_cameras_own_hits(bench):
     rc = capture.raycaster_for(b, np.eye(4))
     spec = protocol_frames(b, cfg)[0]
     f = capture.capture_frame(b, spec["T_world_cam"], np.eye(4), rng=np.random.default_rng(0), raycaster=rc)
-    cv = render_view(rc, cam.K_colour, spec["T_world_cam"], cam.colour.width, cam.colour.height, fields=())
+    cv = render_view(rc, cam.K_colour, spec["T_world_cam"], cam.colour.width, cam.colour.height, fields=(),
+                     adaptive=b.adaptive_cast)
     xn, yn = camera_grid(cam.K_colour, cam.colour.width, cam.colour.height)
     z = cv["depth_mm"]
     expected = np.stack([xn[None, :] * z, yn[:, None] * z, z], -1)
@@ -169,6 +170,37 @@ def test_noise_off_point_map_is_the_colour_cameras_own_hits(bench):
     assert v.mean() > 0.2 and not (v & ~cv["hit"]).any()
     np.testing.assert_array_equal(f["xyz"][v], expected[v])
     assert not f["xyz"][~v].any()
+
+
+def test_adaptive_cast_matches_casting_every_pixel(bench):
+    """The simulator's adaptive cast against one ray per pixel, both views of the D415 at 640x360."""
+    from mreg.sim.render import render_view
+
+    cfg, b = bench
+    cam = b.cam
+    rc = capture.raycaster_for(b, np.eye(4))
+    fields = ("label", "normal_cam", "normal_scene", "geometry_id", "primitive_id")
+    n_cast, n_pix = [], 0
+    orig = rc._cast_raw
+    rc._cast_raw = lambda rays, nthreads=0: (n_cast.append(len(rays)), orig(rays, nthreads))[1]
+    for spec in protocol_frames(b, cfg):
+        for K, T in ((cam.K_depth, spec["T_world_cam"] @ cam.T_colour_depth), (cam.K_colour, spec["T_world_cam"])):
+            ex = render_view(rc, K, T, cam.colour.width, cam.colour.height, fields=fields)
+            n_cast.clear()
+            ad = render_view(rc, K, T, cam.colour.width, cam.colour.height, fields=fields, adaptive=True)
+            assert sum(n_cast) < 0.6 * ex["hit"].size  # far fewer rays (about 40 % at 640x360, 27 % at 1280x720)
+            same = (ex["geometry_id"] == ad["geometry_id"]) & (ex["primitive_id"] == ad["primitive_id"])
+            # what it misses: geometry narrower than two pixels between samples (a few pixels in 10^5)
+            assert (~same).mean() < 2e-4, (~same).sum()
+            np.testing.assert_array_equal(ex["label"][same], ad["label"][same])
+            h = same & ex["hit"]
+            # filled pixels: the hit triangle's plane at the pixel's ray (1/z interpolated), to float32 rounding
+            np.testing.assert_allclose(ad["depth_mm"][h], ex["depth_mm"][h], rtol=0, atol=2e-3)  # mm
+            # normals from the scene's triangle table (float64 cross products) against Embree's float32 ones
+            np.testing.assert_allclose(ad["normal_cam"][h], ex["normal_cam"][h], atol=1e-4)
+            np.testing.assert_allclose(ad["normal_scene"][h], ex["normal_scene"][h], atol=1e-4)
+            n_pix += ex["hit"].size
+    assert n_pix > 0
 
 
 def test_capture_frame_is_deterministic_with_its_colour_worker_thread():

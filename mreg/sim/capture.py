@@ -46,6 +46,7 @@ class Bench:
     camera_marker: trk.Marker
     femur_marker: trk.Marker
     align: str  # "resample" | "rs_align"
+    adaptive_cast: bool = True  # render.render_view(adaptive=...): fill pixels between samples on one triangle
 
 
 def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
@@ -85,7 +86,15 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  T_world_tracker=T_world_tracker, T_camMarker_cam=T_camMarker_cam, T_camMarker_cam_calibrated=T_cal,
                  T_femurMarker_femur=T_femurMarker_femur, probe_points_femurMarker=P_f, tracker_model=model,
                  camera_marker=trk.default_camera_marker(), femur_marker=trk.default_femur_marker(),
-                 align=str(cfg.camera.get("align", "resample")))
+                 align=str(cfg.camera.get("align", "resample")),
+                 adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")))
+
+
+def _cast_mode(cast):
+    """True for camera.cast = "adaptive", False for "exact" (every pixel ray cast)."""
+    if cast not in ("adaptive", "exact"):
+        raise ValueError(f"camera.cast must be 'adaptive' or 'exact', got {cast!r}")
+    return cast == "adaptive"
 
 
 def raycaster_for(bench, T_world_femur):
@@ -223,13 +232,14 @@ def _worker():
     return _WORKER[0]
 
 
-def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed):
+def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed, adaptive):
     """(render_view dict of the colour camera with COLOUR_FIELDS, a future of its shaded RGB (H, W, 3) uint8).
 
     The shading is queued on the worker threads, so that the re-sampling can use the colour view
     while it runs.
     """
-    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS)
+    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS,
+                     adaptive=adaptive)
     return cv, _worker().submit(shade_rgb, cv, T_world_cam, seed=shade_seed)
 
 
@@ -258,10 +268,11 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     # Results do not depend on the timing (each stage is deterministic; only capture_depth draws
     # from ``rng``). Every cast may use all cores (Embree's default): on the 2-core machine that
     # is 0.39-0.41 s per 1280x720 frame against 0.58-0.61 s with one Embree thread per cast.
-    jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed))]
+    jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast)]
     try:
         T_world_depth = T_world_cam @ cam.T_colour_depth
-        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS)
+        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
+                         adaptive=bench.adaptive_cast)
         light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
         # stereo occlusion computed here (ray casts for candidate pixels only) rather than by
         # capture_depth's visible_fn over every pixel: the same mask, a fraction of the casts

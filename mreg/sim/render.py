@@ -85,6 +85,18 @@ class SceneRaycaster:
             labels.append(int(p.label))
             mats.append(MATERIAL_IDS[p.material])
             names.append(getattr(p, "name", ""))
+        # every triangle's unit normal (as Embree reports it: (v1 - v0) x (v2 - v0)), one table for the
+        # scene, plus a zero row for misses; _tri_offset[g] is geometry g's first row
+        normals, offs = [], [0]
+        for p in parts:
+            V = np.asarray(p.mesh.vertices, np.float64)
+            F = np.asarray(p.mesh.triangles)
+            n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+            ln = np.linalg.norm(n, axis=1, keepdims=True)
+            normals.append(np.divide(n, ln, out=np.zeros_like(n), where=ln > 0))
+            offs.append(offs[-1] + len(F))
+        self._tri_normals = np.concatenate(normals + [np.zeros((1, 3))]).astype(np.float32)
+        self._tri_offset = np.asarray(offs, np.int64)  # offs[-1]: the zero row
         self.geometry_label = np.asarray(labels + [0], np.uint8)  # last entry: miss
         self.geometry_material = np.asarray(mats + [-1], np.int16)
         self.geometry_name = tuple(names)
@@ -102,6 +114,14 @@ class SceneRaycaster:
         other.T_world_scene = _check_T(T_world_scene, "T_world_scene")
         other.T_scene_world = _inv(other.T_world_scene)
         return other
+
+    def triangle_normals(self, geometry_ids, primitive_ids):
+        """(N, 3) float32 unit normals of the triangles hit (raw uint32 Open3D ids; zero rows on a miss)."""
+        g = np.asarray(geometry_ids)
+        hit = g != INVALID_ID
+        row = np.take(self._tri_offset, g, mode="clip")  # a miss clips onto the zero row
+        row += np.where(hit, np.asarray(primitive_ids), 0)
+        return np.take(self._tri_normals, row, axis=0)
 
     @property
     def open3d_scene(self):
@@ -297,13 +317,102 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
     return res
 
 
-def render_views(raycaster, views, fields=None, nthreads=0):
+
+def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, levels=2):
+    """The per-pixel cast results of one view (as ``_cast_raw``, without ``primitive_uvs``), from fewer rays.
+
+    Casts every ``2**levels``-th pixel of every ``2**levels``-th row, then refines level by level
+    (spacing S -> s = S / 2): a pixel halfway between two known pixels (horizontal, vertical or
+    diagonal neighbours s away) that hit the same triangle is filled: its ray meets that
+    triangle at the point halfway along the segment between the two hits (a triangle is
+    convex), where 1 / z is the mean of theirs (for a plane 1 / z is affine in the normalised
+    image coordinates; exact to float32 rounding), with the triangle's ids; between two misses
+    it misses. The pixels between samples in a row or column are filled and then cast where that
+    failed, then the pixels between four samples, from either diagonal or from the pixels just
+    cast. Normals come from the scene's triangle table. What this can miss: a surface nearer
+    than that triangle (or in the void) which covers the pixel but neither sample, i.e. geometry
+    narrower than the spacing or the tip of an occluder poking between two samples (measured
+    against the full cast in tests/test_simulate.py: a few pixels in 10^5).
+    """
+    H, W = int(height), int(width)
+    T_scene_cam = raycaster.T_scene_world @ T_world_cam
+    t = T_scene_cam[:3, 3].astype(np.float32)
+    Rf = T_scene_cam[:3, :3].astype(np.float32)
+    xn, yn = raycaster._camera_grid(K, W, H)
+    z = np.empty((H, W), np.float32)
+    gid = np.empty((H, W), np.uint32)
+    pid = np.empty((H, W), np.uint32)
+    known = np.zeros((H, W), bool)
+
+    def cast_unknown(r0, c0, S):
+        """Cast the still unknown pixels of the lattice rows r0::S, columns c0::S."""
+        sub = known[r0::S, c0::S]
+        idx = np.flatnonzero(~sub)
+        if not len(idx):
+            return
+        v, u = np.divmod(idx, sub.shape[1])
+        v, u = v * S + r0, u * S + c0
+        rays = np.empty((len(v), 6), np.float32)
+        rays[:, :3] = t
+        x, y = xn[u], yn[v]
+        for i in range(3):
+            col = rays[:, 3 + i]
+            np.multiply(x, Rf[i, 0], out=col)
+            col += y * Rf[i, 1]
+            col += Rf[i, 2]
+        raw = raycaster._cast_raw(rays, nthreads)
+        flat = v * W + u
+        z.reshape(-1)[flat] = raw["t_hit"]
+        gid.reshape(-1)[flat] = raw["geometry_ids"]
+        pid.reshape(-1)[flat] = raw["primitive_ids"]
+        known.reshape(-1)[flat] = True
+
+    def fill(r0, c0, S, pairs):
+        """Fill unknown pixels of the lattice (r0::S, c0::S) halfway between known pairs on one triangle.
+
+        ``pairs``: ((dr_a, dc_a), (dr_b, dc_b)) offsets of the two neighbours, tried in order.
+        """
+        for (dra, dca), (drb, dcb) in pairs:
+            nr = len(range(r0, H - max(dra, drb, 0), S))
+            nc = len(range(c0, W - max(dca, dcb, 0), S))
+            if nr <= 0 or nc <= 0:
+                continue
+            d = np.s_[r0:r0 + S * nr:S, c0:c0 + S * nc:S]
+            A = np.s_[r0 + dra:r0 + dra + S * nr:S, c0 + dca:c0 + dca + S * nc:S]
+            B = np.s_[r0 + drb:r0 + drb + S * nr:S, c0 + dcb:c0 + dcb + S * nc:S]
+            ok = known[A] & known[B] & ~known[d] & (gid[A] == gid[B])
+            ok &= (pid[A] == pid[B]) | (gid[A] == INVALID_ID)  # one triangle, or two misses
+            with np.errstate(divide="ignore", invalid="ignore"):
+                zm = np.float32(2.0) / (np.float32(1.0) / z[A] + np.float32(1.0) / z[B])
+            np.copyto(z[d], zm, where=ok)
+            np.copyto(gid[d], gid[A], where=ok)
+            np.copyto(pid[d], pid[A], where=ok)
+            known[d] |= ok
+
+    S = 1 << int(levels)
+    cast_unknown(0, 0, S)
+    while S > 1:
+        s = S // 2  # fill the spacing-s lattice from the known spacing-S one
+        fill(0, s, S, [((0, -s), (0, s))])  # between row neighbours
+        fill(s, 0, S, [((-s, 0), (s, 0))])  # between column neighbours
+        fill(s, s, S, [((-s, -s), (s, s)), ((-s, s), (s, -s))])  # between diagonal ones
+        cast_unknown(0, s, S)
+        cast_unknown(s, 0, S)
+        fill(s, s, S, [((-s, 0), (s, 0)), ((0, -s), (0, s))])  # from the row / column pixels just known
+        cast_unknown(s, s, S)
+        S = s
+    return {"t_hit": z.reshape(-1), "geometry_ids": gid.reshape(-1), "primitive_ids": pid.reshape(-1),
+            "primitive_normals": raycaster.triangle_normals(gid.reshape(-1), pid.reshape(-1))}
+
+
+def render_views(raycaster, views, fields=None, nthreads=0, adaptive=False):
     """Render several pinhole views with ONE Open3D ray cast (e.g. the D415 depth imager and its colour camera).
 
     ``views``: sequence of (K, T_world_cam, width, height) as for ``render_view``. ``fields``: None
     (all of ``FIELDS``), one collection of field names for every view, or a list with one
-    collection (or None) per view. ``nthreads``: Embree threads (0: all cores). Returns a list of
-    ``render_view`` dicts, in order.
+    collection (or None) per view. ``nthreads``: Embree threads (0: all cores). ``adaptive``:
+    cast each view with ``_cast_view_adaptive`` (about 40 % of the rays; views asking for "uv"
+    are cast in full). Returns a list of ``render_view`` dicts, in order.
     """
     views = list(views)
     if not views:
@@ -324,6 +433,14 @@ def render_views(raycaster, views, fields=None, nthreads=0):
         if w <= 0 or h <= 0:
             raise RenderError(f"image size must be positive, got {w}x{h}")
         checked.append((K, T, w, h))
+    if adaptive and not any("uv" in f for f in per_view):
+        out = []
+        for (K, T, w, h), f in zip(checked, per_view):
+            raw = _cast_view_adaptive(raycaster, K, T, w, h, nthreads)
+            R = (raycaster.T_scene_world @ T)[:3, :3]
+            xn, yn = raycaster._camera_grid(K, w, h)
+            out.append(_view_outputs(raycaster, raw, R, xn, yn, K, T, w, h, f))
+        return out
     n = [w * h for _, _, w, h in checked]
     offs = np.concatenate([[0], np.cumsum(n)])
     rays = np.empty((int(offs[-1]), 6), np.float32)
@@ -336,7 +453,7 @@ def render_views(raycaster, views, fields=None, nthreads=0):
     return out
 
 
-def render_view(raycaster, K, T_world_cam, width, height, fields=None, nthreads=0):
+def render_view(raycaster, K, T_world_cam, width, height, fields=None, nthreads=0, adaptive=False):
     """Render one pinhole view of the scene.
 
     K (3, 3) intrinsics (pixel centres at integer coordinates, no skew), T_world_cam (4, 4) camera
@@ -348,8 +465,11 @@ def render_view(raycaster, K, T_world_cam, width, height, fields=None, nthreads=
     material int16 (H, W) (-1 on a miss); uv float32 (H, W, 2) barycentric coordinates within
     the hit triangle; geometry_id int32 (H, W) (-1 on a miss) and primitive_id; always K,
     T_world_cam and T_world_scene (float64) for the shader. ``nthreads``: Embree threads (0: all cores).
+    ``adaptive``: fill the pixels between cast samples on one triangle instead of casting them
+    (``_cast_view_adaptive``; not with "uv").
     """
-    return render_views(raycaster, [(K, T_world_cam, width, height)], fields=[fields], nthreads=nthreads)[0]
+    return render_views(raycaster, [(K, T_world_cam, width, height)], fields=[fields], nthreads=nthreads,
+                        adaptive=adaptive)[0]
 
 
 def look_at(eye, target, up):
