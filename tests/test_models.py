@@ -202,3 +202,25 @@ def test_signatures_and_build():
         Mo.check_signature(sig, loc)
     with pytest.raises(Mo.ModelMismatchError, match="unknown architecture"):
         Mo.build_model({"architecture": "resnet"})
+
+
+def test_flip_average_maps_mirrored_predictions_back_and_cancels_a_flipping_bias():
+    from mreg.models.localiser import flip_average
+
+    rng = np.random.default_rng(0)
+    img = np.zeros((3, 9, 14, 3), np.float32)
+    rc = np.stack([rng.integers(0, 9, 3), rng.integers(0, 14, 3)], 1)
+    img[np.arange(3), rc[:, 0], rc[:, 1]] = 1.0
+
+    def brightest(x):  # an exactly flip-equivariant "localiser": the bright pixel's (row, col)
+        flat = jnp.argmax(x[..., 0].reshape(x.shape[0], -1), axis=1)
+        return jnp.stack([flat // x.shape[2], flat % x.shape[2]], 1).astype(jnp.float32)
+
+    for tta in ("none", "h", "hv"):
+        np.testing.assert_allclose(flip_average(brightest, img, tta), rc, atol=1e-6)
+    biased = lambda x: brightest(x) + jnp.array([2.0, 3.0])  # a bias fixed in image axes flips with the image
+    np.testing.assert_allclose(flip_average(biased, img, "none"), rc + [2.0, 3.0], atol=1e-6)
+    np.testing.assert_allclose(flip_average(biased, img, "h"), rc + [2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(flip_average(biased, img, "hv"), rc, atol=1e-6)
+    with pytest.raises(ValueError, match="tta"):
+        flip_average(brightest, img, "rot90")

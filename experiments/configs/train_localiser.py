@@ -29,5 +29,6 @@ def get_config():
                   labels="auto")  # or "ground_truth": the centre of the true femur pixels (an oracle)
     c.augment = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2, saturation=0.3)
     c.eval = dict(checkpoint="models/localiser", which="best", source="simulate", data_dir="", sim_sessions=4,
-                  sim_poses=10, n_images=64, seed=12345)
+                  sim_poses=10, n_images=64, seed=12345,
+                  tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' predictions (2 / 4 passes)
     return c

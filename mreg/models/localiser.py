@@ -106,6 +106,34 @@ class Localiser(nn.Module):
         return centre, heat
 
 
+TTA_FLIPS = {"none": (), "h": ("h",), "hv": ("h", "v", "hv")}
+"""Test-time augmentation: the mirror images averaged with the image itself (``flip_average``)."""
+
+
+def flip_average(predict_rc, rgb, tta="hv"):
+    """ROI centre (B, 2) (row, col) in input pixels averaged over the image and its mirror images.
+
+    ``predict_rc`` maps (B, H, W, C) images to (B, 2) centres; ``tta`` a key of ``TTA_FLIPS``:
+    "h" adds the horizontal mirror (2 passes), "hv" also the vertical one and both (4 passes).
+    A mirrored image's prediction is mapped back (col -> W - 1 - col, row -> H - 1 - row; pixel
+    centres at integer coordinates) before the mean. The localiser is trained with both flips,
+    so each pass is an estimate of the same centre; a bias that flips with the image cancels.
+    """
+    if tta not in TTA_FLIPS:
+        raise ValueError(f"tta must be one of {sorted(TTA_FLIPS)}, got {tta!r}")
+    rgb = jnp.asarray(rgb)
+    H, W = rgb.shape[1:3]
+    preds = [jnp.asarray(predict_rc(rgb))]
+    for f in TTA_FLIPS[tta]:
+        x = rgb[:, ::-1] if "v" in f else rgb
+        x = x[:, :, ::-1] if "h" in f else x
+        p = jnp.asarray(predict_rc(x))
+        row = (H - 1) - p[:, 0] if "v" in f else p[:, 0]
+        col = (W - 1) - p[:, 1] if "h" in f else p[:, 1]
+        preds.append(jnp.stack([row, col], -1))
+    return jnp.mean(jnp.stack(preds), 0)
+
+
 def final_stride(pool_after=(0, 1)):
     """Input pixels per cell of the final feature map."""
     return math.prod(s for _, s in layer_geometry(pool_after))

@@ -224,7 +224,29 @@ def evaluate_cmd(cfg, out_dir, args):
     arrays = EVAL_DATA_HOOK(cfg, saved, out_dir)
     St.check_arrays(task, arrays, "evaluation data")
     bs = int(St.cfg_get(saved, "train.eval_batch_size", 16))
-    per = L.evaluate_arrays(task, St.make_eval_step(task), state, arrays, bs)
+    tta = str(St.cfg_get(cfg, "eval.tta", "none")) if task.kind == "localiser" else "none"
+    if tta == "none":
+        per = L.evaluate_arrays(task, St.make_eval_step(task), state, arrays, bs)
+    else:
+        per = {"loc_error_px": _tta_errors(task, state, arrays, bs, tta)}
     res = L.summarize_task(task, per, float(St.cfg_get(saved, "data.downscale", 1.0) or 1.0))
     res.update({"checkpoint": str(ckpt), "step": int(state.step), "task": task.kind})
+    if task.kind == "localiser":
+        res["tta"] = tta
     return res
+
+
+def _tta_errors(task, state, arrays, batch_size, tta):
+    """(N,) localisation errors (input pixels) of ``localiser.flip_average`` predictions."""
+    import jax
+
+    from mreg.models.localiser import flip_average
+    from mreg.train import steps as St
+
+    predict = St.make_predict(task)
+    one = jax.jit(lambda st, rgb, target: flip_average(lambda x: predict(st, {"rgb": x, "centre_rc": target}), rgb, tta))
+    err = []
+    for i in range(0, len(arrays["rgb"]), batch_size):
+        rgb, target = arrays["rgb"][i:i + batch_size], arrays["centre_rc"][i:i + batch_size]
+        err.append(np.linalg.norm(np.asarray(one(state, rgb, target)) - target, axis=1))
+    return np.concatenate(err)
