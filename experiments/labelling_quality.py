@@ -1,22 +1,27 @@
 """Quality of the automatic labels against the simulator's ground truth (paper section II-A).
 
-    python experiments/labelling_quality.py --out DIR [--sessions 10 --poses 20]
+    python experiments/labelling_quality.py --out DIR [--sessions 10 --poses 20] [--no-sweep] [--no-ceilings]
+        [--set labelling.KEY=VALUE ...]
 
 Renders sessions x poses frames (default 200) once, then labels every frame with the
 hand-eye calibration perturbed by increasing errors, with and without the ICP
 correction. The labeller's settings are the dataset config's ``labelling`` block (the ICP
-prior, the calibration's expected error, is each level's, not below the default); at the
-default calibration every frame is also labelled with the earlier fixed-gate test
-(``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending or clean-up) for a comparison
-on the same frames.
+prior, the calibration's expected error, is each level's, not below the default; ``--set``
+overrides config keys); at the default calibration every frame is also labelled with the
+earlier fixed-gate test (``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending, clean-up
+or colour refinement) for a comparison on the same frames, and the depth test's label is
+reported before and after the colour refinement (``refine_with_colour`` with the config's
+``colour_*`` keys, whether or not ``colour_refine`` is on), same frames, with the
+refinement's time per frame.
 
 Ceilings (default calibration, same frames): the same per-pixel test run against the femur
 model's exact surface at the frame's true pose (``label_from_mesh``: no probe-scan gaps, no
-alignment error, so what it misses is the depth noise's doing), both labellers again on
-the frame rendered without depth noise (same scene, pose and seed), and on that noise-free
-frame the pixels within 0.2 mm of the model (``GEOMETRIC_ORACLE``: how far the ground truth
-itself is a matter of geometry). Writes DIR/results.json, DIR/table.md and
-DIR/labelling_quality.png.
+alignment error, so what it misses is the depth noise's doing; also after the colour
+refinement), both labellers again on the frame rendered without depth noise (same scene,
+pose and seed), and on that noise-free frame the pixels within 0.2 mm of the model
+(``GEOMETRIC_ORACLE``: how far the ground truth itself is a matter of geometry). Writes
+DIR/results.json, DIR/table.md and DIR/labelling_quality.png. ``--no-sweep`` skips the
+calibration-error sweep, ``--no-ceilings`` the ceilings (quicker runs while iterating).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,14 +37,16 @@ import numpy as np
 ERRORS = [(0.0, 0.0), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0)]  # (deg, mm)
 GEOMETRIC_ORACLE = dict(outside_mm=0.2, inside_mm=0.2, min_normal_cos=0.0, smooth_px=1, noise_mm_at_500=0.0, detrend=False,
                         fill_outside_mm=None, min_component_px=0)
-PLAIN_TEST = dict(smooth_px=5, noise_mm_at_500=0.0, detrend=False, fill_outside_mm=None, min_component_px=0)
+PLAIN_TEST = dict(smooth_px=5, noise_mm_at_500=0.0, detrend=False, fill_outside_mm=None, min_component_px=0,
+                  colour_refine=False)
 
 
 def main():
     from tqdm import tqdm
 
     from mreg.config import load_config
-    from mreg.data.labelling import GATE_KEYS, LabellingError, auto_label, label_from_mesh, label_kwargs, mask_iou
+    from mreg.data.labelling import (COLOUR_KEYS, GATE_KEYS, LabellingError, auto_label, label_from_mesh, label_kwargs,
+                                     mask_iou, refine_with_colour)
     from mreg.data.make import session_plan
     from mreg.sim import capture, motion, scene, tracker
 
@@ -47,17 +55,23 @@ def main():
     ap.add_argument("--sessions", type=int, default=10)
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--no-sweep", action="store_true", help="skip the calibration-error sweep")
+    ap.add_argument("--no-ceilings", action="store_true", help="skip the ceilings")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. labelling.smooth_px=5")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = load_config(Path(__file__).parent / "configs" / "dataset.py", [f"seed={args.seed}"])
+    cfg = load_config(Path(__file__).parent / "configs" / "dataset.py", [f"seed={args.seed}", *args.set])
     lab = {k: v for k, v in label_kwargs(cfg.labelling).items() if k != "icp"}
+    # the colour refinement's keywords (refine_with_colour's names), applied to the depth-only label
+    colour = {k[len("colour_"):]: lab[k] for k in COLOUR_KEYS[1:] if k in lab}
+    depth_only_iou, refined_iou, refine_s = [], [], []
     iou = {(e, icp): [] for e in range(len(ERRORS)) for icp in (False, True)}
     failures = {k: 0 for k in iou}
     default_iou, plain_iou = [], []
     gates = {k: lab[k] for k in GATE_KEYS if k in lab}
-    ceiling = {"model_true_pose": [], "noise_free_depth": [], "noise_free_model_true_pose": [],
-               "noise_free_geometric_oracle": []}
+    ceiling = {"model_true_pose": [], "model_true_pose_colour_refined": [], "noise_free_depth": [],
+               "noise_free_model_true_pose": [], "noise_free_geometric_oracle": []}
     bar = tqdm(total=args.sessions * args.poses, desc="labelling quality", unit="frame")
     for s in range(args.sessions):
         flexion, exposure = session_plan(cfg, s)
@@ -80,19 +94,35 @@ def main():
             gt = f["label"] == 1
             f_clean = capture.capture_frame(b_clean, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]),
                                             raycaster=rc)
-            for name, fr, g in (("model_true_pose", f, gates), ("noise_free_model_true_pose", f_clean, gates),
-                                ("noise_free_geometric_oracle", f_clean, GEOMETRIC_ORACLE)):
+            try:  # the depth test's label and the colour refinement of it, same frame
+                m = auto_label(f, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated,
+                               **dict(lab, colour_refine=False)).mask
+                t0 = time.perf_counter()
+                m_colour = refine_with_colour(f["rgb"], f["valid"], m, **colour)
+                refine_s.append(time.perf_counter() - t0)
+                depth_only_iou.append(mask_iou(m, gt, f["valid"]))
+                refined_iou.append(mask_iou(m_colour, gt, f["valid"]))
+            except LabellingError:
+                pass
+            for name, fr, g in (() if args.no_ceilings else
+                                (("model_true_pose", f, gates), ("noise_free_model_true_pose", f_clean, gates),
+                                 ("noise_free_geometric_oracle", f_clean, GEOMETRIC_ORACLE))):
                 m = label_from_mesh(fr["xyz"], fr["valid"], fem.vertices, fem.triangles, fr["T_cam_femur"],
                                     float(lab["label_distance_mm"]), **g)
                 ceiling[name].append(mask_iou(m, fr["label"] == 1, fr["valid"]))
-            for out_list, kw, fr in ((default_iou, lab, f), (plain_iou, dict(lab, **PLAIN_TEST), f),
-                                     (ceiling["noise_free_depth"], lab, f_clean)):
+                if name == "model_true_pose":
+                    m_colour = refine_with_colour(fr["rgb"], fr["valid"], m, **colour)
+                    ceiling["model_true_pose_colour_refined"].append(mask_iou(m_colour, fr["label"] == 1, fr["valid"]))
+            runs = [(default_iou, lab, f), (plain_iou, dict(lab, **PLAIN_TEST), f)]
+            if not args.no_ceilings:
+                runs.append((ceiling["noise_free_depth"], lab, f_clean))
+            for out_list, kw, fr in runs:
                 try:
                     out_list.append(mask_iou(auto_label(fr, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated, **kw).mask,
                                              fr["label"] == 1, fr["valid"]))
                 except LabellingError:
                     pass
-            for e, T_cal in enumerate(calibs):
+            for e, T_cal in enumerate([] if args.no_sweep else calibs):
                 for icp in (False, True):
                     try:
                         # the lab knows its calibration's expected error: the ICP prior is the level's (not below the default)
@@ -105,8 +135,9 @@ def main():
                         iou[(e, icp)].append(0.0)
             bar.update(1)
     bar.close()
+    ceiling = {k: v for k, v in ceiling.items() if v}
     rows = []
-    for e, (deg, mm) in enumerate(ERRORS):
+    for e, (deg, mm) in enumerate([] if args.no_sweep else ERRORS):
         rows.append({"calib_rot_err_deg": deg, "calib_trans_err_mm": mm,
                      "iou_without_icp": float(np.mean(iou[(e, False)])), "iou_with_icp": float(np.mean(iou[(e, True)])),
                      "failures_without_icp": failures[(e, False)], "failures_with_icp": failures[(e, True)]})
@@ -118,24 +149,38 @@ def main():
            "plain_test_iou_mean_default_calibration": float(np.mean(plain_iou)),
            "plain_test_iou_sd_default_calibration": float(np.std(plain_iou, ddof=1)),
            "per_frame_iou_default_calibration": [float(x) for x in default_iou],
+           "colour_refinement": _paired(depth_only_iou, refined_iou, refine_s, colour),
            "ceilings": {k: {"iou_mean": float(np.mean(v)), "iou_sd": float(np.std(v, ddof=1)), "n_frames": len(v)}
                         for k, v in ceiling.items()},
            "by_calibration_error": rows}
     (out / "results.json").write_text(json.dumps(res, indent=2))
-    lines = ["| calibration error | IoU without ICP | IoU with ICP |", "|---|---|---|"]
-    lines += [f"| {r['calib_rot_err_deg']}° / {r['calib_trans_err_mm']} mm | {r['iou_without_icp']:.3f} | {r['iou_with_icp']:.3f} |" for r in rows]
-    lines += ["", f"default calibration ({res['default_calibration_error'][0]}° / {res['default_calibration_error'][1]} mm), "
+    cr = res["colour_refinement"]
+    lines = [f"default calibration, {cr['n_frames']} frames (same frames): depth test only "
+             f"{cr['depth_only_iou_mean']:.3f} ± {cr['depth_only_iou_sd']:.3f}, after the colour refinement "
+             f"{cr['refined_iou_mean']:.3f} ± {cr['refined_iou_sd']:.3f} (paired gain {cr['gain_mean']:+.3f} ± "
+             f"{cr['gain_sd']:.3f}; better in {cr['n_better']}, worse in {cr['n_worse']} frames by > 0.001); "
+             f"refinement {1e3 * cr['refine_s_mean']:.0f} ms per frame", ""]
+    if rows:
+        lines += ["| calibration error | IoU without ICP | IoU with ICP |", "|---|---|---|"]
+        lines += [f"| {r['calib_rot_err_deg']}° / {r['calib_trans_err_mm']} mm | {r['iou_without_icp']:.3f} | {r['iou_with_icp']:.3f} |"
+                  for r in rows]
+        lines += [""]
+    lines += [f"default calibration ({res['default_calibration_error'][0]}° / {res['default_calibration_error'][1]} mm), "
               f"{res['n_frames']} frames: IoU {res['auto_label_iou_mean_default_calibration']:.3f} ± "
               f"{res['auto_label_iou_sd_default_calibration']:.3f}; earlier fixed-gate test on the same frames "
               f"{res['plain_test_iou_mean_default_calibration']:.3f} ± {res['plain_test_iou_sd_default_calibration']:.3f}",
               "", "| ceiling (default calibration, same frames) | IoU |", "|---|---|",
               f"| the labeller, as above | {res['auto_label_iou_mean_default_calibration']:.3f} |"]
     names = {"model_true_pose": "same test against the femur model at its true pose",
+             "model_true_pose_colour_refined": "the same, after the colour refinement",
              "noise_free_depth": "the labeller on noise-free depth",
              "noise_free_model_true_pose": "femur model at its true pose, noise-free depth",
              "noise_free_geometric_oracle": "noise-free depth, pixels within 0.2 mm of the true model"}
     lines += [f"| {names[k]} | {v['iou_mean']:.3f} ± {v['iou_sd']:.3f} |" for k, v in res["ceilings"].items()]
     (out / "table.md").write_text("\n".join(lines) + "\n")
+    if not rows:
+        print(json.dumps(res, indent=2))
+        return
     import matplotlib
 
     matplotlib.use("Agg")
@@ -153,6 +198,19 @@ def main():
     plt.tight_layout()
     plt.savefig(out / "labelling_quality.png", dpi=120)
     print(json.dumps(res, indent=2))
+
+
+def _paired(depth_only, refined, seconds, colour):
+    """Summary (dict) of per-frame IoUs before / after the colour refinement on the same frames."""
+    a, b = np.asarray(depth_only, float), np.asarray(refined, float)
+    sd = lambda x: float(np.std(x, ddof=1)) if len(x) > 1 else float("nan")  # noqa: E731
+    return {"n_frames": len(a), "settings": colour,
+            "depth_only_iou_mean": float(np.mean(a)), "depth_only_iou_sd": sd(a),
+            "refined_iou_mean": float(np.mean(b)), "refined_iou_sd": sd(b),
+            "gain_mean": float(np.mean(b - a)), "gain_sd": sd(b - a),
+            "n_better": int(np.sum(b > a + 1e-3)), "n_worse": int(np.sum(b < a - 1e-3)),
+            "refine_s_mean": float(np.mean(seconds)), "refine_s_max": float(np.max(seconds)),
+            "per_frame_depth_only_iou": [float(x) for x in a], "per_frame_refined_iou": [float(x) for x in b]}
 
 
 if __name__ == "__main__":

@@ -174,3 +174,90 @@ def test_refine_alignment_is_not_pulled_onto_the_wound_wall_of_a_small_incision(
     T_plain, _, _ = refine_alignment(P_c, xyz, valid, prior_rot_deg=None, min_normal_cos=0.0, behind_mm=None)
     assert _alignment_error(P, P_c, T) < 0.3
     assert _alignment_error(P, P_c, T_plain) > 0.8
+
+
+def _two_colour_scene(shift_px=(-2, 1), H=80, W=100, seed=0):
+    """A bone-coloured disc on red tissue, each with a brightness texture and shading (a factor on all
+    channels) and sensor noise; the true disc (H, W) bool and a depth label displaced by ``shift_px``
+    (rows, columns)."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    truth = (u - 50) ** 2 + (v - 40) ** 2 < 25**2
+    shade = (0.6 + 0.4 * u / W) * (1.0 + 0.15 * rng.standard_normal((H, W)))
+    albedo = np.where(truth[..., None], [215.0, 195.0, 145.0], [190.0, 75.0, 65.0])
+    rgb = np.clip(albedo * shade[..., None] + 2.0 * rng.standard_normal((H, W, 3)), 0, 255).astype(np.uint8)
+    depth_label = np.roll(truth, shift_px, axis=(0, 1))
+    return rgb, truth, depth_label
+
+
+def test_colour_refinement_snaps_a_displaced_depth_label_onto_the_colour_edge():
+    from mreg.data.labelling import refine_with_colour
+
+    rgb, truth, depth_label = _two_colour_scene()
+    valid = np.ones_like(truth)
+    refined = refine_with_colour(rgb, valid, depth_label, band_px=3)  # the label is 2.2 px off
+    assert mask_iou(depth_label, truth) < 0.9
+    assert mask_iou(refined, truth) > 0.98
+    # only a band of band_px pixels about the depth label's edge may change
+    from scipy import ndimage
+
+    near_edge = ndimage.binary_dilation(depth_label, iterations=3) & ~ndimage.binary_erosion(depth_label, iterations=3)
+    assert not (refined ^ depth_label)[~near_edge].any()
+
+
+def test_colour_refinement_keeps_a_label_already_on_the_colour_edge():
+    from mreg.data.labelling import refine_with_colour
+
+    rgb, truth, _ = _two_colour_scene()
+    refined = refine_with_colour(rgb, np.ones_like(truth), truth)
+    assert (refined ^ truth).sum() <= 0.01 * truth.sum()
+
+
+def test_colour_refinement_never_labels_pixels_without_valid_depth():
+    from mreg.data.labelling import refine_with_colour
+
+    rgb, truth, depth_label = _two_colour_scene()
+    rng = np.random.default_rng(1)
+    valid = rng.uniform(size=truth.shape) > 0.2
+    valid[30:50, 60:80] = False  # a hole across the edge
+    refined = refine_with_colour(rgb, valid, depth_label)
+    assert not (refined & ~valid).any()
+    assert mask_iou(refined, truth, valid) > mask_iou(depth_label, truth, valid) + 0.05
+    assert not refine_with_colour(rgb, valid, np.zeros_like(truth)).any()
+
+
+def _incision_frame():
+    """_incision_scene as a frame record (identity tracker readings and calibration) with an RGB
+    image: bone colour in the incision's window, tissue red around it."""
+    xyz, valid, P = _incision_scene(lift_mm=20.0)
+    rr = np.hypot(xyz[..., 0], xyz[..., 1])
+    rgb = np.where((rr < 12.0)[..., None], [215, 195, 145], [190, 75, 65]).astype(np.uint8)
+    frame = {"xyz": xyz, "valid": valid, "rgb": rgb, "T_tracker_camMarker": np.eye(4), "T_tracker_femurMarker": np.eye(4)}
+    return frame, P
+
+
+def test_auto_label_without_colour_refinement_is_the_depth_test():
+    from mreg.data.labelling import auto_label, refine_alignment, refine_with_colour, surface_normals
+
+    frame, P = _incision_frame()
+    off = auto_label(frame, P, np.eye(4), colour_refine=False)
+    T, _, _ = refine_alignment(P, frame["xyz"], frame["valid"])
+    P_aligned = P @ T[:3, :3].T + T[:3, 3]
+    depth_only = label_from_surface(frame["xyz"], frame["valid"], P_aligned, 3.0, surface_normals=surface_normals(P_aligned),
+                                    outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.7, smooth_px=7, noise_mm_at_500=0.45,
+                                    detrend=True, fill_outside_mm=2.5, min_component_px=50)
+    np.testing.assert_array_equal(off.mask, depth_only)
+    np.testing.assert_array_equal(auto_label(frame, P, np.eye(4)).mask, depth_only)  # off by default
+    on = auto_label(frame, P, np.eye(4), colour_refine=True, colour_band_px=2)
+    np.testing.assert_array_equal(on.mask, refine_with_colour(frame["rgb"], frame["valid"], depth_only, band_px=2))
+    assert on.n_labelled == int(on.mask.sum())
+
+
+def test_label_kwargs_passes_the_colour_keys():
+    from mreg.data.labelling import COLOUR_KEYS, label_kwargs
+
+    cfg = {"colour_refine": True, "colour_band_px": 2, "colour_prior_per_px": 3.0, "colour_edge_weight": 5.0,
+           "colour_edge_beta": 2.0, "min_valid_fraction": 0.05}
+    kw = label_kwargs(cfg)
+    assert set(kw) == set(COLOUR_KEYS)
+    assert kw["colour_band_px"] == 2

@@ -10,6 +10,8 @@
    probe surface, on it within a range-dependent gate (depth noise grows with z^2),
    with a point-map normal that agrees with the surface's, are labelled femur; the
    mask is cleaned (specks dropped, the noise's holes inside the bone filled).
+4. Optionally (``colour_refine``) the label's edge is moved, within a few pixels, onto the
+   edges of the frame's colour image (``refine_with_colour``: a graph cut).
 
 NumPy/Open3D at the edge of the data pipeline (not jitted).
 """
@@ -298,6 +300,112 @@ def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=No
     return clean_mask(mask.reshape(H, W), min_component_px=min_component_px, fill=fill)
 
 
+def colour_edge_features(rgb, offset=8.0):
+    """(H, W, 3) float32 features of an RGB image (H, W, 3) uint8 for colour edges.
+
+    100 ln((R + offset) / (G + offset)), 100 ln((B + offset) / (G + offset)) and the mean level
+    mean(R, G, B) + offset (8-bit levels): the log-chromaticity does not change under a common
+    factor on all channels (shading, the albedo's brightness texture), so material boundaries
+    stand out against the texture; ``offset`` tames the dark pixels' noise.
+    """
+    c = np.asarray(rgb, np.float32) + np.float32(offset)
+    g = c[..., 1]
+    return np.stack([100.0 * np.log(c[..., 0] / g), 100.0 * np.log(c[..., 2] / g), c.mean(-1)], -1).astype(np.float32)
+
+
+def _min_cut(n, ei, ej, w, cost_bg, cost_fg, scale=1000.0):
+    """Binary labelling (n,) bool (True: foreground) of least energy by max-flow / min-cut (scipy).
+
+    Energy: sum of ``cost_bg`` (n,) over background nodes, ``cost_fg`` (n,) over foreground nodes,
+    and ``w`` (E,) over the pairs (ei, ej) labelled differently. Costs are >= 0, rounded to 1 / scale.
+    """
+    from scipy import sparse
+    from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+
+    S, T = n, n + 1
+    rows = np.concatenate([ei, ej, np.full(n, S), np.arange(n)])
+    cols = np.concatenate([ej, ei, np.arange(n), np.full(n, T)])
+    cap = np.round(np.concatenate([w, w, cost_bg, cost_fg]) * scale).astype(np.int32)
+    keep = cap > 0
+    C = sparse.csr_array((cap[keep], (rows[keep], cols[keep])), shape=(n + 2, n + 2))
+    C.sum_duplicates()
+    residual = (C - maximum_flow(C, S, T).flow).tocsr()
+    residual.data = (residual.data > 0).astype(np.int32)
+    residual.eliminate_zeros()
+    fg = np.zeros(n + 2, bool)
+    fg[breadth_first_order(residual, S, directed=True, return_predecessors=False)] = True  # source side of the cut
+    return fg[:n]
+
+
+_NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))  # 8-connectivity, each pair once
+
+
+def refine_with_colour(rgb, valid, mask, *, band_px=3, prior_per_px=4.0, edge_weight=10.0, edge_beta=4.0):
+    """Move the edge of a depth label (H, W) bool onto the colour image's edges; (H, W) bool, within ``valid``.
+
+    Only a band of ``band_px`` pixels either side of the label's edge is relabelled (the depth
+    test's window blurs the edge by about that much); pixels deeper inside stay femur, farther
+    outside stay not. In the band a graph cut (8-connected) minimises
+      sum_i prior_per_px * |sdf_i| [label_i differs from the depth label]
+      + sum_ij edge_weight / |i - j| * exp(-edge_beta * |f_i - f_j|^2 / (2 <|f_i - f_j|^2>)) [label_i != label_j]
+    with sdf the signed distance (px) to the depth label's edge and f ``colour_edge_features``
+    (<.> the mean over the band's pairs): the cut prefers a colour edge near the depth edge. The
+    colours of pixels without valid depth shape the edges, but those pixels are never labelled.
+    ``rgb`` (H, W, 3) uint8 must be pixel-aligned with ``mask``.
+    """
+    import cv2
+
+    mask = np.asarray(mask, bool)
+    valid = np.asarray(valid, bool)
+    if band_px < 1 or not mask.any():
+        return mask & valid
+    H, W = mask.shape
+    rows, cols = np.nonzero(mask)
+    r0, r1 = max(rows.min() - band_px - 1, 0), min(rows.max() + band_px + 2, H)
+    c0, c1 = max(cols.min() - band_px - 1, 0), min(cols.max() + band_px + 2, W)
+    m = mask[r0:r1, c0:c1].astype(np.uint8)
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band_px + 1, 2 * band_px + 1))
+    sure_fg = cv2.erode(m, disk) > 0
+    band = (cv2.dilate(m, disk) > 0) & ~sure_fg
+    node = np.flatnonzero(band)
+    if node.size == 0:
+        return mask & valid
+    h, w = m.shape
+    index = np.full(h * w, -1, np.int64)
+    index[node] = np.arange(node.size)
+    index = index.reshape(h, w)
+    inside, outside = cv2.distanceTransform(m, cv2.DIST_L2, 5), cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+    sdf = np.where(m > 0, inside - 0.5, 0.5 - outside)  # px, > 0 inside the depth label
+    u = prior_per_px * sdf.reshape(-1)[node]  # > 0: the depth label says femur
+    cost_bg, cost_fg = np.maximum(u, 0.0), np.maximum(-u, 0.0)
+    f = colour_edge_features(rgb[r0:r1, c0:c1])
+    pairs = []
+    for dy, dx in _NEIGHBOURS:
+        a = (slice(0, h - dy), slice(max(0, -dx), w - max(0, dx)))
+        b = (slice(dy, h), slice(max(0, dx), w - max(0, -dx)))
+        d2 = np.sum((f[a] - f[b]) ** 2, -1)
+        pairs.append((index[a], index[b], sure_fg[a], sure_fg[b], d2, np.hypot(dy, dx)))
+    d2_band = np.concatenate([d2[(ia >= 0) | (ib >= 0)] for ia, ib, _, _, d2, _ in pairs])
+    beta = edge_beta / (2.0 * max(float(d2_band.mean()), 1e-6))
+    ei, ej, we = [], [], []
+    for ia, ib, fa, fb, d2, dist in pairs:
+        wt = edge_weight / dist * np.exp(-beta * d2)
+        both = (ia >= 0) & (ib >= 0)
+        ei.append(ia[both])
+        ej.append(ib[both])
+        we.append(wt[both])
+        for i_node, other_node, other_fg in ((ia, ib, fb), (ib, ia, fa)):  # a band pixel next to a fixed one
+            edge = (i_node >= 0) & (other_node < 0)
+            np.add.at(cost_bg, i_node[edge & other_fg], wt[edge & other_fg])  # fixed femur neighbour
+            np.add.at(cost_fg, i_node[edge & ~other_fg], wt[edge & ~other_fg])  # fixed non-femur neighbour
+    fg = _min_cut(node.size, np.concatenate(ei), np.concatenate(ej), np.concatenate(we), cost_bg, cost_fg)
+    crop = sure_fg.reshape(-1).copy()
+    crop[node[fg]] = True
+    out = np.zeros_like(mask)
+    out[r0:r1, c0:c1] = crop.reshape(h, w)
+    return out & valid
+
+
 def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
     """Unit normals (N, 3) of a digitised surface (local PCA, Open3D), oriented to the camera."""
     import open3d as o3d
@@ -311,7 +419,9 @@ def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
 def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distance_mm=3.0, outside_mm=0.5,
                inside_mm=3.0, min_normal_cos=0.7, max_dist_mm=(5.0, 3.0, 1.5), min_fitness=0.1, smooth_px=7,
                noise_mm_at_500=0.45, noise_k=1.0, detrend=True, fill_outside_mm=2.5, min_component_px=50,
-               prior_rot_deg=0.5, prior_trans_mm=1.0, icp_noise_mm=4.0, icp_min_normal_cos=0.9, icp_behind_mm=1.5):
+               prior_rot_deg=0.5, prior_trans_mm=1.0, icp_noise_mm=4.0, icp_min_normal_cos=0.9, icp_behind_mm=1.5,
+               colour_refine=False, colour_band_px=3, colour_prior_per_px=4.0, colour_edge_weight=10.0,
+               colour_edge_beta=4.0):
     """Label the femur pixels of one frame record. Returns LabelResult.
 
     ``T_camMarker_cam`` is the hand-eye calibration as the bench knows it (with its
@@ -320,6 +430,8 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     the alignment's residual scale and normal gate, ``icp_behind_mm`` its kernel behind the depth
     surface (``refine_alignment``).
     The per-pixel test and its keys are ``label_from_surface``'s (data_specs/dataset.md).
+    ``colour_refine`` then moves the label's edge onto the frame's colour edges (``refine_with_colour``
+    with ``band_px``, ``prior_per_px``, ``edge_weight``, ``edge_beta`` = the ``colour_*`` keys).
     Raises LabellingError for a frame without usable depth near the femur.
     """
     xyz, valid = frame["xyz"], frame["valid"]
@@ -338,6 +450,9 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
                               outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
                               smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
                               fill_outside_mm=fill_outside_mm, min_component_px=min_component_px)
+    if colour_refine and mask.any():
+        mask = refine_with_colour(frame["rgb"], valid, mask, band_px=colour_band_px, prior_per_px=colour_prior_per_px,
+                                  edge_weight=colour_edge_weight, edge_beta=colour_edge_beta)
     if not mask.any():
         raise LabellingError("no depth pixel lies on the probed femur surface (femur not in view?)", reason="empty_label")
     return LabelResult(mask=mask, T_correction=T, fitness=fitness, rmse_mm=rmse, n_labelled=int(mask.sum()))
@@ -345,8 +460,10 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
 
 GATE_KEYS = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500", "noise_k", "detrend",
              "fill_outside_mm", "min_component_px")  # the per-pixel test's keywords (label_from_surface / label_from_mesh)
+COLOUR_KEYS = ("colour_refine", "colour_band_px", "colour_prior_per_px", "colour_edge_weight",
+               "colour_edge_beta")  # the colour refinement's keywords (refine_with_colour without the prefix)
 LABEL_KEYS = ("icp", "label_distance_mm", *GATE_KEYS, "prior_rot_deg", "prior_trans_mm", "icp_noise_mm",
-              "icp_min_normal_cos", "icp_behind_mm")
+              "icp_min_normal_cos", "icp_behind_mm", *COLOUR_KEYS)
 
 
 def label_kwargs(cfg_labelling):
