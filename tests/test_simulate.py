@@ -213,3 +213,32 @@ def test_capture_frame_is_deterministic_with_its_colour_worker_thread():
     for k in ("rgb", "xyz", "valid", "label", "T_tracker_camMarker"):
         np.testing.assert_array_equal(a[k], c[k], err_msg=k)
     assert 0.2 < a["valid"].mean() < 0.95
+
+
+def test_colour_process_gives_the_same_frame_as_the_colour_thread():
+    """camera.colour_worker='process' renders + shades the colour camera in a child: identical frames."""
+    import dataclasses
+
+    cfg = load_config(CFG, ["tracker.probe_points=200", "camera.colour_worker=process"])
+    bp = capture.make_bench(cfg, 0)
+    assert bp.colour_worker == "process"
+    bt = dataclasses.replace(bp, colour_worker="thread")
+    spec = protocol_frames(bp, load_config(CFG, ["static.n_poses=1", "static.frames_per_pose=1"]))[0]
+    T_world_femur = np.eye(4)
+    T_world_femur[:3, 3] = [3.0, -2.0, 1.0]  # a posed scene: the child must pose its copy the same way
+    rc = capture.raycaster_for(bp, T_world_femur)
+    fp, ft = (capture.capture_frame(b, spec["T_world_cam"], T_world_femur, rng=np.random.default_rng(5), raycaster=rc,
+                                    shade_seed=5) for b in (bp, bt))
+    for k in ft:
+        np.testing.assert_array_equal(np.asarray(fp[k]), np.asarray(ft[k]), err_msg=k)
+    cp = capture._colour_process(bp)
+    cp.close()
+    with pytest.raises(Exception, match="not running"):
+        cp.submit(np.eye(4), bp.cam.K_colour, spec["T_world_cam"], 0, True)
+    capture._COLOUR_PROCESSES.pop(bp, None)
+
+
+def test_bad_camera_worker_and_cast_settings_are_refused():
+    for key in ("camera.colour_worker=fork", "camera.cast=fast"):
+        with pytest.raises(ValueError, match=key.split("=")[0]):
+            capture.make_bench(load_config(CFG, [key, "tracker.probe_points=100"]), 0)

@@ -9,8 +9,10 @@ re-sampled onto the colour pixels, as ``rs.align(rs.stream.color)`` gives it.
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import dataclasses
+import weakref
 
 import cv2
 import numpy as np
@@ -47,6 +49,7 @@ class Bench:
     femur_marker: trk.Marker
     align: str  # "resample" | "rs_align"
     adaptive_cast: bool = True  # render.render_view(adaptive=...): fill pixels between samples on one triangle
+    colour_worker: str = "thread"  # "thread" | "process": where the colour camera is rendered and shaded
 
 
 def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
@@ -87,7 +90,14 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  T_femurMarker_femur=T_femurMarker_femur, probe_points_femurMarker=P_f, tracker_model=model,
                  camera_marker=trk.default_camera_marker(), femur_marker=trk.default_femur_marker(),
                  align=str(cfg.camera.get("align", "resample")),
-                 adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")))
+                 adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")),
+                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")))
+
+
+def _colour_worker_mode(mode):
+    if mode not in ("thread", "process"):
+        raise ValueError(f"camera.colour_worker must be 'thread' or 'process', got {mode!r}")
+    return str(mode)
 
 
 def _cast_mode(cast):
@@ -250,46 +260,103 @@ def _wait_all(jobs):
     concurrent.futures.wait(inner)
 
 
+_COLOUR_PROCESSES = weakref.WeakKeyDictionary()  # bench -> its ColourProcess ("process" benches)
+
+
+def _colour_process(bench):
+    """The bench's colour child process (started on first use, stopped with the bench or at exit)."""
+    from mreg.sim.colour_process import ColourProcess
+
+    cp = _COLOUR_PROCESSES.get(bench)
+    if cp is None:
+        cp = ColourProcess(bench.parts, bench.cam.colour.width, bench.cam.colour.height)
+        _COLOUR_PROCESSES[bench] = cp
+        if len(_COLOUR_PROCESSES) == 1:
+            atexit.register(_close_colour_processes)
+    return cp
+
+
+def _close_colour_processes():
+    for cp in list(_COLOUR_PROCESSES.values()):
+        cp.close()
+    _COLOUR_PROCESSES.clear()
+
+
+def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusion_thread=True):
+    """The depth imager's view, its D415 measurement and validity (stereo occlusion included).
+
+    The occlusion queries (ray casts for ``occlusion_candidates`` only) run on a worker thread
+    while this thread applies the D415 model (``occlusion_thread=False``: here, first);
+    ``nthreads`` Embree threads per cast (0: all cores). Returns (depth view, depth_meas, valid_d).
+    """
+    cam = bench.cam
+    T_world_depth = T_world_cam @ cam.T_colour_depth
+    dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
+                     adaptive=bench.adaptive_cast, nthreads=nthreads)
+    light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
+    if not occlusion_thread:
+        job = concurrent.futures.Future()
+        job.set_result(occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads))
+    else:
+        job = _worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
+    try:
+        depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
+                                                    bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
+    finally:
+        concurrent.futures.wait([job])
+    valid_d &= ~job.result()
+    return dv, np.where(valid_d, depth_meas, np.float32(0.0)), valid_d
+
+
+def _colour_point_map(bench, cv, dv, depth_meas, valid_d):
+    cam = bench.cam
+    if bench.align == "rs_align":
+        aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
+        return d415cam.colour_point_map(aligned, cam), valid
+    return _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
+
+
 def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, raycaster=None,
                   T_world_femur_tracker=None, shade_seed=0):
     """Render one frame record (dict, data_specs/frame_record.md) of the bench.
 
     ``T_world_cam`` pose of the colour camera (the frame's camera); ``T_world_femur`` the
     femur's true pose; ``T_world_femur_tracker`` the femur pose at the tracker's sampling
-    time (defaults to T_world_femur: synchronised clocks).
+    time (defaults to T_world_femur: synchronised clocks). ``raycaster``: the bench's scene
+    posed (``raycaster_for``; a "process" bench's colour child renders ``bench.parts`` with
+    the raycaster's pose).
     """
     cam = bench.cam
     T_world_cam = np.asarray(T_world_cam, np.float64)
     T_world_femur = np.asarray(T_world_femur, np.float64)
     rc = raycaster if raycaster is not None else raycaster_for(bench, T_world_femur)
-    # Independent stages run on worker threads (Embree, NumPy and OpenCV release the GIL): the
-    # colour camera's view from the start, then its shading; the stereo occlusion queries once the
-    # depth imager is rendered, while this thread applies the D415 model and then re-samples.
-    # Results do not depend on the timing (each stage is deterministic; only capture_depth draws
-    # from ``rng``). Every cast may use all cores (Embree's default): on the 2-core machine that
-    # is 0.39-0.41 s per 1280x720 frame against 0.58-0.61 s with one Embree thread per cast.
-    jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast)]
-    try:
-        T_world_depth = T_world_cam @ cam.T_colour_depth
-        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
-                         adaptive=bench.adaptive_cast)
-        light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
-        # stereo occlusion computed here (ray casts for candidate pixels only) rather than by
-        # capture_depth's visible_fn over every pixel: the same mask, a fraction of the casts
-        jobs.append(_worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam))
-        depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
-                                                    bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
-        (cv, shade_job), occluded = (j.result() for j in jobs)
-        valid_d &= ~occluded
-        depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
-        if bench.align == "rs_align":
-            aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
-            xyz = d415cam.colour_point_map(aligned, cam)
-        else:
-            xyz, valid = _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
-    finally:  # never leave a worker running past this frame (e.g. on an error here)
-        _wait_all(jobs)
-    rgb = shade_job.result()
+    # The colour camera's branch (render, then shade) runs beside the depth imager's (render,
+    # D415 model with the occlusion queries on a worker thread), on a worker thread or, for a
+    # "process" bench, in a child process (colour_process.py: threads share the interpreter
+    # lock). Results do not depend on which or on the timing (each stage is deterministic;
+    # only the depth branch draws from ``rng``). Every cast may use all cores (Embree's default).
+    if bench.colour_worker == "process":
+        # one core per branch: one Embree thread per cast and no worker thread here (measured on
+        # the 2-core machine: 0.25-0.28 s per 1280x720 frame, against 0.29-0.32 s with all cores
+        # per cast and the occlusion queries on a thread)
+        cp = _colour_process(bench)
+        cp.submit(rc.T_world_scene, cam.K_colour, T_world_cam, int(shade_seed), bench.adaptive_cast, nthreads=1)
+        try:
+            dv, depth_meas, valid_d = _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=1,
+                                                    occlusion_thread=False)
+        finally:  # collect the child's answer even on an error here (keeps the pipe in step)
+            cv = cp.result()
+        rgb = cv["rgb"]
+        xyz, valid = _colour_point_map(bench, cv, dv, depth_meas, valid_d)
+    else:
+        jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast)]
+        try:
+            dv, depth_meas, valid_d = _depth_branch(bench, rc, T_world_cam, timestamp_s, rng)
+            cv, shade_job = jobs[0].result()
+            xyz, valid = _colour_point_map(bench, cv, dv, depth_meas, valid_d)
+        finally:  # never leave a worker running past this frame (e.g. on an error here)
+            _wait_all(jobs)
+        rgb = shade_job.result()
     T_tc, T_tf = _measure_markers(bench, T_world_cam, T_world_femur if T_world_femur_tracker is None else T_world_femur_tracker, rng)
     T_cam_world = np.linalg.inv(T_world_cam)
     knee = bench.knee

@@ -16,6 +16,8 @@ def sim_config():
     c.camera.noise = True  # D415 noise model on (its defaults are part of the contract)
     c.camera.device_seed = 415  # one physical D415: fixes its distortion (bias) field
     c.camera.align = "resample"  # "resample" (exact with noise off) | "rs_align" (librealsense's splat)
+    c.camera.colour_worker = "thread"  # "process": colour camera rendered + shaded in a child process (lower latency
+    #                                     for many frames of one bench; colour_process.py)
     c.camera.cast = "adaptive"  # "adaptive" (rays for ~45 % of the pixels, the rest filled on one triangle) | "exact"
 
     c.knee = ml_collections.ConfigDict()

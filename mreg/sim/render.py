@@ -115,13 +115,16 @@ class SceneRaycaster:
         other.T_scene_world = _inv(other.T_world_scene)
         return other
 
-    def triangle_normals(self, geometry_ids, primitive_ids):
-        """(N, 3) float32 unit normals of the triangles hit (raw uint32 Open3D ids; zero rows on a miss)."""
+    def triangle_normals(self, geometry_ids, primitive_ids, table=None):
+        """(N, 3) float32 unit normals (scene frame) of the triangles hit (raw uint32 Open3D ids; zero rows on a miss).
+
+        ``table``: another (n_triangles + 1, 3) per-triangle table to look up instead (e.g. rotated).
+        """
         g = np.asarray(geometry_ids)
         hit = g != INVALID_ID
         row = np.take(self._tri_offset, g, mode="clip")  # a miss clips onto the zero row
         row += np.where(hit, np.asarray(primitive_ids), 0)
-        return np.take(self._tri_normals, row, axis=0)
+        return np.take(self._tri_normals if table is None else table, row, axis=0)
 
     @property
     def open3d_scene(self):
@@ -289,6 +292,17 @@ def _normals_cam(ns, R, xn, yn, hit):
     return out
 
 
+def _normals_cam_from_table(raycaster, gid, pid, R, xn, yn, H, W):
+    """(H, W, 3) camera-frame normals of the hit triangles from the scene's table rotated once, facing the camera."""
+    table = raycaster._tri_normals @ np.asarray(R, np.float32)  # rows n_scene -> n_cam = R^T n_scene; zero row stays 0
+    n = raycaster.triangle_normals(gid, pid, table=table).reshape(H, W, 3)
+    s = n[..., 0] * xn[None, :]
+    s += n[..., 1] * yn[:, None]
+    s += n[..., 2]
+    np.negative(n, out=n, where=(s > 0)[..., None])  # face the camera: n . (xn, yn, 1) < 0
+    return n
+
+
 def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fields):
     H, W = height, width
     gid = raw["geometry_ids"]
@@ -302,10 +316,15 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
             res["label"] = label.reshape(H, W)
         if "material" in fields:
             res["material"] = material.reshape(H, W)
-    ns = raw["primitive_normals"]  # scene frame, zero on a miss
+    ns = raw.get("primitive_normals")  # scene frame, zero on a miss; None: from the triangle table
     if "normal_cam" in fields:
-        res["normal_cam"] = _normals_cam(ns.reshape(H, W, 3), R, xn, yn, res["hit"])
+        if ns is None:
+            res["normal_cam"] = _normals_cam_from_table(raycaster, gid, raw["primitive_ids"], R, xn, yn, H, W)
+        else:
+            res["normal_cam"] = _normals_cam(ns.reshape(H, W, 3), R, xn, yn, res["hit"])
     if "normal_scene" in fields:
+        if ns is None:
+            ns = raycaster.triangle_normals(gid, raw["primitive_ids"])
         res["normal_scene"] = ns.reshape(H, W, 3)
     if "uv" in fields:
         res["uv"] = raw["primitive_uvs"].reshape(H, W, 2)
@@ -401,8 +420,7 @@ def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, le
         fill(s, s, S, [((-s, 0), (s, 0)), ((0, -s), (0, s))])  # from the row / column pixels just known
         cast_unknown(s, s, S)
         S = s
-    return {"t_hit": z.reshape(-1), "geometry_ids": gid.reshape(-1), "primitive_ids": pid.reshape(-1),
-            "primitive_normals": raycaster.triangle_normals(gid.reshape(-1), pid.reshape(-1))}
+    return {"t_hit": z.reshape(-1), "geometry_ids": gid.reshape(-1), "primitive_ids": pid.reshape(-1)}
 
 
 def render_views(raycaster, views, fields=None, nthreads=0, adaptive=False):
