@@ -338,7 +338,7 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
 
 
 def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, levels=2):
-    """The per-pixel cast results of one view (as ``_cast_raw``, without ``primitive_uvs``), from fewer rays.
+    """t_hit, geometry_ids and primitive_ids of every pixel of one view (as ``_cast_raw``), from fewer rays.
 
     Casts every ``2**levels``-th pixel of every ``2**levels``-th row, then refines level by level
     (spacing S -> s = S / 2): a pixel halfway between two known pixels (horizontal, vertical or
@@ -348,7 +348,7 @@ def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, le
     image coordinates; exact to float32 rounding), with the triangle's ids; between two misses
     it misses. The pixels between samples in a row or column are filled and then cast where that
     failed, then the pixels between four samples, from either diagonal or from the pixels just
-    cast. Normals come from the scene's triangle table. What this can miss: a surface nearer
+    cast. (``_view_outputs`` takes the normals from the scene's triangle table.) What this can miss: a surface nearer
     than that triangle (or in the void) which covers the pixel but neither sample, i.e. geometry
     narrower than the spacing or the tip of an occluder poking between two samples (measured
     against the full cast in tests/test_simulate.py: a few pixels in 10^5).
