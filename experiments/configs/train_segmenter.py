@@ -1,10 +1,11 @@
 """`mreg train segmenter`: the point-map U-Net, CPU-sized default.
 
-Sized for <= 60 min on the 2-core CPU: base width 8, depth 3 (8-16-32-64), batch 16 of 128x128
+Sized for <= 60 min on the 2-core CPU: base width 12, depth 3 (12-24-48-96), batch 16 of 128x128
 crops (random crops of the stored 160x160 windows, flips, +-90
 deg rotations, scale 0.9-1.1, online in the step), BCE + soft Dice, 30 epochs, early stopping on
 validation weighted IoU (patience 6). The shipped model (models/segmenter) is this config on the
-2,100-capture dataset (26 min here). The paper size is
+2,100-capture dataset (47 min here; width 8, the default before, 26 min and 1.5-1.9 points of
+weighted IoU less). The paper size is
 ``--config.model.base_width=64 --config.model.depth=4`` (a GPU job). Loss: the paper's eq. 2
 MSE with ReLU-head pre-training (``loss.kind='paper_mse'``, ``relu_pretrain_epochs``) or
 ``'bce_dice'`` (the default; it beat the paper's loss at 10 epochs: README). Step times measured
@@ -19,7 +20,7 @@ def get_config():
     c = ml_collections.ConfigDict()
     c.task = "segmenter"
     c.seed = 0
-    c.model = dict(architecture="unet", base_width=8, depth=3, in_channels=4, use_batchnorm=True,
+    c.model = dict(architecture="unet", base_width=12, depth=3, in_channels=4, use_batchnorm=True,
                    dropout=0.1)
     c.loss = dict(kind="bce_dice", relu_pretrain_epochs=2, bce_weight=1.0, dice_weight=1.0)
     c.optim = dict(lr=2e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=100, end_factor=0.05,
