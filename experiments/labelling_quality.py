@@ -102,6 +102,10 @@ def main():
                 refine_s.append(time.perf_counter() - t0)
                 depth_only_iou.append(mask_iou(m, gt, f["valid"]))
                 refined_iou.append(mask_iou(m_colour, gt, f["valid"]))
+                # the labeller as configured is one of the two (auto_label refuses an empty mask)
+                m_default = m_colour if lab.get("colour_refine") else m
+                if m_default.any():
+                    default_iou.append(mask_iou(m_default, gt, f["valid"]))
             except LabellingError:
                 pass
             for name, fr, g in (() if args.no_ceilings else
@@ -113,7 +117,7 @@ def main():
                 if name == "model_true_pose":
                     m_colour = refine_with_colour(fr["rgb"], fr["valid"], m, **colour)
                     ceiling["model_true_pose_colour_refined"].append(mask_iou(m_colour, fr["label"] == 1, fr["valid"]))
-            runs = [(default_iou, lab, f), (plain_iou, dict(lab, **PLAIN_TEST), f)]
+            runs = [(plain_iou, dict(lab, **PLAIN_TEST), f)]
             if not args.no_ceilings:
                 runs.append((ceiling["noise_free_depth"], lab, f_clean))
             for out_list, kw, fr in runs:

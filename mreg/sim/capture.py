@@ -294,17 +294,19 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
     dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
                      adaptive=bench.adaptive_cast, nthreads=nthreads)
     light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
-    if not occlusion_thread:
-        job = concurrent.futures.Future()
-        job.set_result(occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads))
-    else:
+    if occlusion_thread:
         job = _worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
+    else:
+        occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
     try:
         depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
                                                     bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
-    finally:
-        concurrent.futures.wait([job])
-    valid_d &= ~job.result()
+    finally:  # never leave the worker running past this frame
+        if occlusion_thread:
+            concurrent.futures.wait([job])
+    if occlusion_thread:
+        occluded = job.result()
+    valid_d &= ~occluded
     return dv, np.where(valid_d, depth_meas, np.float32(0.0)), valid_d
 
 
@@ -337,8 +339,8 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     # only the depth branch draws from ``rng``). Every cast may use all cores (Embree's default).
     if bench.colour_worker == "process":
         # one core per branch: one Embree thread per cast and no worker thread here (measured on
-        # the 2-core machine: 0.25-0.28 s per 1280x720 frame, against 0.29-0.32 s with all cores
-        # per cast and the occlusion queries on a thread)
+        # the 2-core machine, same runs: 0.25-0.28 s per 1280x720 frame, against 0.29-0.30 s with
+        # all cores per cast)
         cp = _colour_process(bench)
         cp.submit(rc.T_world_scene, cam.K_colour, T_world_cam, int(shade_seed), bench.adaptive_cast, nthreads=1)
         try:

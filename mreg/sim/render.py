@@ -336,7 +336,6 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
     return res
 
 
-
 def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, levels=2):
     """t_hit, geometry_ids and primitive_ids of every pixel of one view (as ``_cast_raw``), from fewer rays.
 
@@ -348,10 +347,10 @@ def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, le
     image coordinates; exact to float32 rounding), with the triangle's ids; between two misses
     it misses. The pixels between samples in a row or column are filled and then cast where that
     failed, then the pixels between four samples, from either diagonal or from the pixels just
-    cast. (``_view_outputs`` takes the normals from the scene's triangle table.) What this can miss: a surface nearer
-    than that triangle (or in the void) which covers the pixel but neither sample, i.e. geometry
-    narrower than the spacing or the tip of an occluder poking between two samples (measured
-    against the full cast in tests/test_simulate.py: a few pixels in 10^5).
+    cast. (``_view_outputs`` takes the normals from the scene's triangle table.) What this can
+    miss: a surface nearer than that triangle (or in the void) which covers the pixel but neither
+    sample, i.e. geometry narrower than the spacing or the tip of an occluder poking between two
+    samples (measured against the full cast in tests/test_simulate.py: a few pixels in 10^5).
     """
     H, W = int(height), int(width)
     T_scene_cam = raycaster.T_scene_world @ T_world_cam
@@ -429,8 +428,8 @@ def render_views(raycaster, views, fields=None, nthreads=0, adaptive=False):
     ``views``: sequence of (K, T_world_cam, width, height) as for ``render_view``. ``fields``: None
     (all of ``FIELDS``), one collection of field names for every view, or a list with one
     collection (or None) per view. ``nthreads``: Embree threads (0: all cores). ``adaptive``:
-    cast each view with ``_cast_view_adaptive`` (about 40 % of the rays; views asking for "uv"
-    are cast in full). Returns a list of ``render_view`` dicts, in order.
+    cast each view with ``_cast_view_adaptive`` (27 % of the rays at 1280x720, 41 % at 640x360;
+    views asking for "uv" are cast in full). Returns a list of ``render_view`` dicts, in order.
     """
     views = list(views)
     if not views:

@@ -240,13 +240,13 @@ def _tta_errors(task, state, arrays, batch_size, tta):
     """(N,) localisation errors (input pixels) of ``localiser.flip_average`` predictions."""
     import jax
 
+    from mreg import metrics as M
     from mreg.models.localiser import flip_average
     from mreg.train import steps as St
 
     predict = St.make_predict(task)
-    one = jax.jit(lambda st, rgb, target: flip_average(lambda x: predict(st, {"rgb": x, "centre_rc": target}), rgb, tta))
-    err = []
-    for i in range(0, len(arrays["rgb"]), batch_size):
-        rgb, target = arrays["rgb"][i:i + batch_size], arrays["centre_rc"][i:i + batch_size]
-        err.append(np.linalg.norm(np.asarray(one(state, rgb, target)) - target, axis=1))
-    return np.concatenate(err)
+    errors = jax.jit(lambda st, rgb, target: M.localisation_error_px(
+        flip_average(lambda x: predict(st, {"rgb": x, "centre_rc": target}), rgb, tta), target))
+    n = len(arrays["rgb"])
+    return np.concatenate([np.asarray(errors(state, arrays["rgb"][i:i + batch_size], arrays["centre_rc"][i:i + batch_size]))
+                           for i in range(0, n, batch_size)])
