@@ -188,7 +188,7 @@ def test_adaptive_cast_matches_casting_every_pixel(bench):
             ex = render_view(rc, K, T, cam.colour.width, cam.colour.height, fields=fields)
             n_cast.clear()
             ad = render_view(rc, K, T, cam.colour.width, cam.colour.height, fields=fields, adaptive=True)
-            assert sum(n_cast) < 0.6 * ex["hit"].size  # far fewer rays (about 40 % at 640x360, 27 % at 1280x720)
+            assert sum(n_cast) < 0.6 * ex["hit"].size  # far fewer rays (32-38 % at 640x360, 22-26 % at 1280x720)
             same = (ex["geometry_id"] == ad["geometry_id"]) & (ex["primitive_id"] == ad["primitive_id"])
             # what it misses: geometry narrower than two pixels between samples (a few pixels in 10^5)
             assert (~same).mean() < 2e-4, (~same).sum()

@@ -18,7 +18,7 @@ def sim_config():
     c.camera.align = "resample"  # "resample" (exact with noise off) | "rs_align" (librealsense's splat)
     c.camera.colour_worker = "thread"  # "process": colour camera rendered + shaded in a child process (lower latency
     #                                     for many frames of one bench; colour_process.py)
-    c.camera.cast = "adaptive"  # "adaptive" (rays for ~45 % of the pixels, the rest filled on one triangle) | "exact"
+    c.camera.cast = "adaptive"  # "adaptive" (rays for a quarter to a third of the pixels, the rest filled on one triangle) | "exact"
 
     c.knee = ml_collections.ConfigDict()
     c.knee.side = "right"

@@ -18,6 +18,7 @@ import numpy as np
 from mreg.sim.blocks import block_rows, hit_column_span
 
 INVALID_ID = np.uint32(0xFFFFFFFF)
+UNKNOWN_ROW = np.uint32(0xFFFFFFFF)  # the adaptive cast's pixels not yet cast or filled (never a table row)
 
 
 class RenderError(ValueError):
@@ -85,22 +86,34 @@ class SceneRaycaster:
             labels.append(int(p.label))
             mats.append(MATERIAL_IDS[p.material])
             names.append(getattr(p, "name", ""))
-        # every triangle's unit normal (as Embree reports it: (v1 - v0) x (v2 - v0)), one table for the
-        # scene, plus a zero row for misses; _tri_offset[g] is geometry g's first row
-        normals, offs = [], [0]
+        # Per-triangle tables, one row per triangle of the scene plus a last row for a miss
+        # (_tri_offset[g] is geometry g's first row): unit normal (as Embree reports it:
+        # (v1 - v0) x (v2 - v0); zero on the miss row) and plane offset n . v0 (a camera at o sees
+        # a triangle's front, n . ray < 0 for every ray that meets it, iff n . o > n . v0); then
+        # Open3D's ids, class and material. The adaptive cast works on rows.
+        normals, planes, offs = [], [], [0]
         for p in parts:
-            V = np.asarray(p.mesh.vertices, np.float64)
+            V = np.asarray(p.mesh.vertices, np.float32).astype(np.float64)  # the coordinates Embree holds
             F = np.asarray(p.mesh.triangles)
             n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
             ln = np.linalg.norm(n, axis=1, keepdims=True)
-            normals.append(np.divide(n, ln, out=np.zeros_like(n), where=ln > 0))
+            n = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0).astype(np.float32)
+            normals.append(n)
+            planes.append(np.einsum("ij,ij->i", n.astype(np.float64), V[F[:, 0]]))
             offs.append(offs[-1] + len(F))
-        self._tri_normals = np.concatenate(normals + [np.zeros((1, 3))]).astype(np.float32)
+        self._tri_normals = np.concatenate(normals + [np.zeros((1, 3), np.float32)])
+        self._tri_plane = np.concatenate(planes + [np.zeros(1)])
         self._tri_offset = np.asarray(offs, np.int64)  # offs[-1]: the zero row
         self.geometry_label = np.asarray(labels + [0], np.uint8)  # last entry: miss
         self.geometry_material = np.asarray(mats + [-1], np.int16)
         self.geometry_name = tuple(names)
         self.parts = tuple(parts)
+        self.miss_row = np.uint32(self._tri_offset[-1])  # the row of a miss in every per-triangle table
+        n_tri = np.diff(self._tri_offset)
+        self._tri_geometry = np.append(np.repeat(np.arange(len(parts), dtype=np.uint32), n_tri), INVALID_ID)
+        self._tri_primitive = np.append(np.concatenate([np.arange(n, dtype=np.uint32) for n in n_tri]), INVALID_ID)
+        self._tri_label = np.take(self.geometry_label, self._tri_geometry, mode="clip")
+        self._tri_material = np.take(self.geometry_material, self._tri_geometry, mode="clip")
         self._ray_cache = {}
         self.T_world_scene = _check_T(np.eye(4) if T_world_scene is None else T_world_scene, "T_world_scene")
         self.T_scene_world = _inv(self.T_world_scene)
@@ -120,11 +133,15 @@ class SceneRaycaster:
 
         ``table``: another (n_triangles + 1, 3) per-triangle table to look up instead (e.g. rotated).
         """
+        return np.take(self._tri_normals if table is None else table, self.triangle_rows(geometry_ids, primitive_ids),
+                       axis=0)
+
+    def triangle_rows(self, geometry_ids, primitive_ids):
+        """(N,) uint32 rows of the per-triangle tables for raw Open3D ids (``miss_row`` on a miss)."""
         g = np.asarray(geometry_ids)
-        hit = g != INVALID_ID
-        row = np.take(self._tri_offset, g, mode="clip")  # a miss clips onto the zero row
-        row += np.where(hit, np.asarray(primitive_ids), 0)
-        return np.take(self._tri_normals if table is None else table, row, axis=0)
+        row = np.take(self._tri_offset, g, mode="clip")  # a miss clips onto the miss row
+        row += np.where(g != INVALID_ID, np.asarray(primitive_ids), 0)
+        return row.astype(np.uint32)
 
     @property
     def open3d_scene(self):
@@ -292,80 +309,92 @@ def _normals_cam(ns, R, xn, yn, hit):
     return out
 
 
-def _normals_cam_from_table(raycaster, gid, pid, R, xn, yn, H, W):
-    """(H, W, 3) camera-frame normals of the hit triangles from the scene's table rotated once, facing the camera."""
-    table = raycaster._tri_normals @ np.asarray(R, np.float32)  # rows n_scene -> n_cam = R^T n_scene; zero row stays 0
-    n = raycaster.triangle_normals(gid, pid, table=table).reshape(H, W, 3)
-    s = n[..., 0] * xn[None, :]
-    s += n[..., 1] * yn[:, None]
-    s += n[..., 2]
-    np.negative(n, out=n, where=(s > 0)[..., None])  # face the camera: n . (xn, yn, 1) < 0
-    return n
+def _normals_cam_from_table(raycaster, row, T_scene_cam, H, W):
+    """(H, W, 3) camera-frame normals of the hit triangles (table ``row``s), facing the camera (0 on a miss).
+
+    The scene's triangle table is rotated once per view and flipped per triangle: for every ray
+    from the camera centre o that meets a triangle's plane in front of the camera, n . ray has the
+    sign of n . v0 - n . o.
+    """
+    R, o = np.asarray(T_scene_cam[:3, :3], np.float64), np.asarray(T_scene_cam[:3, 3], np.float64)
+    table = raycaster._tri_normals @ R.astype(np.float32)  # rows n_scene -> n_cam = R^T n_scene; zero row stays 0
+    no = raycaster._tri_normals[:, 0] * o[0] + raycaster._tri_normals[:, 1] * o[1] + raycaster._tri_normals[:, 2] * o[2]
+    np.negative(table, out=table, where=(raycaster._tri_plane > no)[:, None])
+    return np.take(table, row, axis=0).reshape(H, W, 3)
 
 
 def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fields):
+    """render_view's dict from one view's cast: Open3D's raw output, or the adaptive cast's (t_hit, row)."""
     H, W = height, width
-    gid = raw["geometry_ids"]
-    hit = gid != INVALID_ID
+    row = raw.get("row")  # the adaptive cast: per-triangle table rows
+    hit = row != raycaster.miss_row if row is not None else raw["geometry_ids"] != INVALID_ID
     depth = raw["t_hit"]  # unit-z directions: t_hit is the z-depth
     np.copyto(depth, np.float32(0.0), where=~hit)
     res = {"depth_mm": depth.reshape(H, W), "hit": hit.reshape(H, W)}
-    if "label" in fields or "material" in fields:
-        label, material = raycaster._lookup(gid)
-        if "label" in fields:
-            res["label"] = label.reshape(H, W)
-        if "material" in fields:
-            res["material"] = material.reshape(H, W)
-    ns = raw.get("primitive_normals")  # scene frame, zero on a miss; None: from the triangle table
-    if "normal_cam" in fields:
-        if ns is None:
-            res["normal_cam"] = _normals_cam_from_table(raycaster, gid, raw["primitive_ids"], R, xn, yn, H, W)
-        else:
+    if row is not None:
+        for f, table in (("label", raycaster._tri_label), ("material", raycaster._tri_material),
+                         ("geometry_id", raycaster._tri_geometry), ("primitive_id", raycaster._tri_primitive)):
+            if f in fields:
+                res[f] = np.take(table, row).reshape(H, W)
+        for f in ("geometry_id", "primitive_id"):
+            if f in res:
+                res[f] = res[f].view(np.int32)
+        if "normal_cam" in fields:
+            T_scene_cam = raycaster.T_scene_world @ T_world_cam
+            res["normal_cam"] = _normals_cam_from_table(raycaster, row, T_scene_cam, H, W)
+        if "normal_scene" in fields:
+            res["normal_scene"] = np.take(raycaster._tri_normals, row, axis=0).reshape(H, W, 3)
+    else:
+        gid = raw["geometry_ids"]
+        if "label" in fields or "material" in fields:
+            label, material = raycaster._lookup(gid)
+            if "label" in fields:
+                res["label"] = label.reshape(H, W)
+            if "material" in fields:
+                res["material"] = material.reshape(H, W)
+        ns = raw["primitive_normals"]  # scene frame, zero on a miss
+        if "normal_cam" in fields:
             res["normal_cam"] = _normals_cam(ns.reshape(H, W, 3), R, xn, yn, res["hit"])
-    if "normal_scene" in fields:
-        if ns is None:
-            ns = raycaster.triangle_normals(gid, raw["primitive_ids"])
-        res["normal_scene"] = ns.reshape(H, W, 3)
-    if "uv" in fields:
-        res["uv"] = raw["primitive_uvs"].reshape(H, W, 2)
-    if "geometry_id" in fields:
-        res["geometry_id"] = gid.view(np.int32).reshape(H, W)
-    if "primitive_id" in fields:
-        res["primitive_id"] = raw["primitive_ids"].view(np.int32).reshape(H, W)
+        if "normal_scene" in fields:
+            res["normal_scene"] = ns.reshape(H, W, 3)
+        if "uv" in fields:
+            res["uv"] = raw["primitive_uvs"].reshape(H, W, 2)
+        if "geometry_id" in fields:
+            res["geometry_id"] = gid.view(np.int32).reshape(H, W)
+        if "primitive_id" in fields:
+            res["primitive_id"] = raw["primitive_ids"].view(np.int32).reshape(H, W)
     res.update(K=K, T_world_cam=T_world_cam, T_world_scene=raycaster.T_world_scene.copy())
     return res
 
 
 def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, levels=2):
-    """t_hit, geometry_ids and primitive_ids of every pixel of one view (as ``_cast_raw``), from fewer rays.
+    """t_hit (H*W,) float32 and per-triangle table ``row`` (H*W,) uint32 of every pixel of one view, from fewer rays.
 
     Casts every ``2**levels``-th pixel of every ``2**levels``-th row, then refines level by level
     (spacing S -> s = S / 2): a pixel halfway between two known pixels (horizontal, vertical or
     diagonal neighbours s away) that hit the same triangle is filled: its ray meets that
     triangle at the point halfway along the segment between the two hits (a triangle is
     convex), where 1 / z is the mean of theirs (for a plane 1 / z is affine in the normalised
-    image coordinates; exact to float32 rounding), with the triangle's ids; between two misses
+    image coordinates; exact to float32 rounding), with the triangle's row; between two misses
     it misses. The pixels between samples in a row or column are filled and then cast where that
     failed, then the pixels between four samples, from either diagonal or from the pixels just
-    cast. (``_view_outputs`` takes the normals from the scene's triangle table.) What this can
-    miss: a surface nearer than that triangle (or in the void) which covers the pixel but neither
-    sample, i.e. geometry narrower than the spacing or the tip of an occluder poking between two
-    samples (measured against the full cast in tests/test_simulate.py: a few pixels in 10^5).
+    cast. What this can miss: a surface nearer than that triangle (or in the void) which covers
+    the pixel but neither sample, i.e. geometry narrower than the spacing or the tip of an
+    occluder poking between two samples (measured against the full cast in
+    tests/test_simulate.py: a few pixels in 10^5).
     """
     H, W = int(height), int(width)
     T_scene_cam = raycaster.T_scene_world @ T_world_cam
     t = T_scene_cam[:3, 3].astype(np.float32)
     Rf = T_scene_cam[:3, :3].astype(np.float32)
     xn, yn = raycaster._camera_grid(K, W, H)
-    z = np.empty((H, W), np.float32)
-    gid = np.empty((H, W), np.uint32)
-    pid = np.empty((H, W), np.uint32)
-    known = np.zeros((H, W), bool)
+    iz = np.empty((H, W), np.float32)  # 1 / z (0 on a miss): the fills average it
+    row = np.full((H, W), UNKNOWN_ROW, np.uint32)
 
     def cast_unknown(r0, c0, S):
         """Cast the still unknown pixels of the lattice rows r0::S, columns c0::S."""
-        sub = known[r0::S, c0::S]
-        idx = np.flatnonzero(~sub)
+        sub = row[r0::S, c0::S]
+        idx = np.flatnonzero(sub == UNKNOWN_ROW)
         if not len(idx):
             return
         v, u = np.divmod(idx, sub.shape[1])
@@ -380,15 +409,15 @@ def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, le
             col += Rf[i, 2]
         raw = raycaster._cast_raw(rays, nthreads)
         flat = v * W + u
-        z.reshape(-1)[flat] = raw["t_hit"]
-        gid.reshape(-1)[flat] = raw["geometry_ids"]
-        pid.reshape(-1)[flat] = raw["primitive_ids"]
-        known.reshape(-1)[flat] = True
+        iz.reshape(-1)[flat] = np.float32(1.0) / raw["t_hit"]
+        row.reshape(-1)[flat] = raycaster.triangle_rows(raw["geometry_ids"], raw["primitive_ids"])
 
-    def fill(r0, c0, S, pairs):
-        """Fill unknown pixels of the lattice (r0::S, c0::S) halfway between known pairs on one triangle.
+    def fill(r0, c0, S, pairs, fresh):
+        """Fill unknown pixels of the lattice (r0::S, c0::S) halfway between known pairs (see above).
 
-        ``pairs``: ((dr_a, dc_a), (dr_b, dc_b)) offsets of the two neighbours, tried in order.
+        ``pairs``: ((dr_a, dc_a), (dr_b, dc_b)) offsets of the two neighbours, tried in order; the
+        neighbours are always known (the lattices they lie on were cast or filled before), and
+        ``fresh``: no pixel of this lattice is known yet.
         """
         for (dra, dca), (drb, dcb) in pairs:
             nr = len(range(r0, H - max(dra, drb, 0), S))
@@ -398,28 +427,33 @@ def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, le
             d = np.s_[r0:r0 + S * nr:S, c0:c0 + S * nc:S]
             A = np.s_[r0 + dra:r0 + dra + S * nr:S, c0 + dca:c0 + dca + S * nc:S]
             B = np.s_[r0 + drb:r0 + drb + S * nr:S, c0 + dcb:c0 + dcb + S * nc:S]
-            ok = known[A] & known[B] & ~known[d] & (gid[A] == gid[B])
-            ok &= (pid[A] == pid[B]) | (gid[A] == INVALID_ID)  # one triangle, or two misses
-            with np.errstate(divide="ignore", invalid="ignore"):
-                zm = np.float32(2.0) / (np.float32(1.0) / z[A] + np.float32(1.0) / z[B])
-            np.copyto(z[d], zm, where=ok)
-            np.copyto(gid[d], gid[A], where=ok)
-            np.copyto(pid[d], pid[A], where=ok)
-            known[d] |= ok
+            rA = row[A]
+            izm = iz[A] + iz[B]
+            izm *= np.float32(0.5)
+            if fresh:  # every pixel is still unknown: write the fills, mark the rest unknown
+                row[d] = np.where(rA == row[B], rA, UNKNOWN_ROW)
+                iz[d] = izm
+                fresh = False
+            else:
+                ok = rA == row[B]  # one triangle, or two misses (the miss row)
+                ok &= row[d] == UNKNOWN_ROW
+                np.copyto(iz[d], izm, where=ok)
+                np.copyto(row[d], rA, where=ok)
 
     S = 1 << int(levels)
     cast_unknown(0, 0, S)
     while S > 1:
         s = S // 2  # fill the spacing-s lattice from the known spacing-S one
-        fill(0, s, S, [((0, -s), (0, s))])  # between row neighbours
-        fill(s, 0, S, [((-s, 0), (s, 0))])  # between column neighbours
-        fill(s, s, S, [((-s, -s), (s, s)), ((-s, s), (s, -s))])  # between diagonal ones
+        fill(0, s, S, [((0, -s), (0, s))], True)  # between row neighbours
+        fill(s, 0, S, [((-s, 0), (s, 0))], True)  # between column neighbours
+        fill(s, s, S, [((-s, -s), (s, s)), ((-s, s), (s, -s))], True)  # between diagonal ones
         cast_unknown(0, s, S)
         cast_unknown(s, 0, S)
-        fill(s, s, S, [((-s, 0), (s, 0)), ((0, -s), (0, s))])  # from the row / column pixels just known
+        fill(s, s, S, [((-s, 0), (s, 0)), ((0, -s), (0, s))], False)  # from the row / column pixels just known
         cast_unknown(s, s, S)
         S = s
-    return {"t_hit": z.reshape(-1), "geometry_ids": gid.reshape(-1), "primitive_ids": pid.reshape(-1)}
+    with np.errstate(divide="ignore"):
+        return {"t_hit": np.divide(np.float32(1.0), iz, out=iz).reshape(-1), "row": row.reshape(-1)}
 
 
 def render_views(raycaster, views, fields=None, nthreads=0, adaptive=False):
@@ -428,7 +462,7 @@ def render_views(raycaster, views, fields=None, nthreads=0, adaptive=False):
     ``views``: sequence of (K, T_world_cam, width, height) as for ``render_view``. ``fields``: None
     (all of ``FIELDS``), one collection of field names for every view, or a list with one
     collection (or None) per view. ``nthreads``: Embree threads (0: all cores). ``adaptive``:
-    cast each view with ``_cast_view_adaptive`` (27 % of the rays at 1280x720, 41 % at 640x360;
+    cast each view with ``_cast_view_adaptive`` (22-26 % of the rays at 1280x720, 32-38 % at 640x360;
     views asking for "uv" are cast in full). Returns a list of ``render_view`` dicts, in order.
     """
     views = list(views)

@@ -612,12 +612,17 @@ def _table_and_sheet(env, ax, rng):
     top_c = h * up + (lo + hi) / 2 * along + cen_side * side
     axes = np.stack([along, side, up], 1)
     table = _box(top_c - 20.0 * up - 4.0 * up, axes, [(hi - lo) / 2, 300.0, 20.0], "table")
-    # Sheet: height field over the table top, a little above it, hanging over the sides.
-    nu, nv = 120, 60
+    # Sheet: height field over the table top, a little above it, hanging over the sides. Its
+    # waves are some 35 mm wide and more, so ~18 x 23 mm cells render them to < 0.1 mm (a finer
+    # grid only costs rays: every triangle edge in view makes the adaptive cast cast); 10 mm
+    # cells where it folds over the table's edges.
+    nu = 60
     u = np.linspace(lo, hi, nu)
-    v = np.linspace(-340.0, 340.0, nv)
+    edge = np.linspace(300.0, 340.0, 5)[1:]
+    v = np.concatenate([-edge[::-1], np.linspace(-300.0, 300.0, 27), edge])
+    nv = len(v)
     uu, vv = np.meshgrid(u, v, indexing="ij")
-    z = 1.5 + 4.0 * (1 + _smooth_noise(rng, uu.shape, (4.0, 3.0))) + 3.0 * np.sin(uu / 37.0 + rng.uniform(0, 6)) * np.cos(vv / 53.0)
+    z = 1.5 + 4.0 * (1 + _smooth_noise(rng, uu.shape, (2.0, 1.5))) + 3.0 * np.sin(uu / 37.0 + rng.uniform(0, 6)) * np.cos(vv / 53.0)
     z = np.maximum(z, 0.5)
     over = np.clip(np.abs(vv) - 300.0, 0, None)
     z = z - 6.0 * over  # hangs down over the table edges
