@@ -6,8 +6,10 @@ The paper's input is the RGB image cropped to 355x627; on this CPU the crop is d
 The paper size is ``--config.model.widths='(96, 256, 384, 384, 256)' --config.data.downscale=1
 --config.data.input_hw='(355, 627)'``. Loss: squared centre distance (the paper's). Measured train step, batch 16 at 177x313, default
 widths: 468 ms (34 images/s) on this 2-core machine under a load average of ~11.
-The shipped model (models/localiser) is this config on the 2,100-capture dataset: 40 epochs,
-33 min here, part of it beside another job (20 epochs with dropout 0.3 gave 4.23 px on the test split, these 40 with 0.1 give 3.53 px).
+The shipped model (models/localiser) is this config on the 2,100-capture dataset: 70 epochs,
+48 min here, beside other work; test split 3.44 px, 2.93 px with the four-pass flips
+(``mreg evaluate --config.eval.tta=hv``). Before: 20 epochs with dropout 0.3 gave 4.23 px, 40 with 0.1
+3.53 px (3.11 with the flips).
 """
 
 import ml_collections
@@ -21,7 +23,7 @@ def get_config():
     c.loss = dict(kind="sq_distance")
     c.optim = dict(lr=1e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=100, end_factor=0.05,
                    clip_norm=10.0, b1=0.9, b2=0.999)
-    c.train = dict(batch_size=16, eval_batch_size=32, epochs=40, patience=8, data_seed=0,
+    c.train = dict(batch_size=16, eval_batch_size=32, epochs=70, patience=15, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
                    data_parallel=False, resume=True, progress=True)
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
