@@ -5,7 +5,11 @@
 
 Renders sessions x poses frames (default 200) once, then labels every frame with the
 hand-eye calibration perturbed by increasing errors, with and without the ICP
-correction. The labeller's settings are the dataset config's ``labelling`` block (the ICP
+correction. Each frame is the first of a still burst of ``labelling.average_frames``
+(``capture.capture_burst``, as ``mreg make-dataset`` captures): the labeller runs on the burst's
+mean point map, every IoU is the first frame's (its valid pixels, its ground truth); the
+previous single-frame labeller (``SINGLE_FRAME`` gates on the first frame alone) is reported
+on the same frames. The labeller's settings are the dataset config's ``labelling`` block (the ICP
 prior, the calibration's expected error, is each level's, not below the default; ``--set``
 overrides config keys); at the default calibration every frame is also labelled with the
 earlier fixed-gate test (``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending, clean-up
@@ -39,14 +43,15 @@ GEOMETRIC_ORACLE = dict(outside_mm=0.2, inside_mm=0.2, min_normal_cos=0.0, smoot
                         fill_outside_mm=None, min_component_px=0)
 PLAIN_TEST = dict(smooth_px=5, noise_mm_at_500=0.0, detrend=False, fill_outside_mm=None, min_component_px=0,
                   colour_refine=False)
+SINGLE_FRAME = dict(outside_mm=0.5, noise_mm_at_500=0.45, smooth_px=7)  # the previous default gates, for one frame
 
 
 def main():
     from tqdm import tqdm
 
     from mreg.config import load_config
-    from mreg.data.labelling import (COLOUR_KEYS, GATE_KEYS, LabellingError, auto_label, label_from_mesh, label_kwargs,
-                                     mask_iou, refine_with_colour)
+    from mreg.data.labelling import (COLOUR_KEYS, GATE_KEYS, LabellingError, auto_label, averaged_frame, label_from_mesh,
+                                     label_kwargs, mask_iou, refine_with_colour)
     from mreg.data.make import session_plan
     from mreg.sim import capture, motion, scene, tracker
 
@@ -63,12 +68,13 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_config(Path(__file__).parent / "configs" / "dataset.py", [f"seed={args.seed}", *args.set])
     lab = {k: v for k, v in label_kwargs(cfg.labelling).items() if k != "icp"}
+    n_avg = int(cfg.labelling.get("average_frames", 1))
     # the colour refinement's keywords (refine_with_colour's names), applied to the depth-only label
     colour = {k[len("colour_"):]: lab[k] for k in COLOUR_KEYS[1:] if k in lab}
     depth_only_iou, refined_iou, refine_s = [], [], []
     iou = {(e, icp): [] for e in range(len(ERRORS)) for icp in (False, True)}
     failures = {k: 0 for k in iou}
-    default_iou, plain_iou = [], []
+    default_iou, plain_iou, single_iou = [], [], []
     gates = {k: lab[k] for k in GATE_KEYS if k in lab}
     ceiling = {"model_true_pose": [], "model_true_pose_colour_refined": [], "noise_free_depth": [],
                "noise_free_model_true_pose": [], "noise_free_geometric_oracle": []}
@@ -90,15 +96,19 @@ def main():
         calibs = [tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([args.seed, s, 5]))
                   for d, t in ERRORS]
         for i, p in enumerate(poses):
-            f = capture.capture_frame(b, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]), raycaster=rc)
+            # the camera held still for n_avg frames; the labeller runs on their mean point map, and
+            # every IoU is the first frame's (its valid pixels, its ground truth)
+            frames = capture.capture_burst(b, p["T_world_cam"], np.eye(4), n_avg, rng=np.random.default_rng([args.seed, s, i]),
+                                           raycaster=rc)
+            f, fl = frames[0], averaged_frame(frames)
             gt = f["label"] == 1
             f_clean = capture.capture_frame(b_clean, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]),
                                             raycaster=rc)
             try:  # the depth test's label and the colour refinement of it, same frame
-                m = auto_label(f, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated,
-                               **dict(lab, colour_refine=False)).mask
+                m = auto_label(fl, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated,
+                               **dict(lab, colour_refine=False)).mask & f["valid"]
                 t0 = time.perf_counter()
-                m_colour = refine_with_colour(f["rgb"], f["valid"], m, **colour)
+                m_colour = refine_with_colour(f["rgb"], fl["valid"], m, **colour) & f["valid"]
                 refine_s.append(time.perf_counter() - t0)
                 depth_only_iou.append(mask_iou(m, gt, f["valid"]))
                 refined_iou.append(mask_iou(m_colour, gt, f["valid"]))
@@ -109,15 +119,17 @@ def main():
             except LabellingError:
                 pass
             for name, fr, g in (() if args.no_ceilings else
-                                (("model_true_pose", f, gates), ("noise_free_model_true_pose", f_clean, gates),
+                                (("model_true_pose", fl, gates), ("noise_free_model_true_pose", f_clean, gates),
                                  ("noise_free_geometric_oracle", f_clean, GEOMETRIC_ORACLE))):
                 m = label_from_mesh(fr["xyz"], fr["valid"], fem.vertices, fem.triangles, fr["T_cam_femur"],
                                     float(lab["label_distance_mm"]), **g)
-                ceiling[name].append(mask_iou(m, fr["label"] == 1, fr["valid"]))
+                ceiling[name].append(mask_iou(m, f["label"] == 1, fr["valid"] & f["valid"]))
                 if name == "model_true_pose":
                     m_colour = refine_with_colour(fr["rgb"], fr["valid"], m, **colour)
-                    ceiling["model_true_pose_colour_refined"].append(mask_iou(m_colour, fr["label"] == 1, fr["valid"]))
-            runs = [(plain_iou, dict(lab, **PLAIN_TEST), f)]
+                    ceiling["model_true_pose_colour_refined"].append(mask_iou(m_colour, gt, f["valid"]))
+            # single-frame baselines (the sample's own frame): the earlier fixed-gate test and the
+            # previous default gates
+            runs = [(plain_iou, dict(lab, **PLAIN_TEST), f), (single_iou, dict(lab, **SINGLE_FRAME), f)]
             if not args.no_ceilings:
                 runs.append((ceiling["noise_free_depth"], lab, f_clean))
             for out_list, kw, fr in runs:
@@ -132,7 +144,7 @@ def main():
                         # the lab knows its calibration's expected error: the ICP prior is the level's (not below the default)
                         kw = dict(lab, prior_rot_deg=max(ERRORS[e][0], lab["prior_rot_deg"]),
                                   prior_trans_mm=max(ERRORS[e][1], lab["prior_trans_mm"]))
-                        m = auto_label(f, b.probe_points_femurMarker, T_cal, icp=icp, **kw).mask
+                        m = auto_label(fl, b.probe_points_femurMarker, T_cal, icp=icp, **kw).mask & f["valid"]
                         iou[(e, icp)].append(mask_iou(m, gt, f["valid"]))
                     except LabellingError:
                         failures[(e, icp)] += 1
@@ -152,6 +164,9 @@ def main():
            "labelling": lab, "plain_test": PLAIN_TEST, "n_frames_plain_test": len(plain_iou),
            "plain_test_iou_mean_default_calibration": float(np.mean(plain_iou)),
            "plain_test_iou_sd_default_calibration": float(np.std(plain_iou, ddof=1)),
+           "average_frames": n_avg, "single_frame_gates": SINGLE_FRAME, "n_frames_single_frame": len(single_iou),
+           "single_frame_iou_mean_default_calibration": float(np.mean(single_iou)) if single_iou else None,
+           "single_frame_iou_sd_default_calibration": float(np.std(single_iou, ddof=1)) if len(single_iou) > 1 else None,
            "per_frame_iou_default_calibration": [float(x) for x in default_iou],
            "colour_refinement": _paired(depth_only_iou, refined_iou, refine_s, colour),
            "ceilings": {k: {"iou_mean": float(np.mean(v)), "iou_sd": float(np.std(v, ddof=1)), "n_frames": len(v)}
@@ -172,7 +187,10 @@ def main():
     lines += [f"default calibration ({res['default_calibration_error'][0]}° / {res['default_calibration_error'][1]} mm), "
               f"{res['n_frames']} frames: IoU {res['auto_label_iou_mean_default_calibration']:.3f} ± "
               f"{res['auto_label_iou_sd_default_calibration']:.3f}; earlier fixed-gate test on the same frames "
-              f"{res['plain_test_iou_mean_default_calibration']:.3f} ± {res['plain_test_iou_sd_default_calibration']:.3f}",
+              f"{res['plain_test_iou_mean_default_calibration']:.3f} ± {res['plain_test_iou_sd_default_calibration']:.3f}; "
+              f"the labeller on the first frame alone (gates {SINGLE_FRAME}) "
+              f"{res['single_frame_iou_mean_default_calibration']:.3f} ± {res['single_frame_iou_sd_default_calibration']:.3f}"
+              f" (the labeller above: mean point map of {n_avg} frames)",
               "", "| ceiling (default calibration, same frames) | IoU |", "|---|---|",
               f"| the labeller, as above | {res['auto_label_iou_mean_default_calibration']:.3f} |"]
     names = {"model_true_pose": "same test against the femur model at its true pose",

@@ -1,6 +1,7 @@
 """Automatic labelling (mreg.data.labelling): the per-pixel surface test and its clean-up."""
 
 import numpy as np
+import pytest
 
 from mreg.data.labelling import clean_mask, detrend_offsets, label_from_mesh, label_from_surface, mask_iou
 
@@ -261,3 +262,52 @@ def test_label_kwargs_passes_the_colour_keys():
     kw = label_kwargs(cfg)
     assert set(kw) == set(COLOUR_KEYS)
     assert kw["colour_band_px"] == 2
+
+
+def test_mean_point_map_averages_valid_frames_and_needs_a_quorum():
+    from mreg.data.labelling import averaged_frame, mean_point_map
+
+    xyz = np.zeros((4, 2, 3, 3), np.float32)
+    valid = np.zeros((4, 2, 3), bool)
+    xyz[:, 0, 0] = [[1, 2, 3], [3, 2, 1], [5, 5, 5], [100, 100, 100]]
+    valid[:, 0, 0] = [True, True, True, False]  # the invalid frame's value is ignored
+    xyz[:2, 0, 1] = 7.0
+    valid[:2, 0, 1] = True  # in 2 of 4 frames: enough at min_fraction 0.5, not at 0.75
+    valid[0, 1, 2] = True  # in 1 of 4: never
+    mean, ok = mean_point_map(xyz, valid)
+    np.testing.assert_allclose(mean[0, 0], [3, 3, 3])
+    np.testing.assert_allclose(mean[0, 1], [7, 7, 7])
+    assert ok.tolist() == [[True, True, False], [False, False, False]]
+    assert not mean[~ok].any()
+    _, ok75 = mean_point_map(xyz, valid, min_fraction=0.75)
+    assert ok75.tolist() == [[True, False, False], [False, False, False]]
+    frames = [dict(xyz=x, valid=v, rgb=np.full((2, 3, 3), i, np.uint8)) for i, (x, v) in enumerate(zip(xyz, valid))]
+    f = averaged_frame(frames)
+    np.testing.assert_array_equal(f["xyz"], mean)
+    np.testing.assert_array_equal(f["rgb"], frames[0]["rgb"])
+    assert averaged_frame(frames[:1]) is frames[0]
+    with pytest.raises(ValueError, match="mean_point_map"):
+        mean_point_map(xyz[..., :2], valid)
+
+
+def test_more_probe_points_per_pixel_beat_a_sparse_scans_normal_noise():
+    """surface_k > 1: the weighted mean of several tangent planes; a sparse scan with tilted normals hurts k = 1 more."""
+    xyz, valid, P, N, patch = _plane_scene(bump_mm=1.0)
+    sparse = np.zeros((80, 80), bool)
+    sparse[::3, ::3] = True  # a sparse scan: probe points 3.3 mm apart
+    P, N = P[sparse.ravel()], N[sparse.ravel()]
+    rng = np.random.default_rng(1)
+    tilt = np.radians(6.0) * rng.standard_normal((len(P), 2))
+    N_noisy = np.concatenate([tilt, -np.ones((len(P), 1))], 1)
+    N_noisy /= np.linalg.norm(N_noisy, axis=1, keepdims=True)
+    gates = dict(outside_mm=0.2, inside_mm=0.2, min_normal_cos=0.7, smooth_px=1)
+    core = np.zeros_like(patch)
+    core[15:75, 30:90] = True
+    bone = core & ~patch
+    exact = [label_from_surface(xyz, valid, P, 4.0, surface_normals=N, surface_k=k, **gates) for k in (1, 6)]
+    np.testing.assert_array_equal(exact[0], exact[1])  # exact normals on a plane: offsets are 0 either way
+    assert exact[0][bone].all() and not exact[0][patch].any()
+    one, six = (label_from_surface(xyz, valid, P, 4.0, surface_normals=N_noisy, surface_k=k, **gates) for k in (1, 6))
+    assert one[bone].mean() < 0.9  # a 6 deg tilt 2 mm away is a 0.2 mm offset (measured 0.87)
+    assert six[bone].mean() > 0.92 and six[bone].mean() > one[bone].mean() + 0.05  # (measured 0.945)
+    assert not six[patch].any()  # tissue 1 mm above the bone stays out

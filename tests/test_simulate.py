@@ -242,3 +242,44 @@ def test_bad_camera_worker_and_cast_settings_are_refused():
     for key in ("camera.colour_worker=fork", "camera.cast=fast"):
         with pytest.raises(ValueError, match=key.split("=")[0]):
             capture.make_bench(load_config(CFG, [key, "tracker.probe_points=100"]), 0)
+
+
+def test_capture_burst_first_frame_is_capture_frame_and_its_noise_is_fresh_per_frame():
+    """A still burst: one render, each frame its own D415 noise (independent: the mean of k has 1/sqrt(k) of it)."""
+    import cv2
+    import dataclasses
+
+    cfg = load_config(CFG, ["tracker.probe_points=200"])
+    b = capture.make_bench(cfg, 0)
+    spec = protocol_frames(b, load_config(CFG, ["static.n_poses=1", "static.frames_per_pose=1"]))[0]
+    rc = capture.raycaster_for(b, np.eye(4))
+    one = capture.capture_frame(b, spec["T_world_cam"], np.eye(4), rng=np.random.default_rng(7), raycaster=rc, shade_seed=2,
+                                timestamp_s=1.0)
+    k = 8
+    burst = capture.capture_burst(b, spec["T_world_cam"], np.eye(4), k, rng=np.random.default_rng(7), raycaster=rc,
+                                  shade_seed=2, timestamp_s=1.0, frame_interval_s=0.05)
+    assert len(burst) == k
+    for key in one:
+        np.testing.assert_array_equal(np.asarray(burst[0][key]), np.asarray(one[key]), err_msg=key)
+    np.testing.assert_allclose([f["timestamp_s"] for f in burst], 1.0 + 0.05 * np.arange(k))
+    for f in burst[1:]:  # the same scene and image, a new measurement and new tracker readings
+        np.testing.assert_array_equal(f["rgb"], one["rgb"])
+        np.testing.assert_array_equal(f["label"], one["label"])
+        assert not np.array_equal(f["T_tracker_femurMarker"], one["T_tracker_femurMarker"])
+    clean = dataclasses.replace(b, noise_cfg=b.noise_cfg.copy_and_resolve_references())
+    clean.noise_cfg.enabled = False
+    exact = capture.capture_frame(clean, spec["T_world_cam"], np.eye(4), rng=np.random.default_rng(7), raycaster=rc)
+    every = np.all([f["valid"] for f in burst], 0) & exact["valid"]
+    assert every.mean() > 0.2
+
+    def fine(z):  # the error minus its 15 px local mean: the random part (the device's bias field is smooth)
+        e = np.where(every, z - exact["xyz"][..., 2], 0).astype(np.float32)
+        w = cv2.boxFilter(every.astype(np.float32), -1, (15, 15))
+        return (e - cv2.boxFilter(e, -1, (15, 15)) / np.maximum(w, 1e-6))[every & (w > 0.99)]
+
+    single = np.std(fine(burst[1]["xyz"][..., 2]))
+    mean = np.std(fine(np.mean([f["xyz"][..., 2] for f in burst], 0)))
+    assert single > 0.1  # mm: there is noise to average
+    assert 0.25 < mean / single < 0.45, (mean, single)  # 1 / sqrt(8) = 0.354 for independent frames
+    with pytest.raises(ValueError, match="n_frames"):
+        capture.capture_burst(b, spec["T_world_cam"], np.eye(4), 0, rng=np.random.default_rng(0), raycaster=rc)

@@ -25,12 +25,15 @@ def get_config():
 
     c.labelling = ml_collections.ConfigDict()
     c.labelling.icp = True
-    c.labelling.label_distance_mm = 3.0  # tangential reach of the probe surface (nearest probe point)
-    c.labelling.outside_mm = 0.5  # smallest gate above the probe surface (tissue on the bone lies above it)
+    c.labelling.label_distance_mm = 5.0  # reach of the probe surface (nearest probe point)
+    c.labelling.surface_k = 6  # probe points (the nearest within that reach) whose tangent planes make the surface at a pixel
+    c.labelling.surface_sigma_mm = 1.5  # their Gaussian weights' width
+    c.labelling.average_frames = 8  # the camera held still this many frames (30 Hz); the labeller runs on their mean
+    c.labelling.outside_mm = 0.3  # smallest gate above the probe surface (tissue on the bone lies above it)
     c.labelling.inside_mm = 3.0  # gate below it
     c.labelling.min_normal_cos = 0.7  # point-map normal vs probe-surface normal (drops wound walls)
-    c.labelling.smooth_px = 7  # window over which the signed offset is averaged
-    c.labelling.noise_mm_at_500 = 0.45  # window-averaged depth noise at 500 mm (z^2 law): widens the gate with range
+    c.labelling.smooth_px = 3  # window over which the signed offset is averaged
+    c.labelling.noise_mm_at_500 = 0.2  # window-averaged depth noise at 500 mm (z^2 law): widens the gate with range
     c.labelling.noise_k = 1.0  # gate = max(outside_mm, noise_k * noise(z))
     c.labelling.detrend = True  # remove a robust image-plane fit of the offsets (camera bias, residual tilt)
     c.labelling.fill_outside_mm = 2.5  # fill the mask's holes whose pixels lie within this of the surface

@@ -13,6 +13,10 @@
 4. Optionally (``colour_refine``) the label's edge is moved, within a few pixels, onto the
    edges of the frame's colour image (``refine_with_colour``: a graph cut).
 
+With a camera and knee held still for a few frames (the static protocol), the labeller may
+run on their mean point map (``averaged_frame``): the depth noise is independent from frame
+to frame, so the per-pixel test sees sqrt(k) less of it (the device's bias field stays).
+
 NumPy/Open3D at the edge of the data pipeline (not jitted).
 """
 
@@ -195,12 +199,15 @@ def clean_mask(mask, *, min_component_px=0, fill=None):
 
 def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_normals=None, outside_mm=None,
                        inside_mm=None, min_normal_cos=0.5, smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0,
-                       detrend=False, fill_outside_mm=None, min_component_px=0):
+                       detrend=False, fill_outside_mm=None, min_component_px=0, surface_k=1, surface_sigma_mm=1.5):
     """(H, W) bool: valid pixels whose point lies on the probed surface.
 
     Without ``surface_normals``: every valid pixel within ``max_dist_mm`` of a surface point.
-    With them (unit, (N, 3), facing the camera) the test is per pixel on the nearest probe
-    point q with normal n: the signed distance s = n . (p - q), averaged over a
+    With them (unit, (N, 3), facing the camera) the test is per pixel on the probe points q_i
+    with normals n_i among its ``surface_k`` nearest within ``max_dist_mm``: the signed distance
+    s = sum w_i n_i . (p - q_i) / sum w_i, w_i = exp(-|p - q_i|^2 / (2 surface_sigma_mm^2))
+    (``surface_k=1``: the nearest point's tangent plane; more points smooth a sparse scan's
+    normal noise and curvature), and n their weighted mean normal; s is averaged over a
     ``smooth_px`` window of neighbouring candidates to beat the depth noise, must lie in
     [-inside_mm, outside] (tissue left on the bone sits outside it), and the point
     map's normal must agree with n (cos >= min_normal_cos; this drops the wound walls that
@@ -220,13 +227,23 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     if idx.size == 0:
         return mask
     pts = xyz.reshape(-1, 3)[idx].astype(np.float64)
-    d, j = cKDTree(np.asarray(surface_points)).query(pts, k=1, distance_upper_bound=max_dist_mm)
-    near = np.isfinite(d)
+    P = np.asarray(surface_points, np.float64)
+    k = max(1, int(surface_k))
+    d, j = cKDTree(P).query(pts, k=k, distance_upper_bound=max_dist_mm)
+    d, j = d.reshape(len(pts), k), j.reshape(len(pts), k)
+    near = np.isfinite(d[:, 0])
     if surface_normals is None:
         mask.reshape(-1)[idx[near]] = True
         return mask
-    n_q = np.asarray(surface_normals)[j[near]]
-    s_val = np.sum(n_q * (pts[near] - np.asarray(surface_points)[j[near]]), axis=1)
+    d, j = d[near], j[near]
+    found = np.isfinite(d)  # the nearest always is; farther ones within max_dist_mm
+    j = np.where(found, j, 0)
+    N = np.asarray(surface_normals, np.float64)
+    w = np.where(found, np.exp(-0.5 * (np.where(found, d, 0.0) / float(surface_sigma_mm)) ** 2), 0.0)
+    w[:, 0] = np.maximum(w[:, 0], 1e-12)
+    s_val = np.einsum("mk,mkc,mkc->m", w, N[j], pts[near][:, None, :] - P[j]) / w.sum(1)
+    n_q = np.einsum("mk,mkc->mc", w, N[j])
+    n_q /= np.maximum(np.linalg.norm(n_q, axis=1, keepdims=True), 1e-12)
     return _gate_offsets(xyz, valid, idx[near], pts[near, 2], s_val, n_q, max_dist_mm=max_dist_mm, outside_mm=outside_mm,
                          inside_mm=inside_mm, min_normal_cos=min_normal_cos, smooth_px=smooth_px,
                          noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
@@ -421,7 +438,7 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
                noise_mm_at_500=0.45, noise_k=1.0, detrend=True, fill_outside_mm=2.5, min_component_px=50,
                prior_rot_deg=0.5, prior_trans_mm=1.0, icp_noise_mm=4.0, icp_min_normal_cos=0.9, icp_behind_mm=1.5,
                colour_refine=False, colour_band_px=3, colour_prior_per_px=4.0, colour_edge_weight=10.0,
-               colour_edge_beta=4.0):
+               colour_edge_beta=4.0, surface_k=1, surface_sigma_mm=1.5):
     """Label the femur pixels of one frame record. Returns LabelResult.
 
     ``T_camMarker_cam`` is the hand-eye calibration as the bench knows it (with its
@@ -429,7 +446,8 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     ``prior_trans_mm`` are that calibration's expected error, ``icp_noise_mm`` / ``icp_min_normal_cos``
     the alignment's residual scale and normal gate, ``icp_behind_mm`` its kernel behind the depth
     surface (``refine_alignment``).
-    The per-pixel test and its keys are ``label_from_surface``'s (data_specs/dataset.md).
+    The per-pixel test and its keys (``surface_k`` / ``surface_sigma_mm``: how many probe points
+    make the surface at a pixel) are ``label_from_surface``'s (data_specs/dataset.md).
     ``colour_refine`` then moves the label's edge onto the frame's colour edges (``refine_with_colour``
     with ``band_px``, ``prior_per_px``, ``edge_weight``, ``edge_beta`` = the ``colour_*`` keys).
     Raises LabellingError for a frame without usable depth near the femur.
@@ -449,7 +467,8 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     mask = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=surface_normals(P_aligned),
                               outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
                               smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
-                              fill_outside_mm=fill_outside_mm, min_component_px=min_component_px)
+                              fill_outside_mm=fill_outside_mm, min_component_px=min_component_px,
+                              surface_k=surface_k, surface_sigma_mm=surface_sigma_mm)
     if colour_refine and mask.any():
         mask = refine_with_colour(frame["rgb"], valid, mask, band_px=colour_band_px, prior_per_px=colour_prior_per_px,
                                   edge_weight=colour_edge_weight, edge_beta=colour_edge_beta)
@@ -458,11 +477,42 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     return LabelResult(mask=mask, T_correction=T, fitness=fitness, rmse_mm=rmse, n_labelled=int(mask.sum()))
 
 
+def mean_point_map(xyz, valid, min_fraction=0.5):
+    """Mean point map of k frames of a still camera: (xyz (H, W, 3) float32, valid (H, W) bool).
+
+    ``xyz`` (k, H, W, 3) mm, ``valid`` (k, H, W): each pixel's mean over the frames where it is
+    valid, valid where it is in at least ``min_fraction`` of them (0 elsewhere).
+    """
+    xyz = np.asarray(xyz, np.float32)
+    valid = np.asarray(valid, bool)
+    if xyz.ndim != 4 or xyz.shape[-1] != 3 or valid.shape != xyz.shape[:3] or len(xyz) == 0:
+        raise ValueError(f"mean_point_map needs xyz (k, H, W, 3) and valid (k, H, W), got {xyz.shape} and {valid.shape}")
+    n = valid.sum(0)
+    total = np.einsum("khwc,khw->hwc", xyz, valid.astype(np.float32))
+    ok = n >= max(1, int(np.ceil(min_fraction * len(xyz))))
+    mean = np.where(ok[..., None], total / np.maximum(n, 1)[..., None], np.float32(0.0)).astype(np.float32)
+    return mean, ok
+
+
+def averaged_frame(frames, min_fraction=0.5):
+    """The first frame record of a still burst (``capture.capture_burst``) with the burst's mean point map.
+
+    ``xyz`` / ``valid`` are replaced by ``mean_point_map`` of all frames; everything else
+    (RGB, tracker readings, ...) is the first frame's. One frame: that frame.
+    """
+    frames = list(frames)
+    if len(frames) == 1:
+        return frames[0]
+    xyz, valid = mean_point_map(np.stack([f["xyz"] for f in frames]), np.stack([f["valid"] for f in frames]),
+                                min_fraction)
+    return dict(frames[0], xyz=xyz, valid=valid)
+
+
 GATE_KEYS = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500", "noise_k", "detrend",
              "fill_outside_mm", "min_component_px")  # the per-pixel test's keywords (label_from_surface / label_from_mesh)
 COLOUR_KEYS = ("colour_refine", "colour_band_px", "colour_prior_per_px", "colour_edge_weight",
                "colour_edge_beta")  # the colour refinement's keywords (refine_with_colour without the prefix)
-LABEL_KEYS = ("icp", "label_distance_mm", *GATE_KEYS, "prior_rot_deg", "prior_trans_mm", "icp_noise_mm",
+LABEL_KEYS = ("icp", "label_distance_mm", "surface_k", "surface_sigma_mm", *GATE_KEYS, "prior_rot_deg", "prior_trans_mm", "icp_noise_mm",
               "icp_min_normal_cos", "icp_behind_mm", *COLOUR_KEYS)
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mreg.data import dataset as ds
-from mreg.data.labelling import LabellingError, auto_label, label_kwargs, mask_iou
+from mreg.data.labelling import LabellingError, auto_label, averaged_frame, label_kwargs, mask_iou
 from mreg.io.frames import LABELS, FrameError, validate_frame
 
 
@@ -34,8 +34,12 @@ def session_plan(cfg, session):
     return float(rng.uniform(*cfg.flexion_range_deg)), float(rng.uniform(*cfg.exposure_range))
 
 
-def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg):
-    """Label a frame record and cut its 160x160 ROI. Returns (record, None) or (None, skip reason)."""
+def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg, label_frame=None):
+    """Label a frame record and cut its 160x160 ROI. Returns (record, None) or (None, skip reason).
+
+    ``label_frame``: the record the labeller runs on (``labelling.averaged_frame`` of a still
+    burst whose first frame is ``frame``); the sample keeps ``frame``'s own point map.
+    """
     try:
         validate_frame(frame)
     except FrameError:
@@ -44,12 +48,16 @@ def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg):
         return None, "no_valid_depth"
     lab = cfg.labelling
     try:
-        res = auto_label(frame, P_femurMarker, T_camMarker_cam, **label_kwargs(lab))
+        res = auto_label(frame if label_frame is None else label_frame, P_femurMarker, T_camMarker_cam,
+                         **label_kwargs(lab))
     except LabellingError as e:
         return None, e.reason
-    rows, cols = np.nonzero(res.mask)
+    mask = res.mask & frame["valid"]  # a label is a valid pixel of the sample's own frame
+    if not mask.any():
+        return None, "empty_label"
+    rows, cols = np.nonzero(mask)
     centre = np.array([rows.mean(), cols.mean()], np.float32)
-    auto = res.mask.astype(np.uint8)
+    auto = mask.astype(np.uint8)
     xyz, valid, label, gt, origin = ds.crop_capture(frame["xyz"], frame["valid"], auto, frame["label"], centre)
     if valid.mean() < float(lab.min_valid_fraction):
         return None, "no_valid_depth_in_roi"
@@ -59,7 +67,7 @@ def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg):
         xyz=ds.encode_xyz(xyz, valid), valid=valid, label=label, gt_label=gt, crop_origin=origin, centre_rc=centre,
         rgb=frame["rgb"], K=frame["K"], T_cam_femur=frame["T_cam_femur"],
         session=int(frame.get("capture_session", 0)), camera_pose_id=int(frame.get("camera_pose_id", 0)),
-        auto_label_iou=mask_iou(res.mask, frame["label"] == LABELS["femur"], frame["valid"]),
+        auto_label_iou=mask_iou(mask, frame["label"] == LABELS["femur"], frame["valid"]),
     )
     return record, None
 
@@ -83,11 +91,14 @@ def make_session(cfg_json, session, out_dir):
     rc = capture.raycaster_for(bench, np.eye(4))
     records, skipped = [], Counter()
     for i, p in enumerate(poses):
-        frame = capture.capture_frame(bench, p["T_world_cam"], np.eye(4), timestamp_s=p["timestamp_s"],
-                                      rng=np.random.default_rng([int(cfg.seed), session, i, 3]), raycaster=rc,
-                                      shade_seed=session * 1000 + i)
+        # the camera held still for labelling.average_frames frames; the sample is the first
+        frames = capture.capture_burst(bench, p["T_world_cam"], np.eye(4), int(cfg.labelling.get("average_frames", 1)),
+                                       timestamp_s=p["timestamp_s"], rng=np.random.default_rng([int(cfg.seed), session, i, 3]),
+                                       raycaster=rc, shade_seed=session * 1000 + i)
+        frame = frames[0]
         frame["camera_pose_id"] = np.int64(p["camera_pose_id"])
-        rec, why = capture_to_record(frame, bench.probe_points_femurMarker, bench.T_camMarker_cam_calibrated, cfg)
+        rec, why = capture_to_record(frame, bench.probe_points_femurMarker, bench.T_camMarker_cam_calibrated, cfg,
+                                     label_frame=averaged_frame(frames))
         if rec is None:
             skipped[why] += 1
         else:

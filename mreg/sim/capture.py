@@ -5,6 +5,8 @@
 (data_specs/frame_record.md). The frame's camera is the colour camera: depth is
 measured by the D415's depth imager (with its noise and invalid pixels) and
 re-sampled onto the colour pixels, as ``rs.align(rs.stream.color)`` gives it.
+``capture_burst`` gives the frames of a camera and knee held still (one render, a D415
+measurement per frame).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from mreg.sim.shading import shade_rgb
 
 DEPTH_FIELDS = ("normal_cam", "material")  # what the D415 model needs from the depth imager's view
 COLOUR_FIELDS = ("normal_cam", "normal_scene", "material", "label")  # labels + shading
+LIGHT_POS_DEPTH_MM = np.array([0.0, -120.0, -30.0])  # the surgical light near the camera, from above (depth frame)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -293,14 +296,12 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
     T_world_depth = T_world_cam @ cam.T_colour_depth
     dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
                      adaptive=bench.adaptive_cast, nthreads=nthreads)
-    light_pos_depth = np.array([0.0, -120.0, -30.0])  # surgical light near the camera, from above
     if occlusion_thread:
         job = _worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
     else:
         occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
     try:
-        depth_meas, valid_d = d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], cam, None, rng,
-                                                    bench.noise_cfg, light_pos_cam=light_pos_depth, time_s=float(timestamp_s))
+        depth_meas, valid_d = _measure_depth(bench, dv, rng, timestamp_s)
     finally:  # never leave the worker running past this frame
         if occlusion_thread:
             concurrent.futures.wait([job])
@@ -308,6 +309,12 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
         occluded = job.result()
     valid_d &= ~occluded
     return dv, np.where(valid_d, depth_meas, np.float32(0.0)), valid_d
+
+
+def _measure_depth(bench, dv, rng, timestamp_s):
+    """The D415 model on the depth imager's view (noise and invalid pixels but the stereo occlusion)."""
+    return d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], bench.cam, None, rng, bench.noise_cfg,
+                                 light_pos_cam=LIGHT_POS_DEPTH_MM, time_s=float(timestamp_s))
 
 
 def _colour_point_map(bench, cv, dv, depth_meas, valid_d):
@@ -360,13 +367,17 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
             _wait_all(jobs)
         rgb = shade_job.result()
     T_tc, T_tf = _measure_markers(bench, T_world_cam, T_world_femur if T_world_femur_tracker is None else T_world_femur_tracker, rng)
+    return _frame_record(bench, T_world_cam, T_world_femur, timestamp_s, rgb, xyz, valid, cv["label"], T_tc, T_tf)
+
+
+def _frame_record(bench, T_world_cam, T_world_femur, timestamp_s, rgb, xyz, valid, label, T_tc, T_tf):
+    cam, knee = bench.cam, bench.knee
     T_cam_world = np.linalg.inv(T_world_cam)
-    knee = bench.knee
-    frame = {
+    return {
         "rgb": rgb,
         "xyz": xyz,
         "valid": valid,
-        "label": cv["label"].astype(np.uint8),
+        "label": label.astype(np.uint8),
         "K": cam.K_colour.astype(np.float64),
         "T_cam_femur": T_cam_world @ T_world_femur,
         "timestamp_s": np.float64(timestamp_s),
@@ -380,7 +391,45 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
         "exposure": np.float64(bench.exposure),
         "side": np.array(knee.side),
     }
-    return frame
+
+
+def capture_burst(bench, T_world_cam, T_world_femur, n_frames, *, timestamp_s=0.0, frame_interval_s=1.0 / 30.0, rng,
+                  raycaster=None, T_world_femur_tracker=None, shade_seed=0):
+    """``n_frames`` frame records of a camera and knee held still (the static protocol's frames at one pose).
+
+    The scene is rendered once (both views, the stereo occlusion and the colour image, which
+    all frames share); each frame draws its own D415 measurement (depth noise, invalid and
+    flying pixels; the bias field at its timestamp, ``timestamp_s + j * frame_interval_s``) and
+    its own tracker readings, from ``rng`` in frame order, so the first frame is
+    ``capture_frame``'s with the same arguments. Arguments as ``capture_frame``.
+    """
+    n_frames = int(n_frames)
+    if n_frames < 1:
+        raise ValueError(f"capture_burst needs n_frames >= 1, got {n_frames}")
+    cam = bench.cam
+    T_world_cam = np.asarray(T_world_cam, np.float64)
+    T_world_femur = np.asarray(T_world_femur, np.float64)
+    rc = raycaster if raycaster is not None else raycaster_for(bench, T_world_femur)
+    T_world_depth = T_world_cam @ cam.T_colour_depth
+    jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast)]
+    try:
+        dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
+                         adaptive=bench.adaptive_cast)
+        occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam)
+        cv, shade_job = jobs[0].result()
+    finally:  # never leave a worker running past this call
+        _wait_all(jobs)
+    rgb = shade_job.result()
+    T_wf_tracker = T_world_femur if T_world_femur_tracker is None else T_world_femur_tracker
+    frames = []
+    for j in range(n_frames):
+        t = float(timestamp_s) + j * float(frame_interval_s)
+        depth_meas, valid_d = _measure_depth(bench, dv, rng, t)
+        valid_d &= ~occluded
+        xyz, valid = _colour_point_map(bench, cv, dv, np.where(valid_d, depth_meas, np.float32(0.0)), valid_d)
+        T_tc, T_tf = _measure_markers(bench, T_world_cam, T_wf_tracker, rng)
+        frames.append(_frame_record(bench, T_world_cam, T_world_femur, t, rgb, xyz, valid, cv["label"], T_tc, T_tf))
+    return frames
 
 
 def label_fraction(frame, name="femur"):
