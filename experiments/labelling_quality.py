@@ -100,7 +100,7 @@ def main():
             # every IoU is the first frame's (its valid pixels, its ground truth)
             frames = capture.capture_burst(b, p["T_world_cam"], np.eye(4), n_avg, rng=np.random.default_rng([args.seed, s, i]),
                                            raycaster=rc)
-            f, fl = frames[0], averaged_frame(frames)
+            f, fl = frames[0], averaged_frame(frames, float(cfg.labelling.get("average_min_fraction", 0.5)))
             gt = f["label"] == 1
             f_clean = capture.capture_frame(b_clean, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]),
                                             raycaster=rc)

@@ -29,6 +29,7 @@ def get_config():
     c.labelling.surface_k = 6  # probe points (the nearest within that reach) whose tangent planes make the surface at a pixel
     c.labelling.surface_sigma_mm = 1.5  # their Gaussian weights' width
     c.labelling.average_frames = 8  # the camera held still this many frames (30 Hz); the labeller runs on their mean
+    c.labelling.average_min_fraction = 0.25  # a pixel of the mean point map: valid in at least this share of them
     c.labelling.outside_mm = 0.3  # smallest gate above the probe surface (tissue on the bone lies above it)
     c.labelling.inside_mm = 3.0  # gate below it
     c.labelling.min_normal_cos = 0.7  # point-map normal vs probe-surface normal (drops wound walls)

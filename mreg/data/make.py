@@ -90,6 +90,7 @@ def make_session(cfg_json, session, out_dir):
                                    up_world=axes.up, image_up_world=axes.thigh_up)
     rc = capture.raycaster_for(bench, np.eye(4))
     records, skipped = [], Counter()
+    min_fraction = float(cfg.labelling.get("average_min_fraction", 0.5))  # of a burst's frames, for its mean point map
     for i, p in enumerate(poses):
         # the camera held still for labelling.average_frames frames; the sample is the first
         frames = capture.capture_burst(bench, p["T_world_cam"], np.eye(4), int(cfg.labelling.get("average_frames", 1)),
@@ -98,7 +99,7 @@ def make_session(cfg_json, session, out_dir):
         frame = frames[0]
         frame["camera_pose_id"] = np.int64(p["camera_pose_id"])
         rec, why = capture_to_record(frame, bench.probe_points_femurMarker, bench.T_camMarker_cam_calibrated, cfg,
-                                     label_frame=averaged_frame(frames))
+                                     label_frame=averaged_frame(frames, min_fraction))
         if rec is None:
             skipped[why] += 1
         else:
