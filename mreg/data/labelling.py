@@ -236,10 +236,9 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
         mask.reshape(-1)[idx[near]] = True
         return mask
     d, j = d[near], j[near]
-    found = np.isfinite(d)  # the nearest always is; farther ones within max_dist_mm
-    j = np.where(found, j, 0)
+    j = np.where(np.isfinite(d), j, 0)  # the nearest is always found; farther ones only within max_dist_mm
     N = np.asarray(surface_normals, np.float64)
-    w = np.where(found, np.exp(-0.5 * (np.where(found, d, 0.0) / float(surface_sigma_mm)) ** 2), 0.0)
+    w = np.exp(-0.5 * (d / float(surface_sigma_mm)) ** 2)  # 0 for the ones not found (d = inf)
     w[:, 0] = np.maximum(w[:, 0], 1e-12)
     s_val = np.einsum("mk,mkc,mkc->m", w, N[j], pts[near][:, None, :] - P[j]) / w.sum(1)
     n_q = np.einsum("mk,mkc->mc", w, N[j])
@@ -512,8 +511,8 @@ GATE_KEYS = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm
              "fill_outside_mm", "min_component_px")  # the per-pixel test's keywords (label_from_surface / label_from_mesh)
 COLOUR_KEYS = ("colour_refine", "colour_band_px", "colour_prior_per_px", "colour_edge_weight",
                "colour_edge_beta")  # the colour refinement's keywords (refine_with_colour without the prefix)
-LABEL_KEYS = ("icp", "label_distance_mm", "surface_k", "surface_sigma_mm", *GATE_KEYS, "prior_rot_deg", "prior_trans_mm", "icp_noise_mm",
-              "icp_min_normal_cos", "icp_behind_mm", *COLOUR_KEYS)
+LABEL_KEYS = ("icp", "label_distance_mm", "surface_k", "surface_sigma_mm", *GATE_KEYS, "prior_rot_deg",
+              "prior_trans_mm", "icp_noise_mm", "icp_min_normal_cos", "icp_behind_mm", *COLOUR_KEYS)
 
 
 def label_kwargs(cfg_labelling):

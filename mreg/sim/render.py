@@ -128,14 +128,6 @@ class SceneRaycaster:
         other.T_scene_world = _inv(other.T_world_scene)
         return other
 
-    def triangle_normals(self, geometry_ids, primitive_ids, table=None):
-        """(N, 3) float32 unit normals (scene frame) of the triangles hit (raw uint32 Open3D ids; zero rows on a miss).
-
-        ``table``: another (n_triangles + 1, 3) per-triangle table to look up instead (e.g. rotated).
-        """
-        return np.take(self._tri_normals if table is None else table, self.triangle_rows(geometry_ids, primitive_ids),
-                       axis=0)
-
     def triangle_rows(self, geometry_ids, primitive_ids):
         """(N,) uint32 rows of the per-triangle tables for raw Open3D ids (``miss_row`` on a miss)."""
         g = np.asarray(geometry_ids)
