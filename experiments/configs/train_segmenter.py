@@ -34,5 +34,6 @@ def get_config():
     c.augment = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),
                      scale_min=0.9, scale_max=1.1)
     c.eval = dict(checkpoint="models/segmenter", which="best", source="simulate", data_dir="", sim_sessions=4,
-                  sim_poses=10, n_images=64, seed=12345)
+                  sim_poses=10, n_images=64, seed=12345,
+                  tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' probabilities (2 / 4 passes)
     return c

@@ -55,6 +55,23 @@ def crop_capture(xyz, valid, label, gt_label, centre_rc, size=CROP):
     return xyz[s], valid[s], label[s], gt_label[s], np.array([r0, c0], np.int32)
 
 
+def rgb_crops(rgb, crop_origin, size=CROP):
+    """The colour crops registered to the stored point-map crops: (N, size, size, 3) uint8.
+
+    ``rgb`` (N, H, W, 3) full colour images, ``crop_origin`` (N, 2) the crops' (row, col) origins
+    (shard key ``crop_origin``). The point map is in the colour camera's frame, pixel for pixel.
+    """
+    rgb, crop_origin = np.asarray(rgb), np.asarray(crop_origin)
+    H, W = rgb.shape[1:3]
+    if len(rgb) != len(crop_origin):
+        raise DatasetError(f"{len(rgb)} colour images but {len(crop_origin)} crop origins")
+    r0, c0 = crop_origin[:, 0], crop_origin[:, 1]
+    if len(rgb) and (r0.min() < 0 or c0.min() < 0 or (r0 + size).max() > H or (c0 + size).max() > W):
+        raise DatasetError(f"a {size}x{size} crop origin lies outside the {H}x{W} colour image")
+    return np.stack([rgb[i, r:r + size, c:c + size] for i, (r, c) in enumerate(zip(r0, c0))]) \
+        if len(rgb) else np.zeros((0, size, size, 3), np.uint8)
+
+
 def encode_xyz(xyz_mm, valid):
     """float mm -> int16 in XYZ_UNIT_MM units (0 where invalid)."""
     q = np.round(np.where(valid[..., None], xyz_mm, 0.0) / XYZ_UNIT_MM)

@@ -1,8 +1,12 @@
 """U-Net segmenter for point-map crops (paper section II-C, Fig. 3), flax.linen.
 
-Input: the normalised point map of a square crop (``normalise_point_map``), 3 channels, plus the
-validity mask as a 4th channel when ``in_channels == 4`` (the default: invalid pixels hold 0 in the
-xyz channels, which is also a legal centred coordinate, so the mask disambiguates them).
+Input (``unet_input``): the normalised point map of a square crop (``normalise_point_map``), 3
+channels; plus the validity mask as a 4th channel when ``in_channels == 4`` (invalid pixels hold 0
+in the xyz channels, which is also a legal centred coordinate, so the mask disambiguates them); plus
+the registered colour crop (3 channels, ``normalise_rgb``) when ``in_channels == 7``. The paper's
+network sees the point map alone (3 or 4 channels); the colour channels go past it (the colour
+image is registered to the point map pixel for pixel: the point map lives in the colour camera's
+frame).
 
 Architecture: ``depth`` down-steps; level i has ``base_width * 2**i`` channels, two 3x3 convs
 (each + batch norm, optional, + ReLU) per level, 2x2 max-pool down, 2x2 stride-2 transposed
@@ -19,6 +23,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import flax.linen as nn
+
+from mreg.models.localiser import normalise_rgb
 
 POINT_SCALE_MM = 50.0
 PAPER_UNET = dict(base_width=64, depth=4)
@@ -42,14 +48,56 @@ def normalise_point_map(xyz, valid, scale_mm=POINT_SCALE_MM):
     return jnp.where(v, (xyz - med) / scale_mm, 0.0)
 
 
-def unet_input(xyz, valid, in_channels=4, scale_mm=POINT_SCALE_MM):
-    """Network input (..., H, W, in_channels): normalised xyz, plus the validity mask if 4 channels."""
+UNET_CHANNELS = (3, 4, 7)  # xyz | xyz + validity | xyz + validity + rgb
+
+
+def unet_input(xyz, valid, in_channels=4, rgb=None, scale_mm=POINT_SCALE_MM):
+    """Network input (..., H, W, in_channels) from a crop: normalised xyz (mm in), then the validity
+    mask (4 and 7 channels), then the colour crop ``rgb`` (..., H, W, 3), uint8 or float in [0, 1],
+    normalised as the localiser's input (7 channels only; required there)."""
+    if in_channels not in UNET_CHANNELS:
+        raise ValueError(f"in_channels must be one of {UNET_CHANNELS}, got {in_channels}")
     x = normalise_point_map(xyz, valid, scale_mm)
     if in_channels == 3:
         return x
+    x = jnp.concatenate([x, jnp.asarray(valid, jnp.float32)[..., None]], -1)
     if in_channels == 4:
-        return jnp.concatenate([x, jnp.asarray(valid, jnp.float32)[..., None]], -1)
-    raise ValueError(f"in_channels must be 3 or 4, got {in_channels}")
+        return x
+    if rgb is None:
+        raise ValueError("a 7-channel U-Net needs the colour crop (rgb) beside the point map")
+    rgb = normalise_rgb(rgb)
+    if rgb.shape != x.shape[:-1] + (3,):
+        raise ValueError(f"rgb crop {rgb.shape} does not match the point map {x.shape[:-1] + (3,)}")
+    return jnp.concatenate([x, rgb], -1)
+
+
+def flip_average_prob(predict_prob, x, tta="hv"):
+    """Femur probability (B, H, W) averaged over a U-Net input and its mirror images.
+
+    ``predict_prob`` maps (B, H, W, C) network inputs (``unet_input``) to (B, H, W) probabilities;
+    ``tta`` a key of ``mreg.models.localiser.TTA_FLIPS`` ("none", "h": 2 passes, "hv": 4). A
+    mirror image of the input is the input of the mirrored crop: its pixels flip and its centred x
+    (horizontal) or y (vertical) channel changes sign (the validity and colour channels keep their
+    values; per-coordinate medians commute with the sign change). Each pass's probability map is
+    flipped back before the mean. The U-Net is trained with both flips.
+    """
+    from mreg.models.localiser import TTA_FLIPS
+
+    if tta not in TTA_FLIPS:
+        raise ValueError(f"tta must be one of {sorted(TTA_FLIPS)}, got {tta!r}")
+    x = jnp.asarray(x)
+    probs = [jnp.asarray(predict_prob(x))]
+    for f in TTA_FLIPS[tta]:
+        sign = jnp.ones(x.shape[-1], x.dtype)
+        xf = x
+        if "h" in f:
+            xf, sign = xf[:, :, ::-1], sign.at[0].set(-1)
+        if "v" in f:
+            xf, sign = xf[:, ::-1], sign.at[1].set(-1)
+        p = jnp.asarray(predict_prob(xf * sign))
+        p = p[:, ::-1] if "v" in f else p
+        probs.append(p[:, :, ::-1] if "h" in f else p)
+    return jnp.mean(jnp.stack(probs), 0)
 
 
 def head(logits, activation):

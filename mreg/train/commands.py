@@ -100,13 +100,31 @@ def _synthetic(cfg, n, seed):
     from mreg.train import synthetic as S
 
     if cfg.task == "segmenter":
-        return S.segmenter_arrays(n, int(cfg.data.stored_size), seed)
+        arrays = S.segmenter_arrays(n, int(cfg.data.stored_size), seed)
+        if not _uses_rgb(cfg):
+            arrays.pop("rgb")
+        return arrays
     return S.localiser_arrays(n, tuple(cfg.data.input_hw), seed)
+
+
+def _uses_rgb(cfg):
+    from mreg.train import steps as St
+
+    return cfg.task == "segmenter" and int(St.cfg_get(cfg, "model.in_channels", 4) or 4) == 7
+
+
+def _with_rgb(cfg, ds, idx, arrays):
+    """Add the colour crops registered to the point-map crops for a 7-channel segmenter."""
+    if _uses_rgb(cfg):
+        from mreg.data import dataset as D
+
+        arrays["rgb"] = D.rgb_crops(ds["rgb"][idx], ds["crop_origin"][idx], ds["xyz"].shape[1])
+    return arrays
 
 
 def _task_arrays(cfg, ds, idx):
     if cfg.task == "segmenter":
-        return {k: ds[k][idx] for k in ("xyz", "valid", "label")}
+        return _with_rgb(cfg, ds, idx, {k: ds[k][idx] for k in ("xyz", "valid", "label")})
     return prepare_localiser_arrays(ds["rgb"][idx], ds["centre_rc"][idx], tuple(cfg.data.crop_hw),
                                     int(cfg.data.downscale))
 
@@ -142,7 +160,8 @@ def gt_arrays(cfg, ds, idx):
     the true femur pixels with valid depth for the localiser."""
     if cfg.task == "segmenter":
         label = (ds["gt_label"][idx] == 1) & ds["valid"][idx]
-        return {"xyz": ds["xyz"][idx], "valid": ds["valid"][idx], "label": label.astype(np.uint8)}
+        return _with_rgb(cfg, ds, idx, {"xyz": ds["xyz"][idx], "valid": ds["valid"][idx],
+                                        "label": label.astype(np.uint8)})
     centre = []
     for i in idx:
         r, c = np.nonzero((ds["gt_label"][i] == 1) & ds["valid"][i])
@@ -224,29 +243,13 @@ def evaluate_cmd(cfg, out_dir, args):
     arrays = EVAL_DATA_HOOK(cfg, saved, out_dir)
     St.check_arrays(task, arrays, "evaluation data")
     bs = int(St.cfg_get(saved, "train.eval_batch_size", 16))
-    tta = str(St.cfg_get(cfg, "eval.tta", "none")) if task.kind == "localiser" else "none"
-    if tta == "none":
-        per = L.evaluate_arrays(task, St.make_eval_step(task), state, arrays, bs)
-    else:
-        per = {"loc_error_px": _tta_errors(task, state, arrays, bs, tta)}
+    tta = str(St.cfg_get(cfg, "eval.tta", "none"))
+    from mreg.models.localiser import TTA_FLIPS
+
+    if tta not in TTA_FLIPS:
+        raise ConfigError(f"eval.tta must be one of {sorted(TTA_FLIPS)}, got {tta!r}")
+    per = L.evaluate_arrays(task, St.make_eval_step(task, tta), state, arrays, bs)
     res = L.summarize_task(task, per, float(St.cfg_get(saved, "data.downscale", 1.0) or 1.0))
     res.update({"checkpoint": str(ckpt), "step": int(state.step), "task": task.kind})
-    if task.kind == "localiser":
-        res["tta"] = tta
+    res["tta"] = tta
     return res
-
-
-def _tta_errors(task, state, arrays, batch_size, tta):
-    """(N,) localisation errors (input pixels) of ``localiser.flip_average`` predictions."""
-    import jax
-
-    from mreg import metrics as M
-    from mreg.models.localiser import flip_average
-    from mreg.train import steps as St
-
-    predict = St.make_predict(task)
-    errors = jax.jit(lambda st, rgb, target: M.localisation_error_px(
-        flip_average(lambda x: predict(st, {"rgb": x, "centre_rc": target}), rgb, tta), target))
-    n = len(arrays["rgb"])
-    return np.concatenate([np.asarray(errors(state, arrays["rgb"][i:i + batch_size], arrays["centre_rc"][i:i + batch_size]))
-                           for i in range(0, n, batch_size)])

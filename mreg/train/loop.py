@@ -34,7 +34,6 @@ from mreg.config import to_dict
 from mreg.train import checkpoint as C
 from mreg.train import steps as St
 
-TASK_KEYS = {"segmenter": ("xyz", "valid", "label"), "localiser": ("rgb", "centre_rc")}
 
 
 def epoch_order(n, seed, epoch, shuffle=True):
@@ -69,7 +68,7 @@ def evaluate_arrays(task, eval_fn, state, arrays, batch_size, put=None):
     """Per-image metrics over a whole split: dict name -> (N,) NumPy array (data order)."""
     out = {}
     for batch, n_real in batches_from_arrays(arrays, batch_size, shuffle=False, drop_remainder=False,
-                                             keys=TASK_KEYS[task.kind]):
+                                             keys=task.input_keys):
         m = eval_fn(state, put(batch) if put else batch)
         for k, v in m.items():
             out.setdefault(k, []).append(np.asarray(v)[:n_real])
@@ -174,7 +173,7 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
         state, meta = ckpt.restore(state)
         log(event="resume", step=int(state.step))
     state = put_state(state)
-    keys = TASK_KEYS[task.kind]
+    keys = task.input_keys
     t_start = time.perf_counter() - float(meta["train_seconds"])
     try:
         for epoch in range(int(meta["epochs_done"]), epochs):

@@ -13,8 +13,10 @@ step, keyed by ``fold_in(state.rng, state.step)``, so a step is a pure function 
 Batches are dicts of arrays (see ``check_arrays`` for keys, dtypes and shapes):
 
 - segmenter: ``xyz`` (B, S, S, 3) int16 in 0.1 mm (as stored) or float32 mm, ``valid`` (B, S, S)
-  bool, ``label`` (B, S, S) femur mask (uint8 0/1, bool or float). Training takes a random
-  ``augment.crop_size`` crop plus flips / rot90 / scale (``augment_segmenter``); evaluation the
+  bool, ``label`` (B, S, S) femur mask (uint8 0/1, bool or float), and for a 7-channel U-Net
+  ``rgb`` (B, S, S, 3) uint8, the colour crop registered to the point map. Training takes a random
+  ``augment.crop_size`` crop plus flips / rot90 / scale (``augment_segmenter``; the colour moves
+  with the pixels) and photometric jitter of the colour (``augment.photometric``); evaluation the
   central crop. All pixels of the crop count in the loss and the metrics.
 - localiser: ``rgb`` (B, H, W, 3) uint8 at the network input size ``data.input_hw``,
   ``centre_rc`` (B, 2) float32 target (row, col) in those pixels. Training applies flips and
@@ -166,6 +168,18 @@ class Task:
         return (batch,) + tuple(self.input_hw) + (3,)
 
     @property
+    def uses_rgb(self):
+        """A segmenter that also sees the colour crop (7 input channels)."""
+        return self.kind == "segmenter" and self.in_channels == 7
+
+    @property
+    def input_keys(self):
+        """The batch keys the steps read."""
+        if self.kind == "segmenter":
+            return ("xyz", "valid", "label") + (("rgb",) if self.uses_rgb else ())
+        return ("rgb", "centre_rc")
+
+    @property
     def metric_names(self):
         return SEG_METRICS if self.kind == "segmenter" else LOC_METRICS
 
@@ -237,10 +251,12 @@ def check_arrays(task, arrays, what="dataset"):
         xyz = need("xyz", (np.int16, np.float32), (S, S, 3))
         need("valid", (np.bool_,), (S, S))
         need("label", (np.uint8, np.bool_, np.float32), (S, S))
+        if task.uses_rgb:
+            need("rgb", (np.uint8,), (S, S, 3))
         if task.crop_size > S:
             raise DataMismatchError(f"augment.crop_size {task.crop_size} exceeds the stored size {S}")
         n = xyz.shape[0]
-        keys = ("xyz", "valid", "label")
+        keys = task.input_keys
     else:
         H, W = task.input_hw
         rgb = need("rgb", (np.uint8,), (H, W, 3))
@@ -291,16 +307,25 @@ def _segmenter_inputs(task, batch, key, train):
     xyz = batch["xyz"]
     xyz = xyz.astype(jnp.float32) * XYZ_UNIT_MM if xyz.dtype == jnp.int16 else xyz.astype(jnp.float32)
     sample = {"xyz": xyz, "valid": batch["valid"].astype(bool), "label": jax.vmap(T.femur_target)(batch["label"])}
+    if task.uses_rgb:
+        sample["rgb"] = T.to_float_rgb(batch["rgb"])
     if train:
         aug = dict(task.augment)
         aug["crop_size"] = task.crop_size
         keys = jax.random.split(key, xyz.shape[0])
-        sample = jax.vmap(lambda s, k: T.augment_segmenter(s, k, aug))(sample, keys)
+
+        def one(s, k):
+            s = T.augment_segmenter(s, k, aug)  # the colour crop moves with the pixels
+            if "rgb" in s and aug.get("photometric", True):
+                s["rgb"] = T.photometric_jitter(s["rgb"], jax.random.fold_in(k, 1), aug.get("brightness", 0.15),
+                                                aug.get("contrast", 0.2), aug.get("saturation", 0.3))
+            return s
+        sample = jax.vmap(one)(sample, keys)
     else:
         S, c = xyz.shape[1], task.crop_size
         o = (S - c) // 2
         sample = {k: v[:, o:o + c, o:o + c] for k, v in sample.items()}
-    x = Mo.unet_input(sample["xyz"], sample["valid"], task.in_channels)
+    x = Mo.unet_input(sample["xyz"], sample["valid"], task.in_channels, sample.get("rgb"))
     return x, sample["label"]
 
 
@@ -377,18 +402,26 @@ def train_step(task, state, batch):
                          step=state.step + 1), metrics
 
 
-def eval_step(task, state, batch):
-    """Per-image metrics (dict of (B,) arrays) on un-augmented inputs, plus the network output."""
+def eval_step(task, state, batch, tta="none"):
+    """Per-image metrics (dict of (B,) arrays) on un-augmented inputs, plus the network output.
+
+    ``tta``: test-time flips ("none", "h", "hv"; ``mreg.models.localiser.TTA_FLIPS``), the
+    outputs of the input's mirror images mapped back and averaged (``flip_average_prob`` for
+    the segmenter, ``flip_average`` for the localiser)."""
     x, target = prepare_inputs(task, batch, state.rng, train=False)
-    out, _ = _apply(task, state.params, state.batch_stats, x, False)
+    net = lambda xi: _apply(task, state.params, state.batch_stats, xi, False)[0]
     if task.kind == "segmenter":
-        prob = segmenter_prob(out, state.step, state.hparams["relu_pretrain_steps"])
+        prob_of = lambda xi: segmenter_prob(net(xi), state.step, state.hparams["relu_pretrain_steps"])
+        prob = prob_of(x) if tta == "none" else Mo.flip_average_prob(prob_of, x, tta)
         m = M.segmentation_metrics(prob, target)
         res = {k: m[k] for k in SEG_METRICS}
         res["loss"] = jnp.mean((prob - target) ** 2, axis=(1, 2))
         return res, prob
-    err = M.localisation_error_px(out[0], target)
-    return {"loc_error_px": err, "loss": err ** 2}, out[0]
+    from mreg.models.localiser import flip_average
+
+    centre = net(x)[0] if tta == "none" else flip_average(lambda xi: net(xi)[0], x, tta)
+    err = M.localisation_error_px(centre, target)
+    return {"loc_error_px": err, "loss": err ** 2}, centre
 
 
 def make_train_step(task, donate=True):
@@ -397,11 +430,11 @@ def make_train_step(task, donate=True):
     return jax.jit(fn, donate_argnums=(0,) if donate else ())
 
 
-def make_eval_step(task):
-    """``jit(eval_step)`` returning only the per-image metrics."""
-    return jax.jit(lambda state, batch: eval_step(task, state, batch)[0])
+def make_eval_step(task, tta="none"):
+    """``jit(eval_step)`` returning only the per-image metrics (``tta``: see ``eval_step``)."""
+    return jax.jit(lambda state, batch: eval_step(task, state, batch, tta)[0])
 
 
-def make_predict(task):
+def make_predict(task, tta="none"):
     """``jit`` (state, batch) -> network output: (B, c, c) femur probability or (B, 2) centre."""
-    return jax.jit(lambda state, batch: eval_step(task, state, batch)[1])
+    return jax.jit(lambda state, batch: eval_step(task, state, batch, tta)[1])

@@ -93,7 +93,7 @@ def _eval_members(task, es, states, arrays, bs, downscale):
     """Per-member summaries (list of K dicts) of a split; es returns (K, B) arrays."""
     per = {}
     for batch, n_real in L.batches_from_arrays(arrays, bs, shuffle=False, drop_remainder=False,
-                                               keys=L.TASK_KEYS[task.kind]):
+                                               keys=task.input_keys):
         for n, v in es(states, batch).items():
             per.setdefault(n, []).append(np.asarray(v)[:, :n_real])
     per = {n: np.concatenate(v, axis=1) for n, v in per.items()}
@@ -124,7 +124,7 @@ def sweep(cfg, data, out_dir, progress=True):
     best_epoch = np.zeros(K, int)
     curves = np.zeros((K, epochs))
     sign = 1.0 if task.monitor_mode == "max" else -1.0
-    keys = L.TASK_KEYS[task.kind]
+    keys = task.input_keys
     t0 = time.perf_counter()
     with open(out / "metrics.jsonl", "w") as log:
         for epoch in range(epochs):

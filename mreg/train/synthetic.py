@@ -29,7 +29,7 @@ def _dome(rr, cc, r0, c0, a, b, height):
 
 
 def segmenter_arrays(n, size=160, seed=0):
-    """dict xyz int16 (n, size, size, 3) [0.1 mm], valid bool, label uint8 (0/1)."""
+    """dict xyz int16 (n, size, size, 3) [0.1 mm], valid bool, label uint8 (0/1), rgb uint8 (n, size, size, 3)."""
     rng = np.random.default_rng(seed)
     rr, cc = np.meshgrid(np.arange(size, dtype=np.float64), np.arange(size, dtype=np.float64), indexing="ij")
     xyz = np.zeros((n, size, size, 3), np.int16)
@@ -51,7 +51,13 @@ def segmenter_arrays(n, size=160, seed=0):
         xyz[i] = np.round(np.where(v[..., None], pts, 0.0) / 0.1).astype(np.int16)
         valid[i] = v
         label[i] = (fem & (h > np.maximum(h2, 1e-9))).astype(np.uint8)
-    return {"xyz": xyz, "valid": valid, "label": label}
+    # a colour crop: bone-white dome on reddish tissue, with shading noise (own generator, so the
+    # point maps above stay as they were)
+    crng = np.random.default_rng([int(seed), 7])
+    tissue, bone = np.array([150.0, 60.0, 55.0]), np.array([215.0, 195.0, 170.0])
+    mix = np.clip(label.astype(np.float64) * crng.uniform(0.6, 1.0, (n, 1, 1)), 0, 1)[..., None]
+    rgb = tissue + (bone - tissue) * mix + 12.0 * crng.standard_normal((n, size, size, 3))
+    return {"xyz": xyz, "valid": valid, "label": label, "rgb": np.clip(rgb, 0, 255).astype(np.uint8)}
 
 
 def localiser_arrays(n, hw=(96, 160), seed=0):
