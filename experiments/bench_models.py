@@ -3,8 +3,10 @@
     python experiments/bench_models.py --out DIR [--repeats N] [--batch B]
 
 Times one 128x128 U-Net pass and one 355x627 localiser pass (batch 1 by default, eval mode) for
-the default (CPU) and the paper-size widths, and writes DIR/results.json with
-``unet_ms`` and ``localiser_ms`` = {width_name: median ms}, the parameter counts and the device.
+the default (CPU) and the paper-size widths (4-channel U-Net input, the paper's), and the shipped
+models as configured in models/*/config.json ("shipped": the 7-channel U-Net of width 12, the
+localiser at its half-resolution input), and writes DIR/results.json with ``unet_ms`` and
+``localiser_ms`` = {width_name: median ms}, the parameter counts, input shapes and the device.
 """
 
 from __future__ import annotations
@@ -28,6 +30,25 @@ WIDTHS = {
 }
 INPUT_HW = {"unet": (128, 128), "localiser": Mo.LOCALISER_INPUT_HW}
 CHANNELS = {"unet": 4, "localiser": 3}
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+def variants(arch, batch):
+    """{name: (module, input shape)}: the default and paper widths, and the shipped model."""
+    out = {}
+    for name, kw in WIDTHS[arch].items():
+        out[name] = (Mo.build_model(dict(kw, architecture=arch)),
+                     (batch,) + tuple(INPUT_HW[arch]) + (CHANNELS[arch],))
+    shipped = MODELS / ("segmenter" if arch == "unet" else "localiser") / "config.json"
+    if shipped.is_file():
+        cfg = json.loads(shipped.read_text())
+        model = Mo.build_model(cfg["model"])
+        if arch == "unet":
+            hw, c = (int(cfg["augment"]["crop_size"]),) * 2, int(cfg["model"].get("in_channels", 4))
+        else:
+            hw, c = tuple(cfg["data"]["input_hw"]), 3
+        out["shipped"] = (model, (batch,) + tuple(hw) + (c,))
+    return out
 
 
 def time_pass(model, shape, repeats, warmup=2):
@@ -55,16 +76,17 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     results = {"batch": args.batch, "repeats": args.repeats, "device": str(jax.devices()[0]),
                "platform": platform.processor() or platform.machine(), "params": {}}
+    results["input_shape"] = {}
     for arch in ("unet", "localiser"):
         results[f"{arch}_ms"] = {}
         results["params"][arch] = {}
-        for name, kw in WIDTHS[arch].items():
-            model = Mo.build_model(dict(kw, architecture=arch))
-            shape = (args.batch,) + tuple(INPUT_HW[arch]) + (CHANNELS[arch],)
+        results["input_shape"][arch] = {}
+        for name, (model, shape) in variants(arch, args.batch).items():
             ms, n = time_pass(model, shape, args.repeats)
             results[f"{arch}_ms"][name] = round(ms, 3)
             results["params"][arch][name] = n
-            print(f"{arch:9s} {name:7s} {n:>10,d} params  {ms:8.2f} ms/pass", flush=True)
+            results["input_shape"][arch][name] = list(shape)
+            print(f"{arch:9s} {name:7s} {n:>10,d} params  {ms:8.2f} ms/pass  input {shape}", flush=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     return results
 

@@ -92,7 +92,9 @@ def _tiny_dataset(directory, n=10):
     rng = np.random.default_rng(0)
     recs = []
     for i in range(n):
-        rec = {k: np.zeros(shape if shape is not None else (36, 64, 3), dtype) for k, (dtype, shape) in D.SHARD_KEYS.items()}
+        rec = {k: np.zeros(shape if shape is not None else (180, 220, 3), dtype) for k, (dtype, shape) in D.SHARD_KEYS.items()}
+        rec["rgb"] = rng.integers(0, 256, rec["rgb"].shape, dtype=np.uint8)
+        rec["crop_origin"] = np.array([2 * i, 6 * i], np.int32)  # where the 160x160 crop lies in the image
         rec["valid"][:] = True
         rec["valid"][60:70, 60:70] = False  # no depth on part of the femur
         rec["gt_label"][40:120, 40:120] = 1  # femur
@@ -118,5 +120,11 @@ def test_training_data_labels_auto_or_ground_truth(tmp_path):
         # the simulator's femur class on the valid-depth pixels
         assert all(np.array_equal(m, ((ds["gt_label"][0] == 1) & ds["valid"][0]).astype(np.uint8)) for m in gt[split]["label"])
         assert not any(np.array_equal(m, gt[split]["label"][0]) for m in auto[split]["label"])
+        # the 7-channel default gets the colour crop of each capture's window
+        for a in (auto[split], gt[split]):
+            assert a["rgb"].shape == (len(a["label"]), 160, 160, 3)
+            hits = [[np.array_equal(c, img[r:r + 160, q:q + 160]) for img, (r, q) in zip(ds["rgb"], ds["crop_origin"])]
+                    for c in a["rgb"]]
+            assert all(sum(h) == 1 for h in hits)
     with pytest.raises(ConfigError, match="data.labels must be 'auto' or 'ground_truth'"):
         Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='oracle'"]))

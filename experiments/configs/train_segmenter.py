@@ -1,16 +1,17 @@
-"""`mreg train segmenter`: the point-map U-Net, CPU-sized default.
+"""`mreg train segmenter`: the point-map U-Net with the colour crop, CPU-sized default.
 
-Sized for <= 60 min on the 2-core CPU: base width 12, depth 3 (12-24-48-96), batch 16 of 128x128
-crops (random crops of the stored 160x160 windows, flips, +-90
-deg rotations, scale 0.9-1.1, online in the step), BCE + soft Dice, 30 epochs, early stopping on
-validation weighted IoU (patience 6). The shipped model (models/segmenter) is this config on the
-2,100-capture dataset (47 min here; width 8, the default before, 26 min and 1.5-1.9 points of
-weighted IoU less). The paper size is
-``--config.model.base_width=64 --config.model.depth=4`` (a GPU job). Loss: the paper's eq. 2
-MSE with ReLU-head pre-training (``loss.kind='paper_mse'``, ``relu_pretrain_epochs``) or
-``'bce_dice'`` (the default; it beat the paper's loss at 10 epochs: README). Step times measured
-on this 2-core machine under a load average of ~11 (other jobs running): width 8 1.24 s/step
-(12.9 crops/s), width 16 4.0 s/step (3.9 crops/s); 2-4x faster on an idle machine.
+Sized for <= 60 min on the 2-core CPU: base width 12, depth 3 (12-24-48-96), 7 input channels
+(the point map, its validity and the registered colour crop: ``model.in_channels=7``; the paper's
+depth-only network is ``in_channels=4``), batch 16 of 128x128 crops (random crops of the stored
+160x160 windows, flips, +-90 deg rotations, scale 0.9-1.1, photometric jitter of the colour,
+online in the step), BCE + soft Dice, 30 epochs, early stopping on validation weighted IoU
+(patience 6). The shipped model (models/segmenter) is this config on the 2,100-capture dataset
+``runs/dataset_v3b`` (49 min here; README for its figures and the depth-only one's). The paper
+size is ``--config.model.base_width=64 --config.model.depth=4`` (a GPU job). Loss: the paper's
+eq. 2 MSE with ReLU-head pre-training (``loss.kind='paper_mse'``, ``relu_pretrain_epochs``) or
+``'bce_dice'`` (the default; it beat the paper's loss at 10 epochs: README). Step times on this
+2-core machine: width 12 about 1.0 s per step of 16 crops on an idle machine (78 steps per
+epoch); width 8 about half that, width 16 about 1.5x.
 """
 
 import ml_collections
@@ -20,7 +21,7 @@ def get_config():
     c = ml_collections.ConfigDict()
     c.task = "segmenter"
     c.seed = 0
-    c.model = dict(architecture="unet", base_width=12, depth=3, in_channels=4, use_batchnorm=True,
+    c.model = dict(architecture="unet", base_width=12, depth=3, in_channels=7, use_batchnorm=True,
                    dropout=0.1)
     c.loss = dict(kind="bce_dice", relu_pretrain_epochs=2, bce_weight=1.0, dice_weight=1.0)
     c.optim = dict(lr=2e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=100, end_factor=0.05,
@@ -32,7 +33,8 @@ def get_config():
                   stored_size=160, n_synthetic=256, downscale=1.0,
                   labels="auto")  # or "ground_truth": train and test on the simulator's labels (an oracle)
     c.augment = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),
-                     scale_min=0.9, scale_max=1.1)
+                     scale_min=0.9, scale_max=1.1,
+                     photometric=True, brightness=0.15, contrast=0.2, saturation=0.3)  # colour crop only
     c.eval = dict(checkpoint="models/segmenter", which="best", source="simulate", data_dir="", sim_sessions=4,
                   sim_poses=10, n_images=64, seed=12345,
                   tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' probabilities (2 / 4 passes)
