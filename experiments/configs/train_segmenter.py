@@ -9,9 +9,9 @@ online in the step), BCE + soft Dice, 30 epochs, early stopping on validation we
 ``runs/dataset_v3b`` (49 min here; README for its figures and the depth-only one's). The paper
 size is ``--config.model.base_width=64 --config.model.depth=4`` (a GPU job). Loss: the paper's
 eq. 2 MSE with ReLU-head pre-training (``loss.kind='paper_mse'``, ``relu_pretrain_epochs``) or
-``'bce_dice'`` (the default; it beat the paper's loss at 10 epochs: README). Step times on this
+``'bce_dice'`` (the default; it beat the paper's loss at 10 epochs: README). Step time on this
 2-core machine: width 12 about 1.0 s per step of 16 crops on an idle machine (78 steps per
-epoch); width 8 about half that, width 16 about 1.5x.
+epoch); width 16 took about three times width 8's step time.
 """
 
 import ml_collections

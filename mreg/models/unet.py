@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import flax.linen as nn
 
-from mreg.models.localiser import normalise_rgb
+from mreg.models.localiser import TTA_FLIPS, normalise_rgb
 
 POINT_SCALE_MM = 50.0
 PAPER_UNET = dict(base_width=64, depth=4)
@@ -81,8 +81,6 @@ def flip_average_prob(predict_prob, x, tta="hv"):
     values; per-coordinate medians commute with the sign change). Each pass's probability map is
     flipped back before the mean. The U-Net is trained with both flips.
     """
-    from mreg.models.localiser import TTA_FLIPS
-
     if tta not in TTA_FLIPS:
         raise ValueError(f"tta must be one of {sorted(TTA_FLIPS)}, got {tta!r}")
     x = jnp.asarray(x)

@@ -35,7 +35,6 @@ from mreg.train import checkpoint as C
 from mreg.train import steps as St
 
 
-
 def epoch_order(n, seed, epoch, shuffle=True):
     """Sample order of one epoch: a pure function of (seed, epoch)."""
     if not shuffle:

@@ -313,12 +313,12 @@ def _segmenter_inputs(task, batch, key, train):
         aug = dict(task.augment)
         aug["crop_size"] = task.crop_size
         keys = jax.random.split(key, xyz.shape[0])
+        jitter = {n: aug.get(n, T.DEFAULT_LOCALISER_AUG[n]) for n in ("brightness", "contrast", "saturation")}
 
         def one(s, k):
             s = T.augment_segmenter(s, k, aug)  # the colour crop moves with the pixels
-            if "rgb" in s and aug.get("photometric", True):
-                s["rgb"] = T.photometric_jitter(s["rgb"], jax.random.fold_in(k, 1), aug.get("brightness", 0.15),
-                                                aug.get("contrast", 0.2), aug.get("saturation", 0.3))
+            if "rgb" in s and aug.get("photometric", True):  # and gets the localiser's jitter
+                s["rgb"] = T.photometric_jitter(s["rgb"], jax.random.fold_in(k, 1), **jitter)
             return s
         sample = jax.vmap(one)(sample, keys)
     else:
