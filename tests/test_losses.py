@@ -26,6 +26,35 @@ def test_localiser_loss_known_value():
         L.localiser_loss(pred, tgt[:, :1])
 
 
+def test_localiser_distance_loss_known_value_and_smooth_at_zero():
+    pred = jnp.array([[10.0, 20.0], [0.0, 0.0]])
+    tgt = jnp.array([[13.0, 24.0], [0.0, 0.0]])
+    np.testing.assert_allclose(L.localiser_distance_loss(pred, tgt, eps=1.0), (np.sqrt(26.0) - 1) / 2, rtol=1e-6)
+    g = np.asarray(jax.grad(lambda p: L.localiser_distance_loss(p, tgt))(pred))
+    assert np.all(np.isfinite(g)) and np.allclose(g[1], 0.0)
+    np.testing.assert_allclose(g[0], (np.array([-3.0, -4.0]) / np.sqrt(26.0)) / 2, rtol=1e-6)
+
+
+def test_heatmap_js_against_numpy():
+    rng = np.random.default_rng(3)
+    pos = np.stack(np.meshgrid(np.arange(4) * 16.0 + 7, np.arange(6) * 16.0 + 7, indexing="ij"), -1)
+    tgt = np.array([[30.0, 50.0], [5.0, 90.0]])
+    heat = rng.random((2, 4, 6))
+    heat /= heat.sum((1, 2), keepdims=True)
+    q = np.exp(-0.5 * ((pos[None] - tgt[:, None, None]) ** 2).sum(-1) / 12.0 ** 2)
+    q /= q.sum((1, 2), keepdims=True)
+    np.testing.assert_allclose(L.gaussian_heatmap(jnp.asarray(pos), jnp.asarray(tgt), 12.0), q, rtol=1e-5, atol=1e-7)
+    m = (heat + q) / 2
+    js = 0.5 * (heat * np.log(heat / m)).sum((1, 2)) + 0.5 * (q * np.log(np.maximum(q, 1e-300) / m)).sum((1, 2))
+    got = L.heatmap_js_loss(jnp.asarray(heat, jnp.float32), jnp.asarray(pos), jnp.asarray(tgt), 12.0)
+    np.testing.assert_allclose(got, js.mean(), rtol=1e-4)
+    q32 = L.gaussian_heatmap(jnp.asarray(pos), jnp.asarray(tgt), 12.0)
+    assert float(L.heatmap_js_loss(q32, jnp.asarray(pos), jnp.asarray(tgt), 12.0)) == pytest.approx(0.0, abs=1e-6)
+    onehot = np.zeros((2, 4, 6)); onehot[0, 0, 0] = onehot[1, 3, 5] = 1.0  # far from both targets' blobs
+    far = L.heatmap_js_loss(jnp.asarray(onehot, jnp.float32), jnp.asarray(pos), jnp.asarray(tgt), 2.0)
+    assert float(far) == pytest.approx(np.log(2), rel=1e-3)  # disjoint supports: JS = log 2
+
+
 def test_mse_matches_eq2_and_mask():
     logits, label, mask = _data()
     p = 1 / (1 + np.exp(-logits))

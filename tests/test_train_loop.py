@@ -64,10 +64,33 @@ def test_bce_dice_matches_numpy():
     np.testing.assert_allclose(got, 0.7 * bce + 0.3 * np.mean(1 - dice), rtol=1e-5)
 
 
-def test_localiser_loss_is_mean_squared_distance():
+def _loc_task(kind, **loss):
+    cfg = mlc.ConfigDict(dict(
+        task="localiser", seed=0, model=dict(architecture="localiser", widths=(8, 16, 16, 16, 8), dropout=0.0),
+        loss=dict(kind=kind, **loss), optim=dict(lr=3e-3, weight_decay=0.0, schedule="constant"),
+        train=dict(batch_size=8, epochs=1), data=dict(input_hw=(48, 80)),
+        augment=dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.1, contrast=0.1, saturation=0.1)))
+    return cfg, St.make_task(cfg, 8)
+
+
+def test_localiser_losses_by_kind():
     a = jnp.array([[0.0, 0.0], [1.0, 1.0]])
     b = jnp.array([[3.0, 4.0], [1.0, 1.0]])
-    assert float(St.localiser_loss(a, b)) == pytest.approx(12.5)
+    heat = jnp.full((2, 3, 5), 1 / 15)
+    _, sq = _loc_task("sq_distance")
+    assert float(St.localiser_loss(sq, (a, heat), b, sq.hparams)) == pytest.approx(12.5)
+    _, dist = _loc_task("distance")
+    assert float(St.localiser_loss(dist, (a, heat), b, dist.hparams)) == pytest.approx((np.sqrt(26) - 1) / 2)
+    _, js = _loc_task("distance_js", js_weight=0.5, js_sigma_px=8.0)
+    assert set(js.hparams) == {"js_weight", "js_sigma_px"} and sq.hparams == {}
+    from mreg.models.localiser import position_map
+    from mreg.train import losses as LS
+    pos = jnp.asarray(position_map(48, 80))
+    assert pos.shape[:2] == (3, 5)
+    want = (np.sqrt(26) - 1) / 2 + 0.5 * float(LS.heatmap_js_loss(heat, pos, b, 8.0))
+    assert float(St.localiser_loss(js, (a, heat), b, js.hparams)) == pytest.approx(want, rel=1e-6)
+    with pytest.raises(St.TrainConfigError, match="localiser loss.kind"):
+        _loc_task("l1")
 
 
 def test_schedule_factor_cosine_and_warmup():
@@ -186,14 +209,10 @@ def test_dataset_mismatch_errors(seg_data, tmp_path):
         St.make_task(seg_cfg(**{"augment.crop_size": 30}))
 
 
-def test_localiser_steps_reduce_error():
-    cfg = mlc.ConfigDict(dict(
-        task="localiser", seed=0, model=dict(architecture="localiser", widths=(8, 16, 16, 16, 8), dropout=0.0),
-        loss=dict(kind="sq_distance"), optim=dict(lr=3e-3, weight_decay=0.0, schedule="constant"),
-        train=dict(batch_size=8, epochs=1), data=dict(input_hw=(48, 80)),
-        augment=dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.1, contrast=0.1, saturation=0.1)))
+@pytest.mark.parametrize("kind", ["sq_distance", "distance_js"])
+def test_localiser_steps_reduce_error(kind):
+    _, task = _loc_task(kind, js_weight=1.0, js_sigma_px=16.0)
     d = S.localiser_arrays(8, (48, 80), 0)
-    task = St.make_task(cfg, 8)
     state = St.init_state(task, 0)
     step, ev = St.make_train_step(task), St.make_eval_step(task)
     e0 = float(np.mean(ev(state, d)["loc_error_px"]))

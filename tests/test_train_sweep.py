@@ -60,6 +60,43 @@ def test_each_member_equals_its_config_trained_alone():
     assert not np.allclose(p[0], p[1]) and not np.allclose(p[1], p[2])
 
 
+def test_localiser_js_weight_members_equal_their_configs_alone():
+    cfg = mlc.ConfigDict(dict(
+        task="localiser", seed=0, model=dict(architecture="localiser", widths=(8, 16, 16, 16, 8), dropout=0.0),
+        loss=dict(kind="distance_js", js_weight=1.0, js_sigma_px=16.0),
+        optim=dict(lr=3e-3, weight_decay=0.0, schedule="constant"),
+        train=dict(batch_size=8, epochs=1), data=dict(input_hw=(48, 80)),
+        augment=dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.1, contrast=0.1, saturation=0.1),
+        sweep=dict(js_weight=[0.0, 2.0])))
+    members = W.members_from_config(cfg)
+    assert [m["js_weight"] for m in members] == [0.0, 2.0]
+    d = S.localiser_arrays(8, (48, 80), 0)
+    task = St.make_task(cfg, 8)
+    ts, _ = W.make_sweep_steps(task)
+    states = W.init_members(task, members)
+    for _ in range(2):
+        states, m = ts(states, d)
+    for k, mem in enumerate(members):
+        alone = W.member_config(cfg, mem)
+        assert alone.loss.js_weight == mem["js_weight"]
+        t1 = St.make_task(alone, 8)
+        s1, step = St.init_state(t1, 0), St.make_train_step(t1)
+        for _ in range(2):
+            s1, m1 = step(s1, d)
+        np.testing.assert_allclose(m["loss"][k], m1["loss"], rtol=1e-5)
+        got, want = dict(W.member(states, k).params), dict(s1.params)
+        # the score conv's bias shifts every logit alike, so the softmax ignores it: its gradient is
+        # rounding noise, which Adam scales up to steps of size lr in either direction
+        got["score"], want["score"] = got["score"]["kernel"], want["score"]["kernel"]
+        for x, y in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-6)
+    assert float(m["loss"][1]) > float(m["loss"][0])  # the JS term is really weighted in
+    cfg.loss.kind = "distance"
+    with pytest.raises(St.TrainConfigError, match="js_weight"):
+        W.members_from_config(cfg)
+    assert "js_weight" not in W.members_from_config(sweep_cfg())[0]
+
+
 @pytest.mark.slow
 def test_sweep_writes_table_and_plot(tmp_path):
     cfg = sweep_cfg()

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from mreg.models.unet import head
 
 SEGMENTATION_LOSSES = ("mse", "bce", "dice", "bce_dice")
+LOCALISER_LOSSES = ("sq_distance", "distance", "distance_js")
 
 
 class LossError(ValueError):
@@ -44,6 +45,38 @@ def localiser_loss(pred_rc, target_rc):
     if pred_rc.shape != target_rc.shape or pred_rc.shape[-1] != 2:
         raise LossError(f"pred {pred_rc.shape} and target {target_rc.shape} must both be (B, 2)")
     return jnp.mean(jnp.sum((pred_rc - target_rc) ** 2, -1))
+
+
+def localiser_distance_loss(pred_rc, target_rc, eps=1.0):
+    """Euclidean distance in px between predicted and target (row, col), (B, 2): mean over batch.
+
+    ``sqrt(d^2 + eps^2) - eps`` (smooth at 0, ``eps`` px): the loss is the error the localiser is
+    scored by, so large misses weigh no more than their pixels (the squared distance weighs them by d)."""
+    if pred_rc.shape != target_rc.shape or pred_rc.shape[-1] != 2:
+        raise LossError(f"pred {pred_rc.shape} and target {target_rc.shape} must both be (B, 2)")
+    d2 = jnp.sum((pred_rc - target_rc) ** 2, -1)
+    return jnp.mean(jnp.sqrt(d2 + eps ** 2) - eps)
+
+
+def gaussian_heatmap(positions, target_rc, sigma_px):
+    """(B, h, w) normalised isotropic Gaussian at ``target_rc`` (B, 2) sampled at the cell centres
+    ``positions`` (h, w, 2) (row, col), width ``sigma_px`` (same pixels as the positions)."""
+    d2 = jnp.sum((positions[None] - target_rc[:, None, None, :]) ** 2, -1)
+    logits = -0.5 * d2 / jnp.square(sigma_px)
+    B, h, w = d2.shape
+    return jax.nn.softmax(logits.reshape(B, h * w), -1).reshape(B, h, w)
+
+
+def heatmap_js_loss(heat, positions, target_rc, sigma_px):
+    """Jensen-Shannon divergence (nats, mean over batch) between the localiser's heatmap (B, h, w)
+    (a distribution over cells) and ``gaussian_heatmap`` at the target: the DSNT regulariser
+    (Nibali et al. 2018), which keeps the heatmap a compact blob on the target instead of any
+    distribution whose mean happens to land there."""
+    q = gaussian_heatmap(positions, target_rc, sigma_px)
+    p = jnp.asarray(heat, jnp.float32)
+    m = 0.5 * (p + q)
+    kl = lambda a, b: jnp.sum(a * (jnp.log(jnp.maximum(a, 1e-12)) - jnp.log(jnp.maximum(b, 1e-12))), (1, 2))
+    return jnp.mean(0.5 * kl(p, m) + 0.5 * kl(q, m))
 
 
 def mse_pixel_loss(pred, label, mask=None):

@@ -36,8 +36,13 @@ Segmenter losses (``loss.kind``):
 - ``'bce_dice'``: ``bce_weight * BCE(logits) + dice_weight * (1 - soft Dice)`` (Dice per image,
   mean over the batch), sigmoid head throughout.
 
-Localiser loss: the paper's squared distance between predicted and target centres
-(``||c_pred - c||^2`` in input pixels, mean over the batch).
+Localiser losses (``loss.kind``, in input pixels, mean over the batch):
+
+- ``'sq_distance'``: the paper's squared distance ``||c_pred - c||^2``.
+- ``'distance'``: the distance itself (smoothed at 0), the error the localiser is scored by.
+- ``'distance_js'``: the distance plus ``loss.js_weight`` x the Jensen-Shannon divergence of the
+  heatmap from a Gaussian of ``loss.js_sigma_px`` at the target (DSNT's regulariser); both
+  weights live in ``hparams``, so a sweep vmaps over them.
 """
 
 from __future__ import annotations
@@ -210,8 +215,12 @@ def make_task(cfg, n_train=None):
         hp = {"relu_pretrain_steps": pre,
               "bce_weight": float(cfg_get(cfg, "loss.bce_weight", 1.0)),
               "dice_weight": float(cfg_get(cfg, "loss.dice_weight", 1.0))}
-    elif loss_kind != "sq_distance":
-        raise TrainConfigError(f"localiser loss.kind must be 'sq_distance', got {loss_kind!r}")
+    else:
+        if loss_kind not in LS.LOCALISER_LOSSES:
+            raise TrainConfigError(f"localiser loss.kind must be one of {LS.LOCALISER_LOSSES}, got {loss_kind!r}")
+        if loss_kind == "distance_js":
+            hp = {"js_weight": float(cfg_get(cfg, "loss.js_weight", 1.0)),
+                  "js_sigma_px": float(cfg_get(cfg, "loss.js_sigma_px", 16.0))}
     hp = {k: np.float32(v) for k, v in hp.items()}
     crop = int(cfg_get(cfg, "augment.crop_size", 128) or cfg_get(cfg, "data.stored_size", 160))
     monitor = cfg_get(cfg, "train.monitor", "weighted_iou" if kind == "segmenter" else "loc_error_px")
@@ -363,9 +372,19 @@ def segmenter_loss(kind, logits, target, hparams, step):
             + hparams["dice_weight"] * LS.soft_dice_loss(jax.nn.sigmoid(logits), target))
 
 
-def localiser_loss(pred_rc, target_rc):
-    """Mean over the batch of the squared centre distance (input px^2)."""
-    return LS.localiser_loss(pred_rc, target_rc)
+def localiser_loss(task, out, target_rc, hparams):
+    """Scalar localiser loss of the network output ``out`` = (centre (B, 2), heatmap (B, h, w))
+    against (B, 2) target centres, in input pixels: the paper's squared distance (px^2), the
+    distance (px), or the distance plus ``js_weight`` x the heatmap's JS divergence from a
+    Gaussian of ``js_sigma_px`` at the target (``mreg.train.losses``)."""
+    centre, heat = out
+    if task.loss_kind == "sq_distance":
+        return LS.localiser_loss(centre, target_rc)
+    loss = LS.localiser_distance_loss(centre, target_rc)
+    if task.loss_kind == "distance_js":
+        pos = jnp.asarray(Mo.position_map(*task.input_hw, task.model.pool_after))
+        loss = loss + hparams["js_weight"] * LS.heatmap_js_loss(heat, pos, target_rc, hparams["js_sigma_px"])
+    return loss
 
 
 def _apply(task, params, batch_stats, x, train, rng=None):
@@ -390,7 +409,7 @@ def train_step(task, state, batch):
         if task.kind == "segmenter":
             loss = segmenter_loss(task.loss_kind, out, target, state.hparams, state.step)
         else:
-            loss = localiser_loss(out[0], target)
+            loss = localiser_loss(task, out, target, state.hparams)
         return loss, new_bs
 
     (loss, new_bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)

@@ -9,7 +9,8 @@ broadcast to all, so member k follows exactly the trajectory of that configurati
 alone (to float tolerance: vmapped convolutions may sum in another order).
 
 Sweep config (``cfg.sweep``): lists ``lr``, ``weight_decay``, ``seed``, ``bce_weight``,
-``dice_weight``; the members are their Cartesian product (an empty list keeps the base value).
+``dice_weight`` (segmenter), ``js_weight`` (localiser with ``loss.kind='distance_js'`` only); the
+members are their Cartesian product (an empty list keeps the base value).
 ``sweep(cfg, data, out_dir)`` writes ``sweep.csv``, ``sweep.md`` (a table: hyperparameters,
 best validation metric and its epoch, test metrics of each member's best epoch),
 ``sweep_curves.png`` (validation metric against epoch, one line per member) and
@@ -32,22 +33,28 @@ from tqdm.auto import tqdm
 from mreg.train import loop as L
 from mreg.train import steps as St
 
-SWEEP_FIELDS = ("lr", "weight_decay", "seed", "bce_weight", "dice_weight")
+SWEEP_FIELDS = ("lr", "weight_decay", "seed", "bce_weight", "dice_weight", "js_weight")
+LOSS_WEIGHTS = ("bce_weight", "dice_weight", "js_weight")  # the members' state.hparams
 
 
 def members_from_config(cfg):
-    """List of member dicts {lr, weight_decay, seed, bce_weight, dice_weight} (Cartesian product)."""
+    """List of member dicts {lr, weight_decay, seed, bce_weight, dice_weight, js_weight} (Cartesian product)."""
     base = {"lr": float(St.cfg_get(cfg, "optim.lr", 1e-3)),
             "weight_decay": float(St.cfg_get(cfg, "optim.weight_decay", 0.0)),
             "seed": int(St.cfg_get(cfg, "seed", 0)),
             "bce_weight": float(St.cfg_get(cfg, "loss.bce_weight", 1.0)),
-            "dice_weight": float(St.cfg_get(cfg, "loss.dice_weight", 1.0))}
+            "dice_weight": float(St.cfg_get(cfg, "loss.dice_weight", 1.0)),
+            "js_weight": float(St.cfg_get(cfg, "loss.js_weight", 1.0))}
+    uses_js = St.cfg_get(cfg, "loss.kind", None) == "distance_js"
+    if St.cfg_get(cfg, "sweep.js_weight", None) and not uses_js:
+        raise St.TrainConfigError("sweep.js_weight needs loss.kind 'distance_js' (the only loss with a JS term)")
+    fields = [f for f in SWEEP_FIELDS if f != "js_weight" or uses_js]
     axes = []
-    for f in SWEEP_FIELDS:
+    for f in fields:
         vals = St.cfg_get(cfg, f"sweep.{f}", None)
         vals = list(vals) if vals else [base[f]]
         axes.append([int(v) if f == "seed" else float(v) for v in vals])
-    members = [dict(zip(SWEEP_FIELDS, combo)) for combo in itertools.product(*axes)]
+    members = [dict(zip(fields, combo)) for combo in itertools.product(*axes)]
     if not members:
         raise St.TrainConfigError("sweep has no members")
     return members
@@ -63,6 +70,8 @@ def member_config(cfg, member):
         if "loss" in c:
             c.loss.bce_weight = float(member["bce_weight"])
             c.loss.dice_weight = float(member["dice_weight"])
+            if "js_weight" in member:
+                c.loss.js_weight = float(member["js_weight"])
         if "sweep" in c:
             del c["sweep"]
     return c
@@ -71,7 +80,7 @@ def member_config(cfg, member):
 def init_members(task, members):
     """Stacked TrainState (leading axis K) of the members, built by one vmapped init."""
     col = lambda f, dt: jnp.asarray([m[f] for m in members], dt)
-    hp = {k: col(k, jnp.float32) for k in ("bce_weight", "dice_weight") if k in task.hparams}
+    hp = {k: col(k, jnp.float32) for k in LOSS_WEIGHTS if k in task.hparams}
     fn = lambda seed, lr, wd, h: St.init_state(task, seed, lr, wd, h)
     return jax.jit(jax.vmap(fn))(col("seed", jnp.int32), col("lr", jnp.float32),
                                  col("weight_decay", jnp.float32), hp)
@@ -182,10 +191,9 @@ def plot_curves(curves, members, metric, path):
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     epochs = np.arange(1, curves.shape[1] + 1)
+    varying = [f for f in SWEEP_FIELDS if f in members[0] and len({m[f] for m in members}) > 1] or ["lr"]
     for k, m in enumerate(members):
-        ax.plot(epochs, curves[k], marker="o", ms=3,
-                label=f"lr={m['lr']:.2g} wd={m['weight_decay']:.2g} s={m['seed']} "
-                      f"bce={m['bce_weight']:.2g} dice={m['dice_weight']:.2g}")
+        ax.plot(epochs, curves[k], marker="o", ms=3, label=" ".join(f"{f}={m[f]:.2g}" for f in varying))
     ax.set_xlabel("epoch")
     ax.set_ylabel(f"validation {metric}")
     ax.grid(alpha=0.3)
