@@ -4,12 +4,16 @@ The paper's input is the RGB image cropped to 355x627; on this CPU the crop is d
 (area mean) to 177x313, and the DEFAULT widths (24-64-96-96-64) are used; reported errors
 ``loc_error_px_*`` are in full-resolution pixels (x ``data.downscale``), as the paper's 5.2 px.
 The paper size is ``--config.model.widths='(96, 256, 384, 384, 256)' --config.data.downscale=1
---config.data.input_hw='(355, 627)'``. Loss: squared centre distance (the paper's). Measured train step, batch 16 at 177x313, default
-widths: 468 ms (34 images/s) on this 2-core machine under a load average of ~11.
-The shipped model (models/localiser) is this config on the 2,100-capture dataset: 70 epochs,
-48 min here, beside other work; test split 3.44 px, 2.93 px with the four-pass flips
-(``mreg evaluate --config.eval.tta=hv``). Before: 20 epochs with dropout 0.3 gave 4.23 px, 40 with 0.1
-3.53 px (3.11 with the flips).
+--config.data.input_hw='(355, 627)'``. Loss: the distance to the target plus the heatmap's JS
+divergence from a Gaussian at it (``distance_js``, DSNT's); the paper's squared distance is
+``--config.loss.kind=sq_distance``. Measured: 2.6 train steps/s (batch 16 at 177x313, default
+widths), 32 s an epoch of 1,260 images on this 2-core machine.
+The shipped model (models/localiser) is this config on ``runs/dataset_v3b`` (2,100 captures):
+90 epochs, 53 min here (best epoch 88); test split 3.31 px, 2.86 px with the four-pass flips
+(``mreg evaluate --config.eval.tta=hv``); on its own training images 1.62 px (it overfits).
+After 8 epochs each on the same data: squared distance 5.13 px, distance 4.81, distance + JS 4.82.
+The model shipped before (squared distance, 70 epochs on the previous labels) scored 3.53 / 3.02 px
+on the same test split.
 """
 
 import ml_collections
@@ -20,10 +24,12 @@ def get_config():
     c.task = "localiser"
     c.seed = 0
     c.model = dict(architecture="localiser", widths=(24, 64, 96, 96, 64), dropout=0.1, pool_after=(0, 1))
-    c.loss = dict(kind="sq_distance")
+    # "sq_distance" (the paper's), "distance", or "distance_js" (+ js_weight x the heatmap's JS
+    # divergence from a Gaussian of js_sigma_px input px at the target)
+    c.loss = dict(kind="distance_js", js_weight=1.0, js_sigma_px=16.0)
     c.optim = dict(lr=1e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=100, end_factor=0.05,
                    clip_norm=10.0, b1=0.9, b2=0.999)
-    c.train = dict(batch_size=16, eval_batch_size=32, epochs=70, patience=15, data_seed=0,
+    c.train = dict(batch_size=16, eval_batch_size=32, epochs=90, patience=15, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
                    data_parallel=False, resume=True, progress=True)
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
