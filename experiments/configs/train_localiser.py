@@ -7,7 +7,7 @@ The paper size is ``--config.model.widths='(96, 256, 384, 384, 256)' --config.da
 --config.data.input_hw='(355, 627)'``. Loss: the distance to the target plus the heatmap's JS
 divergence from a Gaussian at it (``distance_js``, DSNT's); the paper's squared distance is
 ``--config.loss.kind=sq_distance``. Measured: 2.6 train steps/s (batch 16 at 177x313, default
-widths), 32 s an epoch of 1,260 images on this 2-core machine.
+widths), 35 s an epoch of 1,260 images with its validation (3,163 s / 90) on this 2-core machine.
 The shipped model (models/localiser) is this config on ``runs/dataset_v3b`` (2,100 captures):
 90 epochs, 53 min here (best epoch 88); test split 3.31 px, 2.86 px with the four-pass flips
 (``mreg evaluate --config.eval.tta=hv``); on its own training images 1.62 px (it overfits).
