@@ -332,3 +332,74 @@ def test_bad_input_errors():
     c = _crop(hw=(64, 40))
     with pytest.raises(T.TransformError, match="square"):
         T.augment_segmenter(c, jax.random.PRNGKey(0), dict(crop_size=None))
+
+
+def _blob(H, W, centre, sigma=1.5):
+    rr, cc = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    b = np.exp(-((rr - centre[0]) ** 2 + (cc - centre[1]) ** 2) / (2 * sigma**2))
+    return np.repeat(b[..., None], 3, -1).astype(np.float32), rr, cc
+
+
+def _centroid(img, rr, cc):
+    o = np.asarray(img)[..., 0]
+    return np.array([(o * rr).sum() / o.sum(), (o * cc).sum() / o.sum()])
+
+
+@pytest.mark.parametrize("scale, angle, shift", [(1.0, 0.0, (0.0, 0.0)), (1.1, 0.2, (3.0, -4.0)),
+                                                 (0.9, -0.3, (-2.5, 1.5)), (1.0, np.pi / 2, (0.0, 0.0))])
+def test_warp_moves_target_with_the_pixels(scale, angle, shift):
+    tgt = np.array([17.3, 31.7])
+    img, rr, cc = _blob(40, 60, tgt)
+    out, c = T.warp_rgb_target(jnp.asarray(img), tgt, scale, angle, jnp.asarray(shift))
+    # the blob's centroid lands on the moved target (bilinear resampling: sub-0.05 px)
+    np.testing.assert_allclose(_centroid(out, rr, cc), np.asarray(c), atol=0.05)
+    # analytic target: A (p - m) + m + t with A = s R(angle)
+    m = np.array([19.5, 29.5])
+    R = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    np.testing.assert_allclose(np.asarray(c), scale * R @ (tgt - m) + m + np.asarray(shift), atol=1e-4)
+
+
+def test_warp_identity_and_inverse():
+    rng = np.random.default_rng(3)
+    img = jnp.asarray(rng.uniform(size=(24, 36, 3)).astype(np.float32))
+    out, c = T.warp_rgb_target(img, jnp.array([5.0, 7.0]), 1.0, 0.0, jnp.zeros(2))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(img), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(c), [5.0, 7.0], atol=1e-6)
+    # a quarter turn of a square image is a pixel permutation: equals jnp.rot90 (counter-clockwise)
+    sq = img[:, :24]
+    out, _ = T.warp_rgb_target(sq, jnp.zeros(2), 1.0, np.pi / 2, jnp.zeros(2))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(jnp.rot90(sq, 1)), atol=1e-5)
+    # the inverse similarity brings the target back exactly
+    s, a, t = 1.08, 0.15, jnp.array([2.0, -3.0])
+    _, c1 = T.warp_rgb_target(img, jnp.array([9.0, 20.0]), s, a, t)
+    A = np.asarray(T.similarity_matrix(s, a))
+    t_inv = -np.linalg.inv(A) @ np.asarray(t)
+    _, c2 = T.warp_rgb_target(img, c1, 1.0 / s, -a, t_inv)
+    np.testing.assert_allclose(np.asarray(c2), [9.0, 20.0], atol=1e-4)
+
+
+def test_augment_localiser_geometry():
+    tgt = np.array([14.2, 23.6])
+    img, rr, cc = _blob(40, 60, tgt)
+    cfg = dict(brightness=0.0, contrast=0.0, saturation=0.0, shift_px=5.0, scale_min=0.9, scale_max=1.1,
+               rot_deg=15.0)
+    fn = jax.jit(jax.vmap(lambda r, c, k: T.augment_localiser(r, c, k, cfg)))
+    keys = jax.random.split(jax.random.PRNGKey(2), 8)
+    outs, cs = fn(jnp.repeat(jnp.asarray(img)[None], 8, 0), jnp.repeat(jnp.asarray(tgt)[None], 8, 0), keys)
+    moved = []
+    for i in range(8):
+        np.testing.assert_allclose(_centroid(outs[i], rr, cc), np.asarray(cs[i]), atol=0.05)
+        o, c = T.augment_localiser(jnp.asarray(img), tgt, keys[i], cfg)  # jit + vmap = plain call
+        np.testing.assert_allclose(np.asarray(outs[i]), np.asarray(o), atol=1e-5)
+        moved.append(np.asarray(c))
+    assert len({tuple(np.round(c, 3)) for c in moved}) == 8  # every draw differs
+    # geometry off (the default) leaves the flips and jitter of a key unchanged
+    rgb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (30, 50, 3), dtype=np.uint8))
+    off = dict(shift_px=0.0, scale_min=1.0, scale_max=1.0, rot_deg=0.0)
+    a, ca = T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(9))
+    b, cb = T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(9), off)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(ca), np.asarray(cb))
+    for bad in (dict(scale_min=1.2, scale_max=1.1), dict(shift_px=-1.0), dict(scale_min=0.0)):
+        with pytest.raises(T.TransformError):
+            T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(0), bad)

@@ -364,12 +364,53 @@ def flip_rgb_target(rgb, centre_rc, horizontal):
     return rgb[::-1], jnp.stack([(H - 1) - c[0], c[1]])
 
 
+def similarity_matrix(scale, angle_rad):
+    """(2, 2) matrix ``scale * R(angle)`` acting on (row, col) offsets; positive angles turn the
+    displayed image counter-clockwise (row down, col right)."""
+    c, s = jnp.cos(angle_rad), jnp.sin(angle_rad)
+    return scale * jnp.array([[c, -s], [s, c]], jnp.float32)
+
+
+def warp_rgb_target(rgb, centre_rc, scale, angle_rad, shift_rc):
+    """Warp an image by a similarity about its centre and move the target (row, col) with it.
+
+    A point p (row, col) of the input goes to ``A (p - m) + m + shift_rc`` with ``A =
+    similarity_matrix(scale, angle_rad)`` and m = ((H-1)/2, (W-1)/2), the image centre; the output
+    is sampled bilinearly at the inverse image of each pixel, edges replicated outward. ``rgb``
+    (H, W, C) float; ``scale`` > 0 (> 1 zooms in); ``shift_rc`` (2,) pixels. Returns (image (H, W,
+    C) float32, target (2,) float32). Identity parameters return the input (to float rounding).
+    """
+    H, W = rgb.shape[:2]
+    img = jnp.asarray(rgb, jnp.float32)
+    m = jnp.array([(H - 1) / 2.0, (W - 1) / 2.0], jnp.float32)
+    A = similarity_matrix(jnp.asarray(scale, jnp.float32), jnp.asarray(angle_rad, jnp.float32))
+    t = jnp.asarray(shift_rc, jnp.float32)
+    A_inv = jnp.linalg.inv(A)
+    rr, cc = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
+    q = jnp.stack([rr, cc], -1) - m - t  # (H, W, 2)
+    src = jnp.einsum("ij,hwj->hwi", A_inv, q) + m
+    r = jnp.clip(src[..., 0], 0.0, H - 1.0)
+    c = jnp.clip(src[..., 1], 0.0, W - 1.0)
+    r0 = jnp.clip(jnp.floor(r), 0, H - 2).astype(jnp.int32) if H > 1 else jnp.zeros_like(r, jnp.int32)
+    c0 = jnp.clip(jnp.floor(c), 0, W - 2).astype(jnp.int32) if W > 1 else jnp.zeros_like(c, jnp.int32)
+    fr = (r - r0)[..., None]
+    fc = (c - c0)[..., None]
+    r1 = jnp.minimum(r0 + 1, H - 1)
+    c1 = jnp.minimum(c0 + 1, W - 1)
+    out = ((1 - fr) * ((1 - fc) * img[r0, c0] + fc * img[r0, c1])
+           + fr * ((1 - fc) * img[r1, c0] + fc * img[r1, c1]))
+    target = A @ (jnp.asarray(centre_rc, jnp.float32) - m) + m + t
+    return out, target
+
+
 # ----------------------------------------------------------------------------- composed
 
 DEFAULT_SEGMENTER_AUG = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),
                              scale_min=0.9, scale_max=1.1)
+# geometry beyond the flips is off by default (shift_px = rot_deg = 0, scale 1): configs written
+# before it existed resume and re-run unchanged; experiments/configs/train_localiser.py turns it on
 DEFAULT_LOCALISER_AUG = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2,
-                             saturation=0.3)
+                             saturation=0.3, shift_px=0.0, scale_min=1.0, scale_max=1.0, rot_deg=0.0)
 
 
 def _where_tree(cond, a, b):
@@ -413,19 +454,35 @@ def augment_segmenter(sample, key, cfg=None, return_params=False):
 
 
 def augment_localiser(rgb, centre_rc, key, cfg=None):
-    """Random h/v flips (moving the target) and photometric jitter of an RGB localiser input.
+    """Random h/v flips, a random similarity warp and photometric jitter of a localiser input.
 
-    ``rgb`` (H, W, 3) uint8 or float in [0, 1]; ``centre_rc`` (2,) the target (row, col).
-    Returns (rgb float32 in [0, 1], centre (2,) float32). ``cfg`` keys as
+    The target moves with every geometric step. The warp (:func:`warp_rgb_target`) draws a shift
+    uniform in +-``shift_px`` per axis (input pixels), a scale uniform in [``scale_min``,
+    ``scale_max``] and a rotation uniform in +-``rot_deg`` degrees; it is skipped (traced away)
+    when all three are off. ``rgb`` (H, W, 3) uint8 or float in [0, 1]; ``centre_rc`` (2,) the
+    target (row, col). Returns (rgb float32 in [0, 1], centre (2,) float32). ``cfg`` keys as
     ``DEFAULT_LOCALISER_AUG``; static (close over it when jitting).
     """
     g = lambda n: _cfg_get(cfg, n, DEFAULT_LOCALISER_AUG[n])
     kh, kv, kp = jax.random.split(key, 3)
+    kw = jax.random.fold_in(key, 3)  # the warp's own stream: flips and jitter draw as before
     rgb = to_float_rgb(rgb)
     c = jnp.asarray(centre_rc, jnp.float32)
     do_h = jax.random.uniform(kh) < g("hflip_prob")
     do_v = jax.random.uniform(kv) < g("vflip_prob")
     rgb, c = _where_tree(do_h, flip_rgb_target(rgb, c, True), (rgb, c))
     rgb, c = _where_tree(do_v, flip_rgb_target(rgb, c, False), (rgb, c))
+    shift, rot = float(g("shift_px")), float(g("rot_deg"))
+    s_lo, s_hi = float(g("scale_min")), float(g("scale_max"))
+    if not 0.0 < s_lo <= s_hi:
+        raise TransformError(f"augment.scale_min/scale_max must satisfy 0 < min <= max, got {s_lo}, {s_hi}")
+    if shift < 0 or rot < 0:
+        raise TransformError(f"augment.shift_px and rot_deg must be >= 0, got {shift}, {rot}")
+    if shift > 0 or rot > 0 or s_lo != 1.0 or s_hi != 1.0:
+        kt, ks, ka = jax.random.split(kw, 3)
+        t = jax.random.uniform(kt, (2,), jnp.float32, -shift, shift)
+        s = jax.random.uniform(ks, (), jnp.float32, s_lo, s_hi)
+        a = jnp.deg2rad(jax.random.uniform(ka, (), jnp.float32, -rot, rot))
+        rgb, c = warp_rgb_target(rgb, c, s, a, t)
     rgb = photometric_jitter(rgb, kp, g("brightness"), g("contrast"), g("saturation"))
     return rgb, c
