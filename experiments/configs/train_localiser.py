@@ -6,14 +6,16 @@ The paper's input is the RGB image cropped to 355x627; on this CPU the crop is d
 The paper size is ``--config.model.widths='(96, 256, 384, 384, 256)' --config.data.downscale=1
 --config.data.input_hw='(355, 627)'``. Loss: the distance to the target plus the heatmap's JS
 divergence from a Gaussian at it (``distance_js``, DSNT's); the paper's squared distance is
-``--config.loss.kind=sq_distance``. Measured: 2.6 train steps/s (batch 16 at 177x313, default
-widths), 35 s an epoch of 1,260 images with its validation (3,163 s / 90) on this 2-core machine.
+``--config.loss.kind=sq_distance``. Augmentation: flips, a random similarity warp of the input
+(shift +-12 input px, scale 0.9-1.1, roll +-10 deg; the target moves with it) and photometric
+jitter. Measured: 2.6 train steps/s (batch 16 at 177x313, default widths), 38 s an epoch of 1,260
+images with its validation (3,417 s / 90) on this 2-core machine.
 The shipped model (models/localiser) is this config on ``runs/dataset_v3b`` (2,100 captures):
-90 epochs, 53 min here (best epoch 88); test split 3.31 px, 2.86 px with the four-pass flips
-(``mreg evaluate --config.eval.tta=hv``); on its own training images 1.62 px (it overfits).
-After 8 epochs each on the same data: squared distance 5.13 px, distance 4.81, distance + JS 4.82.
-The model shipped before (squared distance, 70 epochs on the previous labels) scored 3.53 / 3.02 px
-on the same test split.
+90 epochs, 57 min here (best epoch 88); test split 3.06 px, 2.68 px with the four-pass flips
+(``mreg evaluate --config.eval.tta=hv``); on its own training images 2.53 px. Without the warp
+(flips and jitter only) the same run scored 3.31 / 2.86 px and 1.62 px on its training images:
+the warp narrows the gap between training and test error. After 8 epochs each on the same data
+(no warp): squared distance 5.13 px, distance 4.81, distance + JS 4.82.
 """
 
 import ml_collections
@@ -35,7 +37,10 @@ def get_config():
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
                   crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256,
                   labels="auto")  # or "ground_truth": the centre of the true femur pixels (an oracle)
-    c.augment = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2, saturation=0.3)
+    # flips, a random similarity warp (shift +-shift_px input px per axis, scale, roll +-rot_deg; the
+    # target moves with it) and photometric jitter
+    c.augment = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2, saturation=0.3,
+                     shift_px=12.0, scale_min=0.9, scale_max=1.1, rot_deg=10.0)
     c.eval = dict(checkpoint="models/localiser", which="best", source="simulate", data_dir="", sim_sessions=4,
                   sim_poses=10, n_images=64, seed=12345,
                   tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' predictions (2 / 4 passes)
