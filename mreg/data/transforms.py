@@ -383,16 +383,17 @@ def warp_rgb_target(rgb, centre_rc, scale, angle_rad, shift_rc):
     H, W = rgb.shape[:2]
     img = jnp.asarray(rgb, jnp.float32)
     m = jnp.array([(H - 1) / 2.0, (W - 1) / 2.0], jnp.float32)
-    A = similarity_matrix(jnp.asarray(scale, jnp.float32), jnp.asarray(angle_rad, jnp.float32))
+    scale, angle_rad = jnp.asarray(scale, jnp.float32), jnp.asarray(angle_rad, jnp.float32)
+    A = similarity_matrix(scale, angle_rad)
+    A_inv = similarity_matrix(1.0 / scale, -angle_rad)
     t = jnp.asarray(shift_rc, jnp.float32)
-    A_inv = jnp.linalg.inv(A)
     rr, cc = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
     q = jnp.stack([rr, cc], -1) - m - t  # (H, W, 2)
     src = jnp.einsum("ij,hwj->hwi", A_inv, q) + m
     r = jnp.clip(src[..., 0], 0.0, H - 1.0)
     c = jnp.clip(src[..., 1], 0.0, W - 1.0)
-    r0 = jnp.clip(jnp.floor(r), 0, H - 2).astype(jnp.int32) if H > 1 else jnp.zeros_like(r, jnp.int32)
-    c0 = jnp.clip(jnp.floor(c), 0, W - 2).astype(jnp.int32) if W > 1 else jnp.zeros_like(c, jnp.int32)
+    r0 = jnp.clip(jnp.floor(r), 0, max(H - 2, 0)).astype(jnp.int32)  # r0 + 1 stays inside (H > 1)
+    c0 = jnp.clip(jnp.floor(c), 0, max(W - 2, 0)).astype(jnp.int32)
     fr = (r - r0)[..., None]
     fc = (c - c0)[..., None]
     r1 = jnp.minimum(r0 + 1, H - 1)
