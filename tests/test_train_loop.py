@@ -220,3 +220,69 @@ def test_localiser_steps_reduce_error(kind):
         state, m = step(state, d)
     e1 = float(np.mean(ev(state, d)["loc_error_px"]))
     assert np.isfinite(float(m["loss"])) and e1 < 0.6 * e0
+
+
+# ----------------------------------------------------------------------------- weight averaging
+
+def _ema_loc(decay):
+    cfg, _ = _loc_task("distance_js", js_weight=1.0, js_sigma_px=16.0)
+    cfg.train.ema_decay = decay
+    return cfg, St.make_task(cfg, 8)
+
+
+def test_moving_average_follows_its_recurrence():
+    from mreg.train.state import averaged
+
+    _, task = _ema_loc(0.9)
+    d = S.localiser_arrays(8, (48, 80), 0)
+    state = St.init_state(task, 0)
+    for a, b in zip(jax.tree_util.tree_leaves(state.ema["params"]), jax.tree_util.tree_leaves(state.params)):
+        np.testing.assert_array_equal(a, b)  # starts at the initial weights
+    step = St.make_train_step(task, donate=False)
+    want = jax.tree_util.tree_map(np.asarray, {"params": state.params, "batch_stats": state.batch_stats})
+    for s in range(1, 5):
+        state, _ = step(state, d)
+        w = min(0.9, (1 + s) / (10 + s))  # the warm-up weight on the old average
+        raw = {"params": state.params, "batch_stats": state.batch_stats}
+        want = jax.tree_util.tree_map(lambda e, p: w * e + (1 - w) * np.asarray(p), want, raw)
+    for a, b in zip(jax.tree_util.tree_leaves(state.ema), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    ev = averaged(state)
+    assert ev.params is state.ema["params"] and ev.batch_stats is state.ema["batch_stats"]
+    _, plain = _loc_task("distance")
+    s0 = St.init_state(plain, 0)
+    assert s0.ema is None and averaged(s0) is s0
+    with pytest.raises(St.TrainConfigError, match="ema_decay"):
+        _ema_loc(1.0)
+
+
+def test_two_call_train_step_equals_one_program():
+    _, task = _ema_loc(0.9)
+    d = S.localiser_arrays(8, (48, 80), 1)
+    split = St.make_train_step(task, donate=False)
+    whole = jax.jit(lambda s, b: St.train_step(task, s, b))
+    a = b = St.init_state(task, 3)
+    for _ in range(2):
+        a, ma = split(a, d)
+        b, mb = whole(b, d)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(ma["loss"], mb["loss"], rtol=1e-5)
+
+
+def test_training_with_averaging_evaluates_and_ships_the_average(tmp_path):
+    cfg, _ = _ema_loc(0.8)
+    cfg.train.update(epochs=2, eval_batch_size=8, ckpt_every_steps=0, log_every_steps=1)
+    data = S.split(S.localiser_arrays(32, (48, 80), 0), (0.5, 0.25, 0.25))
+    r = L.train(cfg, data, tmp_path, progress=False)
+    assert r["ema_decay"] == pytest.approx(0.8) and "loc_error_px_mean" in r["test_without_ema"]
+    task, state, saved = L.load_trained(tmp_path / "checkpoints")
+    tmpl = St.init_state(St.make_task(saved), 0)
+    raw, _ = C.restore(tmp_path / "checkpoints", tmpl, "best")
+    for x, y in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(raw.ema["params"])):
+        np.testing.assert_array_equal(x, y)  # load_trained hands out the averaged weights
+    per = L.evaluate_arrays(task, St.make_eval_step(task), state, data["test"], 8)
+    assert float(np.mean(per["loc_error_px"])) == pytest.approx(r["loc_error_px_mean"], rel=1e-5)
+    per_raw = L.evaluate_arrays(task, St.make_eval_step(task), raw, data["test"], 8)
+    assert float(np.mean(per_raw["loc_error_px"])) == pytest.approx(r["test_without_ema"]["loc_error_px_mean"],
+                                                                    rel=1e-5)

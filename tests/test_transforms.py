@@ -320,6 +320,9 @@ def test_photometric_adjustments():
                                           jax.random.PRNGKey(0)))
     assert out.dtype == np.float32 and out.min() >= 0 and out.max() <= 1
     assert not np.allclose(out, np.asarray(rgb), atol=1e-2)
+    planes = np.asarray(T.photometric_jitter(jnp.moveaxis(rgb, -1, 0), jax.random.PRNGKey(1), channel_axis=0))
+    np.testing.assert_allclose(np.moveaxis(planes, 0, -1),
+                               np.asarray(T.photometric_jitter(rgb, jax.random.PRNGKey(1))), atol=1e-6)
 
 
 def test_bad_input_errors():

@@ -324,8 +324,11 @@ def to_float_rgb(rgb):
     return rgb.astype(jnp.float32)
 
 
-def _gray(rgb):
-    return jnp.sum(rgb * jnp.array(_LUMA, rgb.dtype), -1, keepdims=True)
+def _gray(rgb, channel_axis=-1):
+    # the weighted sum written out channel by channel: XLA's CPU backend reduces a minor axis of
+    # size 3 slowly, and the photometric jitter is a fair part of a localiser train step
+    r, g, b = (jnp.take(rgb, i, axis=channel_axis) for i in range(3))
+    return jnp.expand_dims(r * _LUMA[0] + g * _LUMA[1] + b * _LUMA[2], channel_axis)
 
 
 def adjust_brightness(rgb, delta):
@@ -333,26 +336,29 @@ def adjust_brightness(rgb, delta):
     return jnp.clip(rgb + delta, 0.0, 1.0)
 
 
-def adjust_contrast(rgb, factor):
+def adjust_contrast(rgb, factor, channel_axis=-1):
     """Scale the deviation from the image's mean grey level by ``factor``; clipped to [0, 1]."""
-    m = jnp.mean(_gray(rgb))
+    m = jnp.mean(_gray(rgb, channel_axis))
     return jnp.clip((rgb - m) * factor + m, 0.0, 1.0)
 
 
-def adjust_saturation(rgb, factor):
+def adjust_saturation(rgb, factor, channel_axis=-1):
     """Scale each pixel's deviation from its grey value by ``factor`` (0 = greyscale); clipped."""
-    g = _gray(rgb)
+    g = _gray(rgb, channel_axis)
     return jnp.clip((rgb - g) * factor + g, 0.0, 1.0)
 
 
-def photometric_jitter(rgb, key, brightness=0.15, contrast=0.2, saturation=0.3):
-    """Random brightness (+-b), contrast (x[1-c, 1+c]) and saturation (x[1-s, 1+s]) -> float [0, 1]."""
+def photometric_jitter(rgb, key, brightness=0.15, contrast=0.2, saturation=0.3, channel_axis=-1):
+    """Random brightness (+-b), contrast (x[1-c, 1+c]) and saturation (x[1-s, 1+s]) -> float [0, 1].
+
+    ``channel_axis`` says where the three colour channels are (-1: (H, W, 3); 0: (3, H, W) planes,
+    several times faster on XLA's CPU backend)."""
     rgb = to_float_rgb(rgb)
     kb, kc, ks = jax.random.split(key, 3)
     u = lambda k, a: jax.random.uniform(k, (), jnp.float32, -a, a)
     rgb = adjust_brightness(rgb, u(kb, brightness))
-    rgb = adjust_contrast(rgb, 1.0 + u(kc, contrast))
-    return adjust_saturation(rgb, 1.0 + u(ks, saturation))
+    rgb = adjust_contrast(rgb, 1.0 + u(kc, contrast), channel_axis)
+    return adjust_saturation(rgb, 1.0 + u(ks, saturation), channel_axis)
 
 
 def flip_rgb_target(rgb, centre_rc, horizontal):
@@ -380,26 +386,34 @@ def warp_rgb_target(rgb, centre_rc, scale, angle_rad, shift_rc):
     (H, W, C) float; ``scale`` > 0 (> 1 zooms in); ``shift_rc`` (2,) pixels. Returns (image (H, W,
     C) float32, target (2,) float32). Identity parameters return the input (to float rounding).
     """
-    H, W = rgb.shape[:2]
-    img = jnp.asarray(rgb, jnp.float32)
+    planes, target = _warp_planes_target(jnp.moveaxis(jnp.asarray(rgb, jnp.float32), -1, 0),
+                                         centre_rc, scale, angle_rad, shift_rc)
+    return jnp.moveaxis(planes, 0, -1), target
+
+
+def _warp_planes_target(planes, centre_rc, scale, angle_rad, shift_rc):
+    """``warp_rgb_target`` on channel-first planes (C, H, W): one flat gather per bilinear corner
+    serves every channel (about 30 ms for a batch of 16 177x313 images on this CPU)."""
+    C, H, W = planes.shape
     m = jnp.array([(H - 1) / 2.0, (W - 1) / 2.0], jnp.float32)
     scale, angle_rad = jnp.asarray(scale, jnp.float32), jnp.asarray(angle_rad, jnp.float32)
     A = similarity_matrix(scale, angle_rad)
     A_inv = similarity_matrix(1.0 / scale, -angle_rad)
     t = jnp.asarray(shift_rc, jnp.float32)
     rr, cc = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
-    q = jnp.stack([rr, cc], -1) - m - t  # (H, W, 2)
-    src = jnp.einsum("ij,hwj->hwi", A_inv, q) + m
-    r = jnp.clip(src[..., 0], 0.0, H - 1.0)
-    c = jnp.clip(src[..., 1], 0.0, W - 1.0)
+    q_r, q_c = rr - m[0] - t[0], cc - m[1] - t[1]
+    r = jnp.clip(A_inv[0, 0] * q_r + A_inv[0, 1] * q_c + m[0], 0.0, H - 1.0)
+    c = jnp.clip(A_inv[1, 0] * q_r + A_inv[1, 1] * q_c + m[1], 0.0, W - 1.0)
     r0 = jnp.clip(jnp.floor(r), 0, max(H - 2, 0)).astype(jnp.int32)  # r0 + 1 stays inside (H > 1)
     c0 = jnp.clip(jnp.floor(c), 0, max(W - 2, 0)).astype(jnp.int32)
-    fr = (r - r0)[..., None]
-    fc = (c - c0)[..., None]
-    r1 = jnp.minimum(r0 + 1, H - 1)
-    c1 = jnp.minimum(c0 + 1, W - 1)
-    out = ((1 - fr) * ((1 - fc) * img[r0, c0] + fc * img[r0, c1])
-           + fr * ((1 - fc) * img[r1, c0] + fc * img[r1, c1]))
+    fr, fc = r - r0, c - c0
+    dr = W if H > 1 else 0  # flat offsets of the lower and right neighbours
+    dc = 1 if W > 1 else 0
+    flat = planes.reshape(C, H * W)
+    i00 = (r0 * W + c0).reshape(-1)
+    at = lambda i: flat.at[:, i].get(mode="promise_in_bounds").reshape(C, H, W)
+    out = ((1 - fr) * ((1 - fc) * at(i00) + fc * at(i00 + dc))
+           + fr * ((1 - fc) * at(i00 + dr) + fc * at(i00 + dr + dc)))
     target = A @ (jnp.asarray(centre_rc, jnp.float32) - m) + m + t
     return out, target
 
@@ -455,9 +469,9 @@ def augment_segmenter(sample, key, cfg=None, return_params=False):
 
 
 def augment_localiser(rgb, centre_rc, key, cfg=None):
-    """Random h/v flips, a random similarity warp and photometric jitter of a localiser input.
+    """Random h/v flips, photometric jitter and a random similarity warp of a localiser input.
 
-    The target moves with every geometric step. The warp (:func:`warp_rgb_target`) draws a shift
+    The target moves with every geometric step (in that order: flips, jitter, warp). The warp (:func:`warp_rgb_target`) draws a shift
     uniform in +-``shift_px`` per axis (input pixels), a scale uniform in [``scale_min``,
     ``scale_max``] and a rotation uniform in +-``rot_deg`` degrees; it is skipped (traced away)
     when all three are off. ``rgb`` (H, W, 3) uint8 or float in [0, 1]; ``centre_rc`` (2,) the
@@ -467,12 +481,16 @@ def augment_localiser(rgb, centre_rc, key, cfg=None):
     g = lambda n: _cfg_get(cfg, n, DEFAULT_LOCALISER_AUG[n])
     kh, kv, kp = jax.random.split(key, 3)
     kw = jax.random.fold_in(key, 3)  # the warp's own stream: flips and jitter draw as before
-    rgb = to_float_rgb(rgb)
+    planes = jnp.moveaxis(to_float_rgb(rgb), -1, 0)  # (3, H, W): see _warp_planes_target
+    H, W = planes.shape[1:]
     c = jnp.asarray(centre_rc, jnp.float32)
     do_h = jax.random.uniform(kh) < g("hflip_prob")
     do_v = jax.random.uniform(kv) < g("vflip_prob")
-    rgb, c = _where_tree(do_h, flip_rgb_target(rgb, c, True), (rgb, c))
-    rgb, c = _where_tree(do_v, flip_rgb_target(rgb, c, False), (rgb, c))
+    planes, c = _where_tree(do_h, (planes[:, :, ::-1], jnp.stack([c[0], (W - 1) - c[1]])), (planes, c))
+    planes, c = _where_tree(do_v, (planes[:, ::-1], jnp.stack([(H - 1) - c[0], c[1]])), (planes, c))
+    # the jitter before the warp: XLA fuses the warp's gathers into a jitter that follows them and
+    # the step runs ~2x slower; the two commute up to the clipping and the warp's replicated edges
+    planes = photometric_jitter(planes, kp, g("brightness"), g("contrast"), g("saturation"), channel_axis=0)
     shift, rot = float(g("shift_px")), float(g("rot_deg"))
     s_lo, s_hi = float(g("scale_min")), float(g("scale_max"))
     if not 0.0 < s_lo <= s_hi:
@@ -484,6 +502,5 @@ def augment_localiser(rgb, centre_rc, key, cfg=None):
         t = jax.random.uniform(kt, (2,), jnp.float32, -shift, shift)
         s = jax.random.uniform(ks, (), jnp.float32, s_lo, s_hi)
         a = jnp.deg2rad(jax.random.uniform(ka, (), jnp.float32, -rot, rot))
-        rgb, c = warp_rgb_target(rgb, c, s, a, t)
-    rgb = photometric_jitter(rgb, kp, g("brightness"), g("contrast"), g("saturation"))
-    return rgb, c
+        planes, c = _warp_planes_target(planes, c, s, a, t)
+    return jnp.moveaxis(planes, 0, -1), c

@@ -17,6 +17,7 @@ an orbax shape error.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -117,8 +118,17 @@ def restore(directory, template, which="best", step=None, expected_signature=Non
         if step is None:
             raise CheckpointError(f"no {which} checkpoint in {directory}")
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
-        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                        meta=ocp.args.JsonRestore()))
+        load = lambda item: mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(item),
+                                                                      meta=ocp.args.JsonRestore()))
+        try:
+            out = load(abstract)
+        except ValueError:
+            # checkpoints saved before TrainState had its 'ema' field have no such key on disk: a
+            # state without weight averaging (ema None) restores from them field by field
+            if not (dataclasses.is_dataclass(abstract) and getattr(abstract, "ema", 0) is None):
+                raise
+            out = load({f.name: getattr(abstract, f.name) for f in dataclasses.fields(abstract) if f.name != "ema"})
+            out = {"state": template.replace(**out["state"]), "meta": out["meta"]}
         return out["state"], out["meta"]
     finally:
         if own:

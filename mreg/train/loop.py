@@ -33,6 +33,7 @@ from mreg import metrics as M
 from mreg.config import to_dict
 from mreg.train import checkpoint as C
 from mreg.train import steps as St
+from mreg.train.state import averaged
 
 
 def epoch_order(n, seed, epoch, shuffle=True):
@@ -178,13 +179,14 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
         for epoch in range(int(meta["epochs_done"]), epochs):
             if meta["stopped_early"]:
                 break
-            start_batch = int(state.step) - epoch * spe
+            step = int(state.step)
+            start_batch = step - epoch * spe
             bar = tqdm(total=spe, initial=start_batch, desc=f"{task.kind} epoch {epoch + 1}/{epochs}",
                        disable=not progress, leave=False)
             for batch, _ in batches_from_arrays(data["train"], bs, data_seed, epoch, True, True,
                                                 start_batch, keys):
                 state, m = train_fn(state, put(batch))
-                step = int(state.step)
+                step += 1  # counted here: int(state.step) would wait for the step to finish
                 bar.update(1)
                 if step % log_every == 0 or step == 1:
                     mm = {k: float(v) for k, v in m.items()}
@@ -197,7 +199,8 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
                     meta["train_seconds"] = time.perf_counter() - t_start
                     ckpt.save_latest(state, meta)
             bar.close()
-            val = summarize_task(task, evaluate_arrays(task, eval_fn, state, data["val"], ebs, put), downscale)
+            val = summarize_task(task, evaluate_arrays(task, eval_fn, averaged(state), data["val"], ebs, put),
+                                 downscale)
             v = float(monitor_value(task, val))
             if not np.isfinite(v):
                 raise FloatingPointError(f"validation {task.monitor} is {v} after epoch {epoch + 1}")
@@ -217,8 +220,11 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
             ckpt.save_latest(state, meta)
         best_state, best_meta = ckpt.restore(state, which="best")
         best_state = put_state(best_state)
-        test = summarize_task(task, evaluate_arrays(task, eval_fn, best_state, data["test"], ebs, put), downscale)
-        val_best = summarize_task(task, evaluate_arrays(task, eval_fn, best_state, data["val"], ebs, put), downscale)
+        run = lambda st, split: summarize_task(task, evaluate_arrays(task, eval_fn, st, data[split], ebs, put),
+                                               downscale)
+        test, val_best = run(averaged(best_state), "test"), run(averaged(best_state), "val")
+        # the same step's raw weights, for what the average gave
+        test_raw = run(best_state, "test") if best_state.ema is not None else None
     finally:
         log.close()
         ckpt.close()
@@ -232,6 +238,9 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
         "param_count": _param_count(best_state.params), "checkpoint": str(out / "checkpoints"),
         "history": meta["history"],
     })
+    if test_raw is not None:
+        results["ema_decay"] = task.ema_decay
+        results["test_without_ema"] = {k: test_raw[k] for k in test_raw if k != "n_images"}
     (out / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True, default=float))
     return results
 
@@ -243,9 +252,10 @@ def _param_count(params):
 
 
 def load_trained(ckpt_dir, which="best"):
-    """(task, state, cfg) of a trained checkpoint folder, the model rebuilt from its saved config."""
+    """(task, state, cfg) of a trained checkpoint folder, the model rebuilt from its saved config;
+    a state trained with ``train.ema_decay`` comes with its moving-average weights in place."""
     cfg = C.read_config(ckpt_dir)
     task = St.make_task(cfg)
     template = jax.eval_shape(lambda: St.init_state(task, 0))
     state, _ = C.restore(ckpt_dir, template, which, expected_signature=C.model_cfg_signature(cfg.model))
-    return task, state, cfg
+    return task, averaged(state), cfg

@@ -12,6 +12,10 @@ sweep, sharded and checkpointed as one pytree):
                   augmentation, so randomness is a pure function of (seed, step)
 - ``hparams``     dict of float32 scalars read by the loss (loss weights, the ReLU-pretraining
                   length in steps): traced values, so a sweep can vmap over them too
+- ``ema``         None, or ``{'params', 'batch_stats'}``: an exponential moving average of both
+                  (``train.ema_decay``), the weights that validation, the checkpoints' users and
+                  ``mreg evaluate`` run (``averaged``); None adds no leaves, so states saved
+                  without it restore as before
 """
 
 from __future__ import annotations
@@ -30,10 +34,18 @@ class TrainState(struct.PyTreeNode):
     step: jnp.ndarray
     rng: jnp.ndarray
     hparams: Any
+    ema: Any = None
 
     def step_key(self):
         """PRNG key for this step: ``fold_in(rng, step)``."""
         return jax.random.fold_in(self.rng, self.step)
+
+
+def averaged(state):
+    """The state to evaluate: its moving-average weights in place of the raw ones when it has them."""
+    if state.ema is None:
+        return state
+    return state.replace(params=state.ema["params"], batch_stats=state.ema["batch_stats"])
 
 
 def learning_rate(state):

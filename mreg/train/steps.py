@@ -1,14 +1,18 @@
 """Jitted train and eval steps for the segmenter (U-Net) and the localiser.
 
 ``make_task(cfg, n_train)`` turns a training config into a :class:`Task`: the flax model, the
-optax optimizer, the loss and the batch preprocessing (augmentation runs *inside* the jitted
-step, keyed by ``fold_in(state.rng, state.step)``, so a step is a pure function of
-(state, batch)). Then
+optax optimizer, the loss and the batch preprocessing (augmentation runs in jitted JAX, keyed by
+``fold_in(state.rng, state.step)``, so a step is a pure function of (state, batch)). Then
 
     state = init_state(task, seed)                      # TrainState
-    train_step = make_train_step(task)                  # jit, donates the state
+    train_step = make_train_step(task)                  # jitted (augment, then update), donates the state
     state, metrics = train_step(state, batch)           # metrics: loss, lr, grad_norm
-    per_image = make_eval_step(task)(state, batch)      # dict of (B,) arrays
+    per_image = make_eval_step(task)(averaged(state), batch)  # dict of (B,) arrays
+
+With ``train.ema_decay`` > 0 the state also carries a moving average of the weights
+(``TrainState.ema``, updated after every step); ``state.averaged(state)`` swaps it in for
+evaluation, and the training loop validates, keeps the best checkpoint and reports the test
+split on it.
 
 Batches are dicts of arrays (see ``check_arrays`` for keys, dtypes and shapes):
 
@@ -19,8 +23,8 @@ Batches are dicts of arrays (see ``check_arrays`` for keys, dtypes and shapes):
   with the pixels) and photometric jitter of the colour (``augment.photometric``); evaluation the
   central crop. All pixels of the crop count in the loss and the metrics.
 - localiser: ``rgb`` (B, H, W, 3) uint8 at the network input size ``data.input_hw``,
-  ``centre_rc`` (B, 2) float32 target (row, col) in those pixels. Training applies flips and
-  photometric jitter (``augment_localiser``).
+  ``centre_rc`` (B, 2) float32 target (row, col) in those pixels. Training applies flips,
+  photometric jitter and the random similarity warp (``augment_localiser``).
 
 Optimizer: ``optax.inject_hyperparams(optax.adamw)`` (Adam with decoupled weight decay), whose
 learning rate and weight decay live in the optimizer state (so a sweep vmaps over them),
@@ -166,6 +170,7 @@ class Task:
     monitor: str = "weighted_iou"
     monitor_mode: str = "max"
     steps_per_epoch: int = 1
+    ema_decay: float = 0.0  # > 0: keep a moving average of the weights (TrainState.ema)
 
     def input_shape(self, batch=1):
         if self.kind == "segmenter":
@@ -227,6 +232,9 @@ def make_task(cfg, n_train=None):
     mode = cfg_get(cfg, "train.monitor_mode", "max" if kind == "segmenter" else "min")
     if mode not in ("max", "min"):
         raise TrainConfigError(f"train.monitor_mode must be 'max' or 'min', got {mode!r}")
+    ema_decay = float(cfg_get(cfg, "train.ema_decay", 0.0) or 0.0)
+    if not 0.0 <= ema_decay < 1.0:
+        raise TrainConfigError(f"train.ema_decay must be in [0, 1), got {ema_decay}")
     names = SEG_METRICS if kind == "segmenter" else LOC_METRICS
     if monitor not in names:
         raise TrainConfigError(f"train.monitor {monitor!r} is not a {kind} metric (one of {names})")
@@ -234,7 +242,7 @@ def make_task(cfg, n_train=None):
                 augment=_plain(cfg_get(cfg, "augment")), stored_size=int(cfg_get(cfg, "data.stored_size", 160)),
                 crop_size=crop, input_hw=tuple(cfg_get(cfg, "data.input_hw", (177, 313))),
                 in_channels=int(mcfg.get("in_channels", 4) or 4), monitor=monitor, monitor_mode=mode,
-                steps_per_epoch=spe)
+                steps_per_epoch=spe, ema_decay=ema_decay)
     if kind == "segmenter":
         f = 2 ** int(getattr(model, "depth"))
         if crop % f:
@@ -306,8 +314,11 @@ def init_state(task, seed, lr=None, weight_decay=None, hparams=None):
         if k not in hp:
             raise TrainConfigError(f"unknown loss hyperparameter {k!r} (known: {sorted(hp)})")
         hp[k] = jnp.asarray(v, jnp.float32)
+    ema = None
+    if task.ema_decay > 0:  # copies: the state is donated, and a buffer may be donated only once
+        ema = jax.tree_util.tree_map(jnp.copy, {"params": params, "batch_stats": batch_stats})
     return TrainState(params=params, batch_stats=batch_stats, opt_state=opt_state,
-                      step=jnp.zeros((), jnp.int32), rng=k_rng, hparams=hp)
+                      step=jnp.zeros((), jnp.int32), rng=k_rng, hparams=hp, ema=ema)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -399,11 +410,24 @@ def _apply(task, params, batch_stats, x, train, rng=None):
 
 # ----------------------------------------------------------------------------- steps
 
-def train_step(task, state, batch):
-    """One optimizer step (not jitted; see ``make_train_step``). Returns (state, metrics)."""
+def ema_update(decay, step, ema, params, batch_stats):
+    """Moving average after optimizer step ``step`` (1, 2, ...): weight ``min(decay, (1 + step) /
+    (10 + step))`` on the old average, so early averages are not dominated by the initial weights."""
+    d = jnp.minimum(jnp.float32(decay), (1.0 + step) / (10.0 + step)).astype(jnp.float32)
+    new = {"params": params, "batch_stats": batch_stats}
+    return jax.tree_util.tree_map(lambda e, p: d * e + (1.0 - d) * p, ema, new)
+
+
+def augment_step(task, state, batch):
+    """The inputs of one optimizer step: (network input, target, dropout key), augmented with
+    ``fold_in(state.rng, state.step)`` (not jitted; see ``make_train_step``)."""
     k_aug, k_drop = jax.random.split(state.step_key())
     x, target = prepare_inputs(task, batch, k_aug, train=True)
+    return x, target, k_drop
 
+
+def update_step(task, state, x, target, k_drop):
+    """The optimizer step on prepared inputs (``augment_step``). Returns (state, metrics)."""
     def loss_fn(params):
         out, new_bs = _apply(task, params, state.batch_stats, x, True, k_drop)
         if task.kind == "segmenter":
@@ -417,8 +441,17 @@ def train_step(task, state, batch):
     params = optax.apply_updates(state.params, updates)
     lr = find_hyperparams(state.opt_state)["learning_rate"] * task.lr_factor(state.step)
     metrics = {"loss": loss, "lr": lr, "grad_norm": optax.tree.norm(grads)}
+    ema = state.ema
+    if ema is not None:
+        ema = ema_update(task.ema_decay, state.step + 1, ema, params, new_bs)
     return state.replace(params=params, batch_stats=new_bs, opt_state=opt_state,
-                         step=state.step + 1), metrics
+                         step=state.step + 1, ema=ema), metrics
+
+
+def train_step(task, state, batch):
+    """One optimizer step, ``update_step(augment_step(...))`` (not jitted; see ``make_train_step``).
+    Returns (state, metrics)."""
+    return update_step(task, state, *augment_step(task, state, batch))
 
 
 def eval_step(task, state, batch, tta="none"):
@@ -444,9 +477,17 @@ def eval_step(task, state, batch, tta="none"):
 
 
 def make_train_step(task, donate=True):
-    """``jit(train_step)`` with the state donated."""
-    fn = lambda state, batch: train_step(task, state, batch)
-    return jax.jit(fn, donate_argnums=(0,) if donate else ())
+    """``train_step`` as two jitted calls, ``augment_step`` then ``update_step`` (the state
+    donated to the second). Same function as ``jit(train_step)``, but on this CPU a localiser
+    step runs in ~330 ms instead of ~450: compiled as one program, XLA schedules the random
+    warp's gathers badly against the network."""
+    aug = jax.jit(lambda state, batch: augment_step(task, state, batch))
+    upd = jax.jit(lambda state, x, target, k: update_step(task, state, x, target, k),
+                  donate_argnums=(0,) if donate else ())
+
+    def step(state, batch):
+        return upd(state, *aug(state, batch))
+    return step
 
 
 def make_eval_step(task, tta="none"):
