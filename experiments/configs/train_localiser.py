@@ -6,16 +6,18 @@ The paper's input is the RGB image cropped to 355x627; on this CPU the crop is d
 The paper size is ``--config.model.widths='(96, 256, 384, 384, 256)' --config.data.downscale=1
 --config.data.input_hw='(355, 627)'``. Loss: the distance to the target plus the heatmap's JS
 divergence from a Gaussian at it (``distance_js``, DSNT's); the paper's squared distance is
-``--config.loss.kind=sq_distance``. Augmentation: flips, a random similarity warp of the input
-(shift +-12 input px, scale 0.9-1.1, roll +-10 deg; the target moves with it) and photometric
-jitter. Measured: 2.6 train steps/s (batch 16 at 177x313, default widths), 38 s an epoch of 1,260
-images with its validation (3,417 s / 90) on this 2-core machine.
+``--config.loss.kind=sq_distance``. Augmentation, in this order: flips, photometric jitter and a
+random similarity warp of the input (shift +-12 input px, scale 0.9-1.1, roll +-10 deg; the target
+moves with it). Validation,
+the best checkpoint and ``mreg evaluate`` use a moving average of the weights (``train.ema_decay``).
+Measured: ~330 ms a train step (batch 16 at 177x313, default widths), 28 s an epoch of 1,260
+images with its validation (2,772 s / 100) on this 2-core machine.
 The shipped model (models/localiser) is this config on ``runs/dataset_v3b`` (2,100 captures):
-90 epochs, 57 min here (best epoch 88); test split 3.06 px, 2.68 px with the four-pass flips
-(``mreg evaluate --config.eval.tta=hv``); on its own training images 2.53 px. Without the warp
-(flips and jitter only) the same run scored 3.31 / 2.86 px and 1.62 px on its training images:
-the warp narrows the gap between training and test error. After 8 epochs each on the same data
-(no warp): squared distance 5.13 px, distance 4.81, distance + JS 4.82.
+100 epochs, 46 min here (best epoch 100); test split 2.92 px, 2.58 px with the four-pass flips
+(``mreg evaluate --config.eval.tta=hv``); 3.02 px on 50 fresh captures. The raw weights of the same
+step score 2.95 px on the test split. The 90-epoch run before it (no averaging, the jitter after
+the warp) scored 3.06 / 2.68 px. After 8 epochs each on the same data (no warp): squared distance
+5.13 px, distance 4.81, distance + JS 4.82.
 """
 
 import ml_collections
@@ -31,9 +33,11 @@ def get_config():
     c.loss = dict(kind="distance_js", js_weight=1.0, js_sigma_px=16.0)
     c.optim = dict(lr=1e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=100, end_factor=0.05,
                    clip_norm=10.0, b1=0.9, b2=0.999)
-    c.train = dict(batch_size=16, eval_batch_size=32, epochs=90, patience=15, data_seed=0,
+    # ema_decay: validation, the checkpoints' users and `mreg evaluate` run a moving average of the
+    # weights (horizon ~1 / (1 - decay) = 500 steps, 6 epochs)
+    c.train = dict(batch_size=16, eval_batch_size=32, epochs=100, patience=15, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
-                   data_parallel=False, resume=True, progress=True)
+                   data_parallel=False, resume=True, progress=True, ema_decay=0.998)
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
                   crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256,
                   labels="auto")  # or "ground_truth": the centre of the true femur pixels (an oracle)
