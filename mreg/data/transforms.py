@@ -361,13 +361,15 @@ def photometric_jitter(rgb, key, brightness=0.15, contrast=0.2, saturation=0.3, 
     return adjust_saturation(rgb, 1.0 + u(ks, saturation), channel_axis)
 
 
-def flip_rgb_target(rgb, centre_rc, horizontal):
-    """Mirror an RGB image (H, W, 3) and move its target (row, col) with it. ``horizontal`` static."""
-    H, W = rgb.shape[:2]
+def flip_rgb_target(rgb, centre_rc, horizontal, channel_axis=-1):
+    """Mirror an RGB image and move its target (row, col) with it. ``horizontal`` static;
+    ``channel_axis`` -1 for (H, W, 3), 0 for (3, H, W) planes."""
+    row_axis = 1 if channel_axis == 0 else 0
+    H, W = rgb.shape[row_axis:row_axis + 2]
     c = jnp.asarray(centre_rc, jnp.float32)
     if horizontal:
-        return rgb[:, ::-1], jnp.stack([c[0], (W - 1) - c[1]])
-    return rgb[::-1], jnp.stack([(H - 1) - c[0], c[1]])
+        return jnp.flip(rgb, row_axis + 1), jnp.stack([c[0], (W - 1) - c[1]])
+    return jnp.flip(rgb, row_axis), jnp.stack([(H - 1) - c[0], c[1]])
 
 
 def similarity_matrix(scale, angle_rad):
@@ -471,25 +473,25 @@ def augment_segmenter(sample, key, cfg=None, return_params=False):
 def augment_localiser(rgb, centre_rc, key, cfg=None):
     """Random h/v flips, photometric jitter and a random similarity warp of a localiser input.
 
-    The target moves with every geometric step (in that order: flips, jitter, warp). The warp (:func:`warp_rgb_target`) draws a shift
-    uniform in +-``shift_px`` per axis (input pixels), a scale uniform in [``scale_min``,
-    ``scale_max``] and a rotation uniform in +-``rot_deg`` degrees; it is skipped (traced away)
-    when all three are off. ``rgb`` (H, W, 3) uint8 or float in [0, 1]; ``centre_rc`` (2,) the
-    target (row, col). Returns (rgb float32 in [0, 1], centre (2,) float32). ``cfg`` keys as
+    Applied in that order; the target moves with every geometric step. The warp
+    (:func:`warp_rgb_target`) draws a shift uniform in +-``shift_px`` per axis (input pixels), a
+    scale uniform in [``scale_min``, ``scale_max``] and a rotation uniform in +-``rot_deg``
+    degrees; it is skipped (traced away) when all three are off. ``rgb`` (H, W, 3) uint8 or float
+    in [0, 1]; ``centre_rc`` (2,) the target (row, col). Returns (rgb float32 in [0, 1], centre (2,) float32). ``cfg`` keys as
     ``DEFAULT_LOCALISER_AUG``; static (close over it when jitting).
     """
     g = lambda n: _cfg_get(cfg, n, DEFAULT_LOCALISER_AUG[n])
     kh, kv, kp = jax.random.split(key, 3)
     kw = jax.random.fold_in(key, 3)  # the warp's own stream: flips and jitter draw as before
     planes = jnp.moveaxis(to_float_rgb(rgb), -1, 0)  # (3, H, W): see _warp_planes_target
-    H, W = planes.shape[1:]
     c = jnp.asarray(centre_rc, jnp.float32)
     do_h = jax.random.uniform(kh) < g("hflip_prob")
     do_v = jax.random.uniform(kv) < g("vflip_prob")
-    planes, c = _where_tree(do_h, (planes[:, :, ::-1], jnp.stack([c[0], (W - 1) - c[1]])), (planes, c))
-    planes, c = _where_tree(do_v, (planes[:, ::-1], jnp.stack([(H - 1) - c[0], c[1]])), (planes, c))
-    # the jitter before the warp: XLA fuses the warp's gathers into a jitter that follows them and
-    # the step runs ~2x slower; the two commute up to the clipping and the warp's replicated edges
+    planes, c = _where_tree(do_h, flip_rgb_target(planes, c, True, channel_axis=0), (planes, c))
+    planes, c = _where_tree(do_v, flip_rgb_target(planes, c, False, channel_axis=0), (planes, c))
+    # the jitter before the warp: XLA fuses the warp's gathers into a jitter that follows them, and
+    # a batch's augmentation then takes ~130 ms instead of ~50; the two commute up to the clipping
+    # and the warp's replicated edges
     planes = photometric_jitter(planes, kp, g("brightness"), g("contrast"), g("saturation"), channel_axis=0)
     shift, rot = float(g("shift_px")), float(g("rot_deg"))
     s_lo, s_hi = float(g("scale_min")), float(g("scale_max"))

@@ -10,7 +10,7 @@ optax optimizer, the loss and the batch preprocessing (augmentation runs in jitt
     per_image = make_eval_step(task)(averaged(state), batch)  # dict of (B,) arrays
 
 With ``train.ema_decay`` > 0 the state also carries a moving average of the weights
-(``TrainState.ema``, updated after every step); ``state.averaged(state)`` swaps it in for
+(``TrainState.ema``, updated after every step); ``mreg.train.state.averaged`` swaps it in for
 evaluation, and the training loop validates, keeps the best checkpoint and reports the test
 split on it.
 
