@@ -15,7 +15,7 @@ overrides config keys); at the default calibration every frame is also labelled 
 earlier fixed-gate test (``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending, clean-up
 or colour refinement) for a comparison on the same frames, and the depth test's label is
 reported before and after the colour refinement (``refine_with_colour`` with the config's
-``colour_*`` keys, whether or not ``colour_refine`` is on), same frames, with the
+``colour_*`` keys and the depth test's per-pixel vote, whether or not ``colour_refine`` is on), same frames, with the
 refinement's time per frame.
 
 Ceilings (default calibration, same frames): the same per-pixel test run against the femur
@@ -105,10 +105,11 @@ def main():
             f_clean = capture.capture_frame(b_clean, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]),
                                             raycaster=rc)
             try:  # the depth test's label and the colour refinement of it, same frame
-                m = auto_label(fl, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated,
-                               **dict(lab, colour_refine=False)).mask & f["valid"]
+                depth = auto_label(fl, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated,
+                                   **dict(lab, colour_refine=False))
+                m = depth.mask & f["valid"]
                 t0 = time.perf_counter()
-                m_colour = refine_with_colour(f["rgb"], fl["valid"], m, **colour) & f["valid"]
+                m_colour = refine_with_colour(f["rgb"], fl["valid"], m, depth_vote=depth.depth_vote, **colour) & f["valid"]
                 refine_s.append(time.perf_counter() - t0)
                 depth_only_iou.append(mask_iou(m, gt, f["valid"]))
                 refined_iou.append(mask_iou(m_colour, gt, f["valid"]))
@@ -121,11 +122,11 @@ def main():
             for name, fr, g in (() if args.no_ceilings else
                                 (("model_true_pose", fl, gates), ("noise_free_model_true_pose", f_clean, gates),
                                  ("noise_free_geometric_oracle", f_clean, GEOMETRIC_ORACLE))):
-                m = label_from_mesh(fr["xyz"], fr["valid"], fem.vertices, fem.triangles, fr["T_cam_femur"],
-                                    float(lab["label_distance_mm"]), **g)
+                m, vote = label_from_mesh(fr["xyz"], fr["valid"], fem.vertices, fem.triangles, fr["T_cam_femur"],
+                                          float(lab["label_distance_mm"]), return_vote=True, **g)
                 ceiling[name].append(mask_iou(m, f["label"] == 1, fr["valid"] & f["valid"]))
                 if name == "model_true_pose":
-                    m_colour = refine_with_colour(fr["rgb"], fr["valid"], m, **colour)
+                    m_colour = refine_with_colour(fr["rgb"], fr["valid"], m, depth_vote=vote, **colour)
                     ceiling["model_true_pose_colour_refined"].append(mask_iou(m_colour, gt, f["valid"]))
             # single-frame baselines (the sample's own frame): the earlier fixed-gate test and the
             # previous default gates

@@ -227,6 +227,56 @@ def test_colour_refinement_never_labels_pixels_without_valid_depth():
     assert not refine_with_colour(rgb, valid, np.zeros_like(truth)).any()
 
 
+def test_depth_vote_is_plus_one_on_the_surface_and_minus_one_off_it():
+    from mreg.data.labelling import depth_vote
+
+    s = np.array([-5.0, -2.0, 0.0, 0.25, 0.3, 0.35, 0.4, 0.5, 2.0])
+    v = depth_vote(s, 0.3, 3.0, ramp_mm=0.1)
+    np.testing.assert_allclose(v, [-1.0, 1.0, 1.0, 0.5, 0.0, -0.5, -1.0, -1.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(depth_vote(s, np.full(s.shape, 0.3), 3.0), v)  # a per-pixel gate
+
+
+def test_surface_test_vote_is_each_pixels_own_offset():
+    """On a noise-free plane with a patch 2 mm proud of it the vote is +1 on the bone and -1 on the patch,
+    up to its very edge (the window-averaged mask blurs it); 0 where no probe point is within reach."""
+    xyz, valid, P, N, patch = _plane_scene(bump_mm=2.0)
+    gates = dict(outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.0, smooth_px=7, detrend=False)
+    m, vote = label_from_surface(xyz, valid, P, 3.0, surface_normals=N, return_vote=True, **gates)
+    np.testing.assert_array_equal(m, label_from_surface(xyz, valid, P, 3.0, surface_normals=N, **gates))
+    assert np.all(vote[patch] == -1.0)
+    covered = np.zeros_like(patch)
+    covered[8:-8, 22:-22] = True  # the probe grid's extent
+    assert np.all(vote[covered & ~patch] == 1.0)
+    assert np.all(vote[:, :10] == 0.0)  # beyond the probe surface's reach
+    assert m[patch].sum() < patch.sum() and m[covered & ~patch].mean() < 1.0  # the window loses some of both edges
+    with pytest.raises(ValueError, match="surface_normals"):
+        label_from_surface(xyz, valid, P, 3.0, return_vote=True)
+    # a patch 0.55 mm proud: halfway down the 0.1 mm ramp above the 0.5 mm gate
+    xyz, valid, P, N, patch = _plane_scene(bump_mm=0.55)
+    _, vote = label_from_surface(xyz, valid, P, 3.0, surface_normals=N, return_vote=True, **gates)
+    np.testing.assert_allclose(vote[patch], -0.5, atol=1e-3)
+
+
+def test_depth_vote_moves_an_edge_the_colour_does_not_show():
+    """Uniform colour, a depth label 1.6 px too wide (a window's blur): without the vote the cut keeps it,
+    with each pixel's own vote it lands on the true edge; a vote of zeros changes nothing."""
+    from mreg.data.labelling import refine_with_colour
+
+    rng = np.random.default_rng(0)
+    v, u = np.mgrid[0:80, 0:100]
+    r = np.hypot(u - 50.0, v - 40.0)
+    truth, depth_label = r < 20.0, r < 21.6
+    rgb = np.clip(180.0 + 2.0 * rng.standard_normal((80, 100, 3)), 0, 255).astype(np.uint8)
+    valid = np.ones_like(truth)
+    vote = np.where(truth, 1.0, -1.0).astype(np.float32)
+    plain = refine_with_colour(rgb, valid, depth_label)
+    assert mask_iou(plain, truth) < 0.9
+    voted = refine_with_colour(rgb, valid, depth_label, depth_vote=vote, depth_weight=8.0)
+    assert mask_iou(voted, truth) > 0.98
+    zero = refine_with_colour(rgb, valid, depth_label, depth_vote=np.zeros_like(vote), depth_weight=8.0)
+    np.testing.assert_array_equal(zero, plain)
+
+
 def _incision_frame():
     """_incision_scene as a frame record (identity tracker readings and calibration) with an RGB
     image: bone colour in the incision's window, tissue red around it."""
@@ -252,13 +302,21 @@ def test_auto_label_without_colour_refinement_is_the_depth_test():
     on = auto_label(frame, P, np.eye(4), colour_refine=True, colour_band_px=2)
     np.testing.assert_array_equal(on.mask, refine_with_colour(frame["rgb"], frame["valid"], depth_only, band_px=2))
     assert on.n_labelled == int(on.mask.sum())
+    # with the depth vote: the cut gets the depth test's own per-pixel vote, which the result carries
+    _, vote = label_from_surface(frame["xyz"], frame["valid"], P_aligned, 3.0, surface_normals=surface_normals(P_aligned),
+                                 outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.7, smooth_px=7, noise_mm_at_500=0.45,
+                                 detrend=True, fill_outside_mm=2.5, min_component_px=50, return_vote=True)
+    voted = auto_label(frame, P, np.eye(4), colour_refine=True, colour_band_px=2, colour_depth_weight=4.0)
+    np.testing.assert_array_equal(voted.depth_vote, vote)
+    np.testing.assert_array_equal(voted.mask, refine_with_colour(frame["rgb"], frame["valid"], depth_only, band_px=2,
+                                                                 depth_vote=vote, depth_weight=4.0))
 
 
 def test_label_kwargs_passes_the_colour_keys():
     from mreg.data.labelling import COLOUR_KEYS, label_kwargs
 
     cfg = {"colour_refine": True, "colour_band_px": 2, "colour_prior_per_px": 3.0, "colour_edge_weight": 5.0,
-           "colour_edge_beta": 2.0, "min_valid_fraction": 0.05}
+           "colour_edge_beta": 2.0, "colour_depth_weight": 4.0, "min_valid_fraction": 0.05}
     kw = label_kwargs(cfg)
     assert set(kw) == set(COLOUR_KEYS)
     assert kw["colour_band_px"] == 2

@@ -45,9 +45,10 @@ def get_config():
     c.labelling.icp_min_normal_cos = 0.9  # probe-surface normal vs point-map normal for an ICP correspondence
     c.labelling.icp_behind_mm = 1.5  # ICP kernel width for probe points behind the depth surface (may be hidden under tissue)
     c.labelling.colour_refine = True  # move the label's edge onto the colour image's edges (refine_with_colour)
-    c.labelling.colour_band_px = 3  # it relabels only pixels within this of the depth label's edge
+    c.labelling.colour_band_px = 4  # it relabels only pixels within this of the depth label's edge
     c.labelling.colour_prior_per_px = 4.0  # cost per px of distance from the depth label's edge for relabelling a pixel
     c.labelling.colour_edge_weight = 10.0  # cost of the cut per px of edge in uniform colour
     c.labelling.colour_edge_beta = 4.0  # how sharply a colour step lowers that cost (x 1 / (2 mean squared step))
+    c.labelling.colour_depth_weight = 4.0  # weight of each pixel's own depth test (labelling.depth_vote) in the cut
     c.labelling.min_valid_fraction = 0.05  # of the 160x160 ROI, else the capture is skipped
     return c

@@ -46,6 +46,7 @@ class LabelResult:
     fitness: float  # fraction of probe points with a depth point within the ICP gate
     rmse_mm: float  # ICP inlier RMSE
     n_labelled: int
+    depth_vote: np.ndarray | None = None  # (H, W) float32 in [-1, 1]: each pixel's own depth test (depth_vote)
 
 
 def probe_points_in_camera(P_femurMarker, T_tracker_camMarker, T_tracker_femurMarker, T_camMarker_cam):
@@ -199,7 +200,8 @@ def clean_mask(mask, *, min_component_px=0, fill=None):
 
 def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_normals=None, outside_mm=None,
                        inside_mm=None, min_normal_cos=0.5, smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0,
-                       detrend=False, fill_outside_mm=None, min_component_px=0, surface_k=1, surface_sigma_mm=1.5):
+                       detrend=False, fill_outside_mm=None, min_component_px=0, surface_k=1, surface_sigma_mm=1.5,
+                       return_vote=False):
     """(H, W) bool: valid pixels whose point lies on the probed surface.
 
     Without ``surface_normals``: every valid pixel within ``max_dist_mm`` of a surface point.
@@ -218,14 +220,15 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     is the window-averaged noise at 500 mm; 0 keeps a fixed gate). ``detrend`` removes a
     robust image-plane fit from s first (``detrend_offsets``). ``fill_outside_mm`` fills the
     mask's holes whose pixels pass [-inside_mm, fill_outside_mm]; ``min_component_px`` drops
-    smaller components (``clean_mask``).
+    smaller components (``clean_mask``). ``return_vote``: also return the per-pixel test without
+    the window (``depth_vote``), as (mask, vote).
     """
     from scipy.spatial import cKDTree
 
     mask = np.zeros(valid.shape, bool)
     idx = np.flatnonzero(valid)
     if idx.size == 0:
-        return mask
+        return (mask, np.zeros(valid.shape, np.float32)) if return_vote else mask
     pts = xyz.reshape(-1, 3)[idx].astype(np.float64)
     P = np.asarray(surface_points, np.float64)
     k = max(1, int(surface_k))
@@ -233,6 +236,8 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     d, j = d.reshape(len(pts), k), j.reshape(len(pts), k)
     near = np.isfinite(d[:, 0])
     if surface_normals is None:
+        if return_vote:
+            raise ValueError("label_from_surface: return_vote needs surface_normals (the vote is a signed offset)")
         mask.reshape(-1)[idx[near]] = True
         return mask
     d, j = d[near], j[near]
@@ -246,10 +251,10 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     return _gate_offsets(xyz, valid, idx[near], pts[near, 2], s_val, n_q, max_dist_mm=max_dist_mm, outside_mm=outside_mm,
                          inside_mm=inside_mm, min_normal_cos=min_normal_cos, smooth_px=smooth_px,
                          noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
-                         fill_outside_mm=fill_outside_mm, min_component_px=min_component_px)
+                         fill_outside_mm=fill_outside_mm, min_component_px=min_component_px, return_vote=return_vote)
 
 
-def label_from_mesh(xyz, valid, vertices, triangles, T_cam_mesh, max_dist_mm, **gates):
+def label_from_mesh(xyz, valid, vertices, triangles, T_cam_mesh, max_dist_mm, return_vote=False, **gates):
     """(H, W) bool: ``label_from_surface``'s per-pixel test against a triangle mesh's exact surface.
 
     ``vertices`` (V, 3) mm and ``triangles`` (F, 3) in the mesh's own frame, posed into the
@@ -257,13 +262,14 @@ def label_from_mesh(xyz, valid, vertices, triangles, T_cam_mesh, max_dist_mm, **
     and that triangle's normal (turned to face the camera). ``gates`` are label_from_surface's
     keywords from ``outside_mm`` on. With a bone model at its true pose this gives the test's
     ceiling: what remains is the depth noise, not the probe scan or the alignment.
+    ``return_vote``: (mask, ``depth_vote``) as label_from_surface.
     """
     import open3d as o3d
 
     mask = np.zeros(valid.shape, bool)
     idx = np.flatnonzero(valid)
     if idx.size == 0:
-        return mask
+        return (mask, np.zeros(valid.shape, np.float32)) if return_vote else mask
     T = np.asarray(T_cam_mesh, np.float64)
     V = np.asarray(vertices, np.float64) @ T[:3, :3].T + T[:3, 3]
     scene = o3d.t.geometry.RaycastingScene()
@@ -275,13 +281,16 @@ def label_from_mesh(xyz, valid, vertices, triangles, T_cam_mesh, max_dist_mm, **
     n_q *= np.where(np.sum(n_q * q, axis=1) > 0, -1.0, 1.0)[:, None]  # face the camera at the origin
     near = np.linalg.norm(pts - q, axis=1) < max_dist_mm
     s_val = np.sum(n_q[near] * (pts[near] - q[near]), axis=1)
-    return _gate_offsets(xyz, valid, idx[near], pts[near, 2], s_val, n_q[near], max_dist_mm=max_dist_mm, **gates)
+    return _gate_offsets(xyz, valid, idx[near], pts[near, 2], s_val, n_q[near], max_dist_mm=max_dist_mm,
+                         return_vote=return_vote, **gates)
 
 
 def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=None, inside_mm=None, min_normal_cos=0.5,
-                  smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0, detrend=False, fill_outside_mm=None, min_component_px=0):
+                  smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0, detrend=False, fill_outside_mm=None, min_component_px=0,
+                  return_vote=False):
     """The per-pixel test of label_from_surface on candidate pixels ``cand`` (flat indices) with
-    depth ``z``, signed offsets ``s_val`` and surface normals ``n_q`` (M, 3)."""
+    depth ``z``, signed offsets ``s_val`` and surface normals ``n_q`` (M, 3); with ``return_vote``
+    also ``depth_vote`` of the offsets (detrended as the test's, not window-averaged)."""
     import cv2
 
     from mreg.geometry.camera import point_map_normals
@@ -289,7 +298,7 @@ def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=No
     H, W = valid.shape
     mask = np.zeros(H * W, bool)
     if cand.size == 0:
-        return mask.reshape(H, W)
+        return (mask.reshape(H, W), np.zeros((H, W), np.float32)) if return_vote else mask.reshape(H, W)
     outside_mm = max_dist_mm if outside_mm is None else outside_mm
     inside_mm = max_dist_mm if inside_mm is None else inside_mm
     s_map = np.zeros(H * W, np.float32)
@@ -313,7 +322,26 @@ def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=No
         fill = np.zeros(H * W, bool)
         fill[cand[(s_smooth <= fill_outside_mm) & (s_smooth >= -inside_mm)]] = True
         fill = fill.reshape(H, W)
-    return clean_mask(mask.reshape(H, W), min_component_px=min_component_px, fill=fill)
+    mask = clean_mask(mask.reshape(H, W), min_component_px=min_component_px, fill=fill)
+    if not return_vote:
+        return mask
+    s_raw = detrend_offsets(s_val, cand // W, cand % W, W) if detrend else np.asarray(s_val, np.float64)
+    vote = np.zeros(H * W, np.float32)
+    vote[cand] = depth_vote(s_raw, gate, inside_mm)
+    return mask, vote.reshape(H, W)
+
+
+def depth_vote(s_mm, gate_mm, inside_mm, ramp_mm=0.1):
+    """Each pixel's own depth test as a soft vote in [-1, 1] (+1: on the surface, -1: off it).
+
+    ``s_mm`` signed offsets from the probed surface (one pixel's, not window-averaged), ``gate_mm``
+    the gate above it (scalar or per pixel), ``inside_mm`` below it: +1 well inside the gate, -1
+    above it (tissue on the bone) or deeper than ``inside_mm``, linear over ``ramp_mm`` either side
+    of the upper gate. The colour refinement weighs it against the colour edges.
+    """
+    s = np.asarray(s_mm, np.float64)
+    v = np.clip((np.asarray(gate_mm, np.float64) - s) / float(ramp_mm), -1.0, 1.0)
+    return np.where(s < -float(inside_mm), -1.0, v).astype(np.float32)
 
 
 def colour_edge_features(rgb, offset=8.0):
@@ -356,7 +384,8 @@ def _min_cut(n, ei, ej, w, cost_bg, cost_fg, scale=1000.0):
 _NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))  # 8-connectivity, each pair once
 
 
-def refine_with_colour(rgb, valid, mask, *, band_px=3, prior_per_px=4.0, edge_weight=10.0, edge_beta=4.0):
+def refine_with_colour(rgb, valid, mask, *, band_px=3, prior_per_px=4.0, edge_weight=10.0, edge_beta=4.0, depth_vote=None,
+                       depth_weight=0.0):
     """Move the edge of a depth label (H, W) bool onto the colour image's edges; (H, W) bool, within ``valid``.
 
     Only a band of ``band_px`` pixels either side of the label's edge is relabelled (the depth
@@ -365,7 +394,10 @@ def refine_with_colour(rgb, valid, mask, *, band_px=3, prior_per_px=4.0, edge_we
       sum_i prior_per_px * |sdf_i| [label_i differs from the depth label]
       + sum_ij edge_weight / |i - j| * exp(-edge_beta * |f_i - f_j|^2 / (2 <|f_i - f_j|^2>)) [label_i != label_j]
     with sdf the signed distance (px) to the depth label's edge and f ``colour_edge_features``
-    (<.> the mean over the band's pairs): the cut prefers a colour edge near the depth edge. The
+    (<.> the mean over the band's pairs): the cut prefers a colour edge near the depth edge. With
+    ``depth_vote`` (H, W) in [-1, 1] (each pixel's own depth test, ``depth_vote``; 0 where it has
+    none) the unary also carries ``depth_weight`` * vote: the depth label's window blurs its edge,
+    a pixel's own offset does not (its noise is what the colour edge and the prior outvote). The
     colours of pixels without valid depth shape the edges, but those pixels are never labelled.
     ``rgb`` (H, W, 3) uint8 must be pixel-aligned with ``mask``.
     """
@@ -393,6 +425,8 @@ def refine_with_colour(rgb, valid, mask, *, band_px=3, prior_per_px=4.0, edge_we
     inside, outside = cv2.distanceTransform(m, cv2.DIST_L2, 5), cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
     sdf = np.where(m > 0, inside - 0.5, 0.5 - outside)  # px, > 0 inside the depth label
     u = prior_per_px * sdf.reshape(-1)[node]  # > 0: the depth label says femur
+    if depth_vote is not None and depth_weight:
+        u = u + float(depth_weight) * np.asarray(depth_vote, np.float32)[r0:r1, c0:c1].reshape(-1)[node]
     cost_bg, cost_fg = np.maximum(u, 0.0), np.maximum(-u, 0.0)
     f = colour_edge_features(rgb[r0:r1, c0:c1])
     pairs = []
@@ -437,7 +471,7 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
                noise_mm_at_500=0.45, noise_k=1.0, detrend=True, fill_outside_mm=2.5, min_component_px=50,
                prior_rot_deg=0.5, prior_trans_mm=1.0, icp_noise_mm=4.0, icp_min_normal_cos=0.9, icp_behind_mm=1.5,
                colour_refine=False, colour_band_px=3, colour_prior_per_px=4.0, colour_edge_weight=10.0,
-               colour_edge_beta=4.0, surface_k=1, surface_sigma_mm=1.5):
+               colour_edge_beta=4.0, colour_depth_weight=0.0, surface_k=1, surface_sigma_mm=1.5):
     """Label the femur pixels of one frame record. Returns LabelResult.
 
     ``T_camMarker_cam`` is the hand-eye calibration as the bench knows it (with its
@@ -448,7 +482,8 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     The per-pixel test and its keys (``surface_k`` / ``surface_sigma_mm``: how many probe points
     make the surface at a pixel) are ``label_from_surface``'s (data_specs/dataset.md).
     ``colour_refine`` then moves the label's edge onto the frame's colour edges (``refine_with_colour``
-    with ``band_px``, ``prior_per_px``, ``edge_weight``, ``edge_beta`` = the ``colour_*`` keys).
+    with ``band_px``, ``prior_per_px``, ``edge_weight``, ``edge_beta``, ``depth_weight`` = the ``colour_*``
+    keys, and the depth test's per-pixel ``depth_vote``, which the result carries).
     Raises LabellingError for a frame without usable depth near the femur.
     """
     xyz, valid = frame["xyz"], frame["valid"]
@@ -463,17 +498,18 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
         if fitness < min_fitness:
             raise LabellingError(f"probe surface does not match the depth (ICP fitness {fitness:.2f} < {min_fitness})")
     P_aligned = P_c @ T[:3, :3].T + T[:3, 3]
-    mask = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=surface_normals(P_aligned),
-                              outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
-                              smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
-                              fill_outside_mm=fill_outside_mm, min_component_px=min_component_px,
-                              surface_k=surface_k, surface_sigma_mm=surface_sigma_mm)
+    mask, vote = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=surface_normals(P_aligned),
+                                    outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
+                                    smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
+                                    fill_outside_mm=fill_outside_mm, min_component_px=min_component_px,
+                                    surface_k=surface_k, surface_sigma_mm=surface_sigma_mm, return_vote=True)
     if colour_refine and mask.any():
         mask = refine_with_colour(frame["rgb"], valid, mask, band_px=colour_band_px, prior_per_px=colour_prior_per_px,
-                                  edge_weight=colour_edge_weight, edge_beta=colour_edge_beta)
+                                  edge_weight=colour_edge_weight, edge_beta=colour_edge_beta, depth_vote=vote,
+                                  depth_weight=colour_depth_weight)
     if not mask.any():
         raise LabellingError("no depth pixel lies on the probed femur surface (femur not in view?)", reason="empty_label")
-    return LabelResult(mask=mask, T_correction=T, fitness=fitness, rmse_mm=rmse, n_labelled=int(mask.sum()))
+    return LabelResult(mask=mask, T_correction=T, fitness=fitness, rmse_mm=rmse, n_labelled=int(mask.sum()), depth_vote=vote)
 
 
 def mean_point_map(xyz, valid, min_fraction=0.5):
@@ -510,7 +546,7 @@ def averaged_frame(frames, min_fraction=0.5):
 GATE_KEYS = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500", "noise_k", "detrend",
              "fill_outside_mm", "min_component_px")  # the per-pixel test's keywords (label_from_surface / label_from_mesh)
 COLOUR_KEYS = ("colour_refine", "colour_band_px", "colour_prior_per_px", "colour_edge_weight",
-               "colour_edge_beta")  # the colour refinement's keywords (refine_with_colour without the prefix)
+               "colour_edge_beta", "colour_depth_weight")  # the colour refinement's keywords (refine_with_colour without the prefix)
 LABEL_KEYS = ("icp", "label_distance_mm", "surface_k", "surface_sigma_mm", *GATE_KEYS, "prior_rot_deg",
               "prior_trans_mm", "icp_noise_mm", "icp_min_normal_cos", "icp_behind_mm", *COLOUR_KEYS)
 
