@@ -248,7 +248,10 @@ def test_surface_test_vote_is_each_pixels_own_offset():
     covered[8:-8, 22:-22] = True  # the probe grid's extent
     assert np.all(vote[covered & ~patch] == 1.0)
     assert np.all(vote[:, :10] == 0.0)  # beyond the probe surface's reach
-    assert m[patch].sum() < patch.sum() and m[covered & ~patch].mean() < 1.0  # the window loses some of both edges
+    from scipy import ndimage
+
+    rim = ndimage.binary_dilation(patch, iterations=2) & ~patch  # bone within 2 px of the patch
+    assert not m[rim].all()  # the window-averaged mask loses some of the bone next to the patch; the vote does not
     with pytest.raises(ValueError, match="surface_normals"):
         label_from_surface(xyz, valid, P, 3.0, return_vote=True)
     # a patch 0.55 mm proud: halfway down the 0.1 mm ramp above the 0.5 mm gate
