@@ -68,28 +68,37 @@ def _bench(cfg_json, session):
     return _BENCH[key]
 
 
-def _render_chunk(cfg_json, session, specs, out_dir, previews):
-    """Worker: render and save a list of (index, spec); returns seconds per frame list."""
+def render_spec(cfg_json, session, i, spec, rc_cache):
+    """Frame record ``i`` of a protocol (a ``protocol_frames`` spec), rendered with this process's
+    cached bench; ``rc_cache`` (a dict the caller keeps) holds the posed raycaster, re-posed when
+    the leg moved. Deterministic in (config, session, i)."""
     import ml_collections
 
     from mreg.sim.capture import capture_frame, raycaster_for
 
     cfg = ml_collections.ConfigDict(json.loads(cfg_json))
     bench = _bench(cfg_json, session)
-    rc, rc_pose = None, None
-    times = []
+    T_wf = np.asarray(spec["T_world_femur"])
+    rc, rc_pose = rc_cache.get("rc", (None, None))
+    if rc is None:
+        rc = raycaster_for(bench, T_wf)
+    elif not np.array_equal(rc_pose, T_wf):  # the leg moved: re-pose, no rebuild
+        rc = rc.posed(T_wf)
+    rc_cache["rc"] = (rc, T_wf)
+    rng = np.random.default_rng([int(cfg.seed), session, i])
+    frame = capture_frame(bench, spec["T_world_cam"], T_wf, timestamp_s=spec["timestamp_s"], rng=rng,
+                          raycaster=rc, T_world_femur_tracker=spec["T_world_femur_tracker"], shade_seed=i)
+    frame["camera_pose_id"] = np.int64(spec["camera_pose_id"])
+    frame["frame_in_pose"] = np.int64(spec["frame_in_pose"])
+    return frame
+
+
+def _render_chunk(cfg_json, session, specs, out_dir, previews):
+    """Worker: render and save a list of (index, spec); returns seconds per frame list."""
+    times, rc_cache = [], {}
     for i, spec in specs:
         t0 = time.perf_counter()
-        T_wf = np.asarray(spec["T_world_femur"])
-        if rc is None:
-            rc, rc_pose = raycaster_for(bench, T_wf), T_wf
-        elif not np.array_equal(rc_pose, T_wf):  # the leg moved: re-pose, no rebuild
-            rc, rc_pose = rc.posed(T_wf), T_wf
-        rng = np.random.default_rng([int(cfg.seed), session, i])
-        frame = capture_frame(bench, spec["T_world_cam"], T_wf, timestamp_s=spec["timestamp_s"], rng=rng,
-                              raycaster=rc, T_world_femur_tracker=spec["T_world_femur_tracker"], shade_seed=i)
-        frame["camera_pose_id"] = np.int64(spec["camera_pose_id"])
-        frame["frame_in_pose"] = np.int64(spec["frame_in_pose"])
+        frame = render_spec(cfg_json, session, i, spec, rc_cache)
         save_frame(Path(out_dir) / "frames" / f"{i:06d}.npz", frame)
         times.append(time.perf_counter() - t0)
         if previews:

@@ -1,0 +1,1 @@
+"""The online tracking pipeline: localise -> crop -> segment -> register -> filter, frame by frame."""
