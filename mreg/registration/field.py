@@ -58,16 +58,27 @@ def default_cache_dir():
     return Path(os.environ.get("MREG_CACHE_DIR") or Path.home() / ".cache" / "mreg")
 
 
-def region_bounds(vertices, region="distal", length_mm=120.0, margin_mm=15.0, axis=2):
-    """Axis-aligned box (lo, hi) in mm around the part of the mesh the field covers.
+def distal_axis(axis):
+    """A unit (3,) float64 direction from ``axis``: a 3-vector (pointing proximally), or a file axis index."""
+    a = np.eye(3)[int(axis)] if np.ndim(axis) == 0 else np.asarray(axis, np.float64).reshape(3)
+    n = np.linalg.norm(a)
+    if not np.isfinite(n) or n < 1e-9:
+        raise FieldError(f"axis must be a finite non-zero 3-vector or 0/1/2, got {axis!r}")
+    return a / n
 
-    region: "distal" keeps vertices within ``length_mm`` of the lowest vertex along
-    ``axis`` (the femur's +z is superior, so the distal end is the minimum);
-    "full" keeps all. The box is grown by ``margin_mm`` on every side.
+
+def region_bounds(vertices, region="distal", length_mm=120.0, margin_mm=15.0, axis=(0.0, 0.0, 1.0)):
+    """Axis-aligned box (lo, hi) in mm (model frame) around the part of the mesh the field covers.
+
+    region: "distal" keeps vertices within ``length_mm`` of the lowest vertex along ``axis`` (a
+    direction pointing proximally, e.g. the femur's mechanical axis ``FemurFrame.mechanical_axis``;
+    a file axis index is accepted too), so the distal end is the minimum; "full" keeps all. The
+    box is grown by ``margin_mm`` on every side.
     """
     v = np.asarray(vertices, dtype=np.float64)
     if region == "distal":
-        v = v[v[:, axis] <= v[:, axis].min() + length_mm]
+        h = v @ distal_axis(axis)
+        v = v[h <= h.min() + length_mm]
     elif region != "full":
         raise FieldError(f"region must be 'distal' or 'full', got {region!r}")
     return v.min(0) - margin_mm, v.max(0) + margin_mm
@@ -110,11 +121,12 @@ def field_key(vertices, triangles, params):
     return h.hexdigest()[:20]
 
 
-def build_field(vertices, triangles, voxel_mm=1.0, region="distal", length_mm=120.0, margin_mm=15.0):
-    """Build a ClosestPointField for a mesh (vertices mm, triangles) over a region box."""
+def build_field(vertices, triangles, voxel_mm=1.0, region="distal", length_mm=120.0, margin_mm=15.0,
+                axis=(0.0, 0.0, 1.0)):
+    """Build a ClosestPointField for a mesh (vertices mm, triangles) over a region box (``region_bounds``)."""
     if voxel_mm <= 0:
         raise FieldError(f"voxel_mm must be positive, got {voxel_mm}")
-    lo, hi = region_bounds(vertices, region, length_mm, margin_mm)
+    lo, hi = region_bounds(vertices, region, length_mm, margin_mm, axis)
     shape = np.ceil((hi - lo) / voxel_mm).astype(np.int64) + 1
     if np.prod(shape) > 60_000_000:
         raise FieldError(f"field of {tuple(shape)} voxels is too large; raise voxel_mm or shrink the region")
@@ -185,12 +197,15 @@ def load_field(path, expect_key=None):
     return make_field(table, origin, voxel, shape)
 
 
-def cached_field(mesh, voxel_mm=1.0, region="distal", length_mm=120.0, margin_mm=15.0, cache_dir=None):
+def cached_field(mesh, voxel_mm=1.0, region="distal", length_mm=120.0, margin_mm=15.0, cache_dir=None,
+                 axis=(0.0, 0.0, 1.0)):
     """Load the field for (mesh, grid params) from the cache, building and saving it if absent.
 
-    ``mesh`` has ``.vertices`` (mm) and ``.triangles``. Returns (field, path).
+    ``mesh`` has ``.vertices`` (mm) and ``.triangles``; ``axis``: the distal cut's direction (see
+    region_bounds), part of the key. Returns (field, path).
     """
-    params = dict(voxel_mm=float(voxel_mm), region=region, length_mm=float(length_mm), margin_mm=float(margin_mm))
+    params = dict(voxel_mm=float(voxel_mm), region=region, length_mm=float(length_mm), margin_mm=float(margin_mm),
+                  axis=[round(float(a), 12) for a in distal_axis(axis)])
     key = field_key(mesh.vertices, mesh.triangles, params)
     path = Path(cache_dir or default_cache_dir()) / f"cpfield_{key}.npz"
     if path.is_file():

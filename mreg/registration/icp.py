@@ -70,8 +70,8 @@ class ICPConfig(NamedTuple):
     """
 
     max_iterations: int = 30
-    step_tol_mm: float = 1e-4
-    step_tol_rad: float = 1e-6
+    step_tol_mm: float = 1e-3
+    step_tol_rad: float = 1e-5
     max_distance_mm: float = 10.0
     trim_keep: float = 1.0
     kernel: str = "l2"
@@ -108,6 +108,8 @@ class ICPResult(NamedTuple):
     hessian: jax.Array       # (6, 6) J^T W J at the final pose (right perturbation, (v, w))
     covariance: jax.Array    # (6, 6) sigma^2 H^-1, sigma^2 = weighted residual variance
     condition: jax.Array     # () condition number of the scaled Hessian
+    radius_mm: jax.Array     # () weighted RMS distance of the valid points from their centroid
+    thickness_mm: jax.Array  # () their smallest weighted standard deviation (0 for a plane)
     iterations: jax.Array    # () int32
     converged: jax.Array     # () bool
     status: jax.Array        # () int32 bit mask of the flags above (0 = OK)
@@ -341,7 +343,8 @@ def _icp(correspond, model, points, weights, T_init, hip, cfg):
               | jnp.where(enough & (n_inl < cfg.min_points), FEW_INLIERS, 0)).astype(jnp.int32)
     pose = A @ _translation(-centroid)
     return ICPResult(pose=pose, n_inliers=n_inl, n_valid=n_valid, n_outside=n_out, fitness=fitness, rmse_mm=rmse,
-                     hessian=H_pose, covariance=cov, condition=cond, iterations=iters, converged=conv, status=status)
+                     hessian=H_pose, covariance=cov, condition=cond, radius_mm=pp.radius,
+                     thickness_mm=pp.thickness, iterations=iters, converged=conv, status=status)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "correspond"))
@@ -381,6 +384,35 @@ def icp_batch(model, points, weights=None, T_init=None, hip=None, cfg=ICPConfig(
     return jax.vmap(fn, in_axes=(0 if pb else None, 0 if wb else None, 0 if tb else None))(points, weights, T_init)
 
 
+POINT_BUCKETS = (256, 512, 1024, 2048, 4096, 8192, 16384, 32768)
+
+
+def bucket_size(n, buckets=POINT_BUCKETS):
+    """The smallest bucket >= n; past the largest, the next multiple of the largest."""
+    for b in buckets:
+        if n <= b:
+            return int(b)
+    top = int(buckets[-1])
+    return -(-int(n) // top) * top
+
+
+def pad_points(points, weights=None, buckets=POINT_BUCKETS):
+    """Pad points (N, 3) and weights (N,) with zero-weight points up to ``bucket_size(N)``.
+
+    A padded point (0, 0, 0) of weight 0 is not a point to the solver, so the result equals the
+    unpadded one, while every N in a bucket shares one compiled ICP. NumPy in, NumPy out (the
+    dtype kept; weights default to ones).
+    """
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise RegistrationError(f"points must have shape (N, 3), got {p.shape}")
+    w = np.ones(len(p), p.dtype if p.dtype.kind == "f" else np.float32) if weights is None else np.asarray(weights)
+    if w.shape != (len(p),):
+        raise RegistrationError(f"weights shape {w.shape} does not match {len(p)} points")
+    m = bucket_size(len(p), buckets) - len(p)
+    return np.concatenate([p, np.zeros((m, 3), p.dtype)]), np.concatenate([w, np.zeros(m, w.dtype)])
+
+
 def to_numpy(result):
     """ICPResult of JAX arrays -> same NamedTuple of NumPy values, the pose in float64."""
     r = jax.tree_util.tree_map(np.asarray, result)
@@ -394,6 +426,7 @@ def summary(result, cfg=ICPConfig()):
         "T_model_points": r.pose.tolist(), "n_inliers": int(r.n_inliers), "n_valid": int(r.n_valid),
         "n_outside": int(r.n_outside), "fitness": float(r.fitness), "rmse_mm": float(r.rmse_mm),
         "iterations": int(r.iterations), "converged": bool(r.converged), "condition": float(r.condition),
+        "radius_mm": float(r.radius_mm), "thickness_mm": float(r.thickness_mm),
         "covariance": r.covariance.tolist(), "status": int(r.status), "messages": status_messages(r.status, cfg),
         "ok": not (int(r.status) & FAILURE_MASK),
     }

@@ -357,40 +357,130 @@ def _trochlea(mesh, up, anterior, lateral, centre, h_bot, L):
     return o[i, k] - anterior * t[i, k]
 
 
+def _shaft_axis(v):
+    """Shaft axis of a long bone: (point (3,), unit direction (3,)) of the line through the centroids of
+    8 cross-sections of its middle 40 %, the sections cut along the principal axis of the vertices
+    (then along the fitted line, once more). The direction's sign is arbitrary."""
+    c = v.mean(0)
+    a = np.linalg.svd(v - c, full_matrices=False)[2][0]
+    for _ in range(2):
+        h = (v - c) @ a
+        edges = h.min() + np.ptp(h) * np.linspace(0.3, 0.7, 9)
+        cuts = [v[(h >= e0) & (h < e1)] for e0, e1 in zip(edges[:-1], edges[1:])]
+        if min(len(k) for k in cuts) < 3:
+            raise MeshError("femur shaft not found: too few vertices in the middle of the bone")
+        cen = np.array([k.mean(0) for k in cuts])
+        c = cen.mean(0)
+        a2 = np.linalg.svd(cen - c, full_matrices=False)[2][0]
+        a = a2 if a2 @ a >= 0 else -a2
+    return c, a
+
+
+def _check_side(v, up, anterior, side):
+    """Refuse a femur of the other side: the condyles must project posteriorly of the shaft.
+
+    In the distal 15 % the bone reaches much farther behind the shaft axis (the condyles) than in
+    front of it (the trochlea); with the wrong side the computed anterior points posteriorly.
+    """
+    c, a = _shaft_axis(v)
+    h = v @ up
+    band = h < h.min() + 0.15 * np.ptp(h)
+    ap = (v[band] - c) @ _orthogonalise(anterior, a)
+    if ap.max() >= -ap.min():
+        raise MeshError(f"femur does not look like a {side} femur: its condyles project anteriorly "
+                        f"({ap.max():.0f} mm in front of the shaft axis, {-ap.min():.0f} mm behind) with side={side!r}")
+
+
+def femur_axes_guess(vertices):
+    """Rough (up, medial) unit vectors of a femur in any orientation, from its shape alone.
+
+    up: along the shaft axis (``_shaft_axis``) towards the end whose extreme 3 % tip lies farthest
+    from the axis (the femoral head, which sits medial of the shaft; the condyles straddle it);
+    medial: from the axis towards that tip's centroid, perpendicular to up (off the true medial
+    direction by about the neck's anteversion, ~10 deg).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    c, a = _shaft_axis(v)
+    h = (v - c) @ a
+    r = v - c - np.outer(h, a)
+    L = np.ptp(h)
+    tips = [r[(sg * h) > (sg * h).max() - 0.03 * L].mean(0) for sg in (1.0, -1.0)]
+    k = int(np.argmax([np.linalg.norm(t) for t in tips]))
+    up = a if k == 0 else -a
+    return up, _unit(tips[k])
+
+
+def _posterior_condylar_direction(v, up, posterior):
+    """Posterior unit vector normal to the posterior condylar line (perpendicular to up).
+
+    The distal 15 % of the bone is projected on the plane normal to up; of its convex hull's
+    edges whose outward normal lies within 45 deg of the rough ``posterior``, the longest is the
+    line tangent to both posterior condyles (it bridges the intercondylar notch).
+    """
+    from scipy.spatial import ConvexHull
+
+    h = v @ up
+    band = v[h < h.min() + 0.15 * np.ptp(h)]
+    e1 = _orthogonalise(posterior, up)
+    e2 = np.cross(up, e1)
+    P = np.stack([band @ e1, band @ e2], 1)
+    hull = ConvexHull(P)
+    best, n_best = 0.0, None
+    for i, j in hull.simplices:
+        d = P[j] - P[i]
+        n = np.array([d[1], -d[0]]) / max(np.linalg.norm(d), 1e-12)
+        if n @ (P[i] - P.mean(0)) < 0:
+            n = -n
+        if n[0] > np.cos(np.radians(45.0)) and np.linalg.norm(d) > best:
+            best, n_best = float(np.linalg.norm(d)), n
+    if n_best is None:
+        raise MeshError("posterior condyles not found: no hull edge behind the distal femur")
+    return _unit(n_best[0] * e1 + n_best[1] * e2)
+
+
+def _epicondyles(v, up, anterior, s):
+    """Indices of the medial and lateral epicondyles: the extreme vertices along the medial direction
+    (s * up x anterior) within the band 2-15 % of the length above the distal end along up."""
+    medial = s * _unit(np.cross(up, anterior))
+    h = v @ up
+    h_bot, L = h.min(), np.ptp(h)
+    idx = np.flatnonzero((h > h_bot + 0.02 * L) & (h < h_bot + 0.15 * L))
+    ml = v[idx] @ medial
+    return int(idx[np.argmax(ml)]), int(idx[np.argmin(ml)])
+
+
 def femur_anatomical_frame(mesh, side="right"):
     """The femur's anatomical frame and landmarks from the mesh alone. Returns a FemurFrame.
 
-    mesh: femur Mesh in mm in the file convention (+z superior, +x anterior; +y medial for a
-    right femur, +y lateral for a left one, e.g. ``mirror_mesh`` of a right femur).
-    Raises MeshError when the geometry does not fit a femur of that side in these axes.
+    mesh: femur Mesh in mm, in any orientation and position (the file's own frame). The axes are
+    found from the shape (``femur_axes_guess``, then the femoral head's sphere fit), then refined to
+    a fixed point: the epicondyles are the extreme vertices along the medial direction of the
+    current frame, the mechanical axis runs from their midpoint to the head centre and the
+    transepicondylar line gives x; repeated until the epicondyles stop changing (at most 10
+    rounds). The result moves with the mesh: a rigidly moved mesh gives the moved frame.
+    The side decides which way is anterior (right: anterior = medial x up); a femur whose condyles
+    then project anteriorly of the shaft is the other side's (MeshError).
     """
     s = _side_sign(side)
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if len(v) < 100:
         raise MeshError(f"femur mesh has only {len(v)} vertices")
-    ex, ez = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
-    up = ez
+    up, medial = femur_axes_guess(v)
+    anterior = s * _unit(np.cross(medial, up))
     try:
-        head_c, head_r, _ = _fit_head(v, up, s * np.array([0, 1.0, 0]))
+        head_c, head_r, _ = _fit_head(v, up, medial)
     except MeshError as e:
         raise MeshError(f"femur does not look like a {side} femur: {e}") from None
-    for _ in range(2):  # pass 1: file z as long axis; pass 2: the mechanical axis found in pass 1
-        anterior = _orthogonalise(ex, up)
-        medial = s * _unit(np.cross(up, anterior))
-        h = v @ up
-        h_bot, L = h.min(), h.max() - h.min()
-        distal = (h > h_bot + 0.02 * L) & (h < h_bot + 0.15 * L)
-        idx = np.flatnonzero(distal)
-        ml = v[idx] @ medial
-        med_epi, lat_epi = v[idx[np.argmax(ml)]], v[idx[np.argmin(ml)]]
+    _check_side(v, up, anterior, side)
+    ex = -_posterior_condylar_direction(v, up, -anterior)  # anterior seed
+    for _ in range(2):  # pass 1: the shaft axis as long axis; pass 2: the mechanical axis found in pass 1
+        i_med, i_lat = _epicondyles(v, up, _orthogonalise(ex, up), s)
+        med_epi, lat_epi = v[i_med], v[i_lat]
         centre = 0.5 * (med_epi + lat_epi)
         up = _unit(head_c - centre)
     z = up
     x = _orthogonalise(s * (lat_epi - med_epi), z)
     y = np.cross(z, x)
-    if y @ ex < 0.7 or z @ ez < 0.9:
-        raise MeshError(f"femur does not look like a {side} femur in the file axes "
-                        f"(+z superior, +x anterior): check side= and the mesh orientation")
     R = np.stack([x, y, z], 1)
     anterior, lateral = y, s * x
     medial = -lateral

@@ -281,6 +281,24 @@ def axial_rms_mm(z_mm, fx_px, baseline_mm=55.0, subpixel=0.08):
     return z * z * subpixel / (fx_px * baseline_mm)
 
 
+def expected_depth_noise_mm(z_mm, cam=None, noise_cfg=None):
+    """RMS depth error (mm, broadcasts over z_mm) expected of the D415 at depth z_mm.
+
+    The per-pixel disparity noise (``axial_rms_mm`` with the depth mode's fx, the baseline and
+    ``subpixel_rms_px``) and the depth unit's quantisation (unit / sqrt(12), when on) in
+    quadrature. The smooth bias field is left out: a registration takes most of it up as a
+    pose offset, so it hardly shows in the residuals. cam: a D415 (default ``d415()``);
+    noise_cfg: a noise config (default ``default_noise_config()``).
+    """
+    cam = d415() if cam is None else cam
+    c = resolve_noise_config(noise_cfg)
+    if not c.enabled:
+        return np.zeros_like(np.asarray(z_mm, np.float64))
+    rms = axial_rms_mm(z_mm, cam.depth.fx, cam.baseline_mm, c.subpixel_rms_px)
+    q = cam.depth_unit_mm / np.sqrt(12.0) if c.quantise else 0.0
+    return np.sqrt(rms * rms + q * q)
+
+
 @functools.lru_cache(maxsize=32)
 def _unit_field(height, width, seed, rows, cols):
     """Smooth zero-mean unit-RMS field (H, W) float32: a (rows x cols) N(0,1) grid, cubic-upsampled."""

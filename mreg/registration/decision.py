@@ -1,0 +1,120 @@
+"""Accept or reject a registration: is the pose to be trusted?
+
+A registration is accepted only when every test passes (each failed test adds a reason):
+
+| test | passes when |
+|---|---|
+| solver | no failure bit in ``ICPResult.status`` (too few points, degenerate, outside the field, few inliers) |
+| points | ``n_valid >= min_points`` |
+| extent | ``radius_mm >= min_radius_mm`` (RMS distance from the centroid: a small blob is refused) |
+| residual | ``rmse_mm <= max_rms_ratio * sqrt(s^2 + model_error_mm^2)``, ``s`` the RMS over the points of the depth noise expected at each point's depth |
+| inliers | ``fitness >= min_fitness`` |
+| conditioning | ``condition <= max_condition`` (the scaled Gauss-Newton Hessian; a surface that lets the bone slide) |
+| ambiguity | when a runner-up cost is given: ``runner_up_cost_mm >= min_cost_margin * cost_mm`` (another, distant pose fits nearly as well) |
+| prediction | when ``T_predicted`` is given (tracking): the pose moves ``centre_model`` by at most ``max_pred_mm`` from where the prediction puts it, and the rotation between them is at most ``max_pred_deg`` |
+
+The expected depth noise comes from the D415 model (``mreg.sim.camera.expected_depth_noise_mm``,
+Intel's ``sigma_z = z^2 subpixel / (f_px baseline)`` and the depth unit's quantisation). The
+thresholds are calibrated on simulated good and bad registrations by
+``experiments/decision_calibration.py``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+from mreg.registration import icp as I
+
+
+class DecisionConfig(NamedTuple):
+    """Thresholds of decide() (static, hashable)."""
+
+    min_points: int = 150
+    min_radius_mm: float = 12.0
+    max_rms_ratio: float = 1.6
+    model_error_mm: float = 0.3
+    min_fitness: float = 0.9
+    max_condition: float = 1e4
+    min_cost_margin: float = 1.15
+    max_pred_mm: float = 10.0
+    max_pred_deg: float = 10.0
+
+
+class Decision(NamedTuple):
+    """accept, the reasons for a refusal (empty when accepted), and the figures tested."""
+
+    accept: bool
+    reasons: list
+    rms_mm: float
+    rms_limit_mm: float
+    expected_noise_mm: float
+    fitness: float
+    condition: float
+    n_valid: int
+    radius_mm: float
+    cost_mm: float
+    runner_up_cost_mm: float
+    pred_mm: float
+    pred_deg: float
+
+    def summary(self):
+        """A JSON-ready dict."""
+        return {k: (v if k == "reasons" else bool(v) if k == "accept" else float(v)) for k, v in self._asdict().items()}
+
+
+def pose_gap(T_a, T_b, centre):
+    """(mm, deg) between two T_model_points: how far centre (model frame) lands apart, and the relative rotation."""
+    D = np.asarray(T_a, np.float64) @ np.linalg.inv(np.asarray(T_b, np.float64))
+    c = np.asarray(centre, np.float64)
+    ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(D[:3, :3] @ c + D[:3, 3] - c)), float(ang)
+
+
+def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None, centre_model=None,
+           runner_up_cost_mm=None, cost_mm=None):
+    """Decision for an unbatched ICPResult.
+
+    expected_noise_mm: scalar or per-point (N,) depth noise (mm) expected at the points;
+    T_predicted / centre_model: a predicted T_model_points and the model point (e.g. the distal
+    centre) at which the translation gate is measured (both needed for the prediction test);
+    runner_up_cost_mm / cost_mm: the ranking cost of the best pose distinct from the chosen one,
+    and the chosen one's (global registration).
+    """
+    r = I.to_numpy(icp_result)
+    s = float(np.sqrt(np.mean(np.square(np.asarray(expected_noise_mm, np.float64)))))
+    limit = cfg.max_rms_ratio * float(np.hypot(s, cfg.model_error_mm))
+    reasons = []
+    status = int(r.status)
+    if status & I.FAILURE_MASK:
+        reasons += ["solver: " + m for m in I.status_messages(status & I.FAILURE_MASK)]
+    n_valid, radius = int(r.n_valid), float(r.radius_mm)
+    rms, fit, cond = float(r.rmse_mm), float(r.fitness), float(r.condition)
+    if n_valid < cfg.min_points:
+        reasons.append(f"too few points: {n_valid} < {cfg.min_points}")
+    if not radius >= cfg.min_radius_mm:
+        reasons.append(f"points too compact: RMS radius {radius:.1f} mm < {cfg.min_radius_mm:g} mm")
+    if not rms <= limit:
+        reasons.append(f"residual too large: RMS {rms:.2f} mm > {limit:.2f} mm "
+                       f"({cfg.max_rms_ratio:g} x the expected {s:.2f} mm noise with {cfg.model_error_mm:g} mm model error)")
+    if not fit >= cfg.min_fitness:
+        reasons.append(f"too few inliers: fitness {fit:.3f} < {cfg.min_fitness:g}")
+    if not cond <= cfg.max_condition:
+        reasons.append(f"ill-conditioned: condition {cond:.3g} > {cfg.max_condition:.3g} (the surface lets the pose slide)")
+    cost = float("nan") if cost_mm is None else float(cost_mm)
+    runner = float("inf") if runner_up_cost_mm is None else float(runner_up_cost_mm)
+    if runner_up_cost_mm is not None and cost_mm is not None and not runner >= cfg.min_cost_margin * cost:
+        reasons.append(f"ambiguous: a pose more than 5 mm / 5 deg away fits nearly as well "
+                       f"(cost {runner:.2f} mm against {cost:.2f} mm)")
+    pred_mm = pred_deg = float("nan")
+    if T_predicted is not None:
+        if centre_model is None:
+            raise I.RegistrationError("decide: T_predicted needs centre_model (where the translation is gated)")
+        pred_mm, pred_deg = pose_gap(r.pose, T_predicted, centre_model)
+        if not (pred_mm <= cfg.max_pred_mm and pred_deg <= cfg.max_pred_deg):
+            reasons.append(f"inconsistent with the prediction: {pred_mm:.1f} mm / {pred_deg:.1f} deg away "
+                           f"(gates {cfg.max_pred_mm:g} mm / {cfg.max_pred_deg:g} deg)")
+    return Decision(accept=not reasons, reasons=reasons, rms_mm=rms, rms_limit_mm=limit, expected_noise_mm=s,
+                    fitness=fit, condition=cond, n_valid=n_valid, radius_mm=radius, cost_mm=cost,
+                    runner_up_cost_mm=runner, pred_mm=pred_mm, pred_deg=pred_deg)
