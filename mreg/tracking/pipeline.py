@@ -1,0 +1,325 @@
+"""The online pipeline, one frame at a time: ``step(state, frame) -> (state, estimate)``.
+
+Modes (``TrackState.mode``):
+
+- ``acquire``: no pose yet (or lost). The localiser finds the surgical site on the RGB image
+  (paper section II-B), the U-Net segments the femur in the point-map crop there, and the
+  probability-weighted points are registered from scratch (``registration.global_init``). An
+  accepted registration starts the Kalman filter and tracking.
+- ``track``: the constant-velocity model predicts the femur's pose at the frame's time; the
+  prediction places the crop (the projection of the visible femur surface's centroid) and
+  starts the ICP, so the localiser is off the per-frame path. The registration is judged
+  (``registration.decision``, with the prediction) and, when accepted, fused by the filter.
+  A rejected frame is retried from a few starts about the prediction; if still rejected the
+  pose coasts on the prediction (flag ``coasting``, not ``accepted``) for at most
+  ``tracking.max_coast_frames`` frames or ``tracking.max_coast_s``, then the mode becomes
+  ``lost`` and the next frame re-acquires.
+
+Every estimate carries the mode, the flags that explain it and the fit figures, so a wrong or
+unsure pose is never silent: ``accepted`` is True only for a registration that passed the
+decision in this frame. The output pose is the one of the configured filter (``none``: the
+registration itself; ``moving_average``: the paper's; ``kalman``: the filter's posterior).
+
+``Pipeline`` holds what is fixed for a run (networks, the bone model, compiled solvers and the
+config); ``step`` is a function of (state, frame) alone: no I/O, no clock, no globals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import NamedTuple, Optional
+
+import jax.numpy as jnp
+import numpy as np
+
+from mreg import inference as INF
+from mreg.geometry import se3_np
+from mreg.geometry.camera import project
+from mreg.registration import icp as I
+from mreg.registration import init as INIT
+from mreg.tracking import filters as FL
+
+ACQUIRE, TRACK, LOST = "acquire", "track", "lost"
+
+
+class TrackState(NamedTuple):
+    """What the pipeline carries from one frame to the next."""
+
+    mode: str = ACQUIRE
+    kalman: Optional[FL.KalmanState] = None  # the motion model (tracking only)
+    average: FL.MovingAverageState = FL.MovingAverageState(poses=())
+    centre_visible_femur: Optional[np.ndarray] = None  # (3,) centroid of the registered points, femur frame
+    misses: int = 0  # consecutive frames without an accepted registration while tracking
+    last_accept_s: float = -np.inf
+    last_index: int = -1
+    lost_since_s: Optional[float] = None  # when tracking was last lost (or the run started)
+
+
+class Estimate(NamedTuple):
+    """The pipeline's answer for one frame."""
+
+    index: int
+    timestamp_s: float
+    mode: str  # the mode the frame was processed in
+    accepted: bool  # a registration of this frame passed the decision
+    T_cam_femur: Optional[np.ndarray]  # output pose (filtered; the prediction when coasting), None without one
+    T_cam_femur_registered: Optional[np.ndarray]  # this frame's registration (accepted or not)
+    velocity: Optional[np.ndarray]  # (6,) spatial velocity of the Kalman filter (mm/s, rad/s)
+    flags: tuple  # strings that explain the estimate ("no_depth", "dropped:2", "rejected:...", "coasting", ...)
+    fit: dict  # rmse_mm, fitness, n_points, iterations, nis, ...
+    roi_centre_rc: Optional[np.ndarray]
+    crop_origin_rc: Optional[np.ndarray]
+    prob: Optional[np.ndarray]  # (crop, crop) femur probability (for overlays)
+    stage_ms: dict  # localise, segment, register, filter, total
+
+    def summary(self):
+        """A JSON-ready dict (poses as nested lists)."""
+        as_list = lambda T: None if T is None else np.asarray(T).tolist()  # noqa: E731
+        return {"index": self.index, "timestamp_s": self.timestamp_s, "mode": self.mode, "accepted": self.accepted,
+                "T_cam_femur": as_list(self.T_cam_femur), "T_cam_femur_registered": as_list(self.T_cam_femur_registered),
+                "flags": list(self.flags), "fit": self.fit,
+                "roi_centre_rc": as_list(self.roi_centre_rc), "stage_ms": self.stage_ms}
+
+
+def icp_config(block):
+    """ICPConfig from a config block with ICPConfig's field names."""
+    return I.ICPConfig(**{k: block[k] for k in block.keys()})
+
+
+def kalman_config(block):
+    return FL.KalmanConfig(**{k: float(block[k]) for k in block.keys()})
+
+
+def decision_config(block):
+    from mreg.registration.decision import DecisionConfig
+
+    return DecisionConfig(**{k: block[k] for k in block.keys()})
+
+
+def global_config(cfg):
+    """GlobalConfig from the ``init`` block, with the run's ``icp`` and ``decision`` settings."""
+    from mreg.registration.global_init import GlobalConfig
+
+    return GlobalConfig(**{k: cfg.init[k] for k in cfg.init.keys()}, icp=icp_config(cfg.icp),
+                        decision=decision_config(cfg.decision))
+
+
+def _ms(t0):
+    return round(1e3 * (time.perf_counter() - t0), 3)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Pipeline:
+    """What stays fixed during a run; ``step`` is the per-frame function (see the module docstring)."""
+
+    cfg: object  # the track config (ConfigDict): tracking, icp, kalman, decision, init blocks
+    model: object  # registration.bone_model.BoneModel
+    localise: INF.Localise
+    segment: INF.Segment
+
+    @classmethod
+    def build(cls, cfg, model=None):
+        """Networks from ``cfg.models``, the bone model from ``cfg.anatomy`` (or the given one)."""
+        from mreg.tracking.setup import load_model_for
+
+        model = load_model_for(cfg) if model is None else model
+        tta = cfg.models.tta
+        return cls(cfg=cfg, model=model,
+                   localise=INF.Localise(INF.load_network(cfg.models.localiser), tta=tta),
+                   segment=INF.Segment(INF.load_network(cfg.models.segmenter), tta=tta))
+
+    # ------------------------------------------------------------------ pieces
+
+    @property
+    def tcfg(self):
+        return self.cfg.tracking
+
+    def _points(self, frame, prob, origin):
+        s = self.segment.crop
+        pts, w = INF.crop_points(frame.xyz, np.asarray(prob), origin, s, int(self.tcfg.point_stride),
+                                 float(self.tcfg.min_prob))
+        return np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(w, np.float32)
+
+    def _judge(self, result, points, weights, T_cam_femur_pred):
+        """The decision on a tracked registration: its fit against the depth noise expected at the points'
+        depths, and its consistency with the prediction."""
+        from mreg.registration import decision as DEC
+        from mreg.sim.camera import expected_depth_noise_mm
+
+        noise = expected_depth_noise_mm(points[weights > 0, 2])
+        return DEC.decide(result, noise, decision_config(self.cfg.decision),
+                          T_predicted=se3_np.inverse(T_cam_femur_pred), centre_model=self.model.distal_centre)
+
+    def _register_from(self, points, weights, T_cam_femur_start):
+        cfg = icp_config(self.cfg.icp)
+        return I.to_numpy(I.icp(self.model.field, jnp.asarray(points), jnp.asarray(weights),
+                                jnp.asarray(se3_np.inverse(T_cam_femur_start), jnp.float32), cfg=cfg))
+
+    def _local_restarts(self, points, weights, T_cam_femur_pred):
+        """ICP from ``tracking.local_restarts`` starts about the prediction (rotations about the visible
+        centroid, vmapped); the best by the multi-start cost."""
+        n = int(self.tcfg.local_restarts)
+        rot = INIT.rotation_set(max(n - 1, 1), (float(self.tcfg.local_restart_deg),))[:n]
+        T0 = INIT.initial_poses(points, weights, rot, T_guess=se3_np.inverse(T_cam_femur_pred))
+        cfg = icp_config(self.cfg.icp)
+        allr = I.icp_batch(self.model.field, jnp.asarray(points), jnp.asarray(weights), jnp.asarray(T0, jnp.float32),
+                           cfg=cfg)
+        k = int(jnp.argmin(INIT.selection_cost(allr, cfg)))
+        return I.to_numpy(type(allr)(*[a[k] for a in allr]))
+
+    def _acquire(self, points, weights):
+        from mreg.registration import global_init as GI
+
+        return GI.global_register(self.model, points, weights, global_config(self.cfg))
+
+    def _expected_roi(self, T_cam_femur_pred, centre_femur, K, shape_hw):
+        uv = project(se3_np.transform_points(T_cam_femur_pred, centre_femur)[None], K)[0]
+        H, W = shape_hw
+        rc = np.array([uv[1], uv[0]], np.float32)
+        inside = 0 <= rc[0] < H and 0 <= rc[1] < W and np.all(np.isfinite(rc))
+        return np.clip(np.nan_to_num(rc), 0, [H - 1, W - 1]).astype(np.float32), bool(inside)
+
+    # ------------------------------------------------------------------ the step
+
+    def init_state(self):
+        return TrackState(lost_since_s=None)
+
+    def warm_up(self, shape_hw):
+        """Compile every jitted path for frames of ``shape_hw`` (networks, the tracked ICP, the restarts,
+        the global initialisation's stages) on model points, so no frame pays for a compilation."""
+        from mreg.io.frames import SensorFrame
+
+        H, W = shape_hw
+        K = np.array([[600.0, 0, (W - 1) / 2], [0, 600.0, (H - 1) / 2], [0, 0, 1]])
+        frame = SensorFrame(rgb=np.zeros((H, W, 3), np.uint8), xyz=np.zeros((H, W, 3), np.float32),
+                            valid=np.zeros((H, W), bool), K=K, timestamp_s=0.0)
+        centre = np.asarray(self.localise(frame.rgb))
+        prob, origin = self.segment(frame.xyz, frame.valid, frame.rgb, centre)
+        # a camera-frame view of the model's distal vertices, as many as the tracked crop holds
+        n = len(self._points(frame, np.asarray(prob), origin)[0])
+        v = self.model.distal_vertices[:: max(1, len(self.model.distal_vertices) // n)][:n]
+        T_cam_femur = se3_np.translation([0.0, 0.0, 500.0]) @ se3_np.translation(-self.model.distal_centre)
+        points = np.zeros((n, 3), np.float32)
+        points[:len(v)] = se3_np.transform_points(T_cam_femur, v)
+        weights = (np.arange(n) < len(v)).astype(np.float32)
+        self._register_from(points, weights, T_cam_femur)
+        if int(self.tcfg.local_restarts) > 0:
+            self._local_restarts(points, weights, T_cam_femur)
+        self._acquire(points, weights)
+
+    def step(self, state, frame):
+        """One frame: (state, SensorFrame) -> (state, Estimate). See the module docstring."""
+        t_start = time.perf_counter()
+        tc = self.tcfg
+        kcfg = kalman_config(self.cfg.kalman)
+        t = float(frame.timestamp_s)
+        flags, fit, stage = [], {}, {}
+        if state.lost_since_s is None:
+            state = state._replace(lost_since_s=t)
+        if state.last_index >= 0 and frame.index > state.last_index + 1:
+            flags.append(f"dropped:{frame.index - state.last_index - 1}")
+        state = state._replace(last_index=max(int(frame.index), state.last_index))
+        tracking = state.mode == TRACK and state.kalman is not None
+        T_pred = FL.predicted_pose(state.kalman, t) if tracking else None
+        mode = TRACK if tracking else (LOST if state.mode == LOST else ACQUIRE)
+
+        n_valid = int(np.count_nonzero(frame.valid))
+        roi = origin = prob = T_reg = None
+        accepted, result = False, None
+        if n_valid < int(tc.min_valid_pixels):
+            flags.append("no_depth")
+        else:
+            roi_ok = True
+            if tracking:
+                roi, roi_ok = self._expected_roi(T_pred, state.centre_visible_femur, frame.K, frame.shape)
+                if not roi_ok:
+                    flags.append("predicted_outside_image")
+            if not tracking or not roi_ok:
+                t0 = time.perf_counter()
+                roi = np.asarray(self.localise(frame.rgb), np.float32)
+                stage["localise"] = _ms(t0)
+            t0 = time.perf_counter()
+            prob, origin = self.segment(frame.xyz, frame.valid, frame.rgb, roi)
+            prob = np.asarray(prob)
+            points, weights = self._points(frame, prob, origin)
+            stage["segment"] = _ms(t0)
+            n_points = int(np.count_nonzero(weights))
+            fit["n_points"] = n_points
+            if n_points < int(tc.min_points):
+                flags.append("few_points")
+            else:
+                t0 = time.perf_counter()
+                if tracking:
+                    result = self._register_from(points, weights, T_pred)
+                    decision = self._judge(result, points, weights, T_pred)
+                    if not decision.accept and int(tc.local_restarts) > 0:
+                        retry = self._local_restarts(points, weights, T_pred)
+                        d2 = self._judge(retry, points, weights, T_pred)
+                        if d2.accept:
+                            result, decision = retry, d2
+                            flags.append("restarted")
+                else:
+                    g = self._acquire(points, weights)
+                    result, decision = g.icp, g.decision
+                    fit["hypotheses"] = int(g.n_hypotheses)
+                stage["register"] = _ms(t0)
+                T_reg = se3_np.inverse(np.asarray(result.pose, np.float64))
+                accepted = bool(decision.accept)
+                fit.update(rmse_mm=float(result.rmse_mm), fitness=float(result.fitness),
+                           iterations=int(result.iterations), n_inliers=int(result.n_inliers))
+                fit.update({k: (v if np.isfinite(v) else None) for k, v in decision.summary().items()
+                            if k not in ("accept", "reasons")})
+                if not accepted:
+                    flags.append("rejected:" + "; ".join(decision.reasons))
+
+        t0 = time.perf_counter()
+        kalman, average, out_T = state.kalman, state.average, None
+        if accepted:
+            R = FL.measurement_cov(T_reg, result.covariance, self.model.distal_centre, kcfg)
+            if tracking:
+                kalman = FL.kalman_predict(kalman, t, kcfg)
+                kalman, nis = FL.kalman_update(kalman, T_reg, R)
+                fit["nis"] = round(nis, 3)
+            else:
+                kalman = FL.kalman_init(T_reg, R, t, self.model.distal_centre, kcfg)
+                average = FL.moving_average_init()
+                again = state.last_accept_s > -np.inf or state.mode == LOST
+                flags.append(f"{'reacquired' if again else 'acquired'}_after_s:{t - state.lost_since_s:.3f}")
+            w = weights.astype(np.float64)
+            centre = (w[:, None] * points).sum(0) / w.sum()
+            state = state._replace(centre_visible_femur=se3_np.transform_points(se3_np.inverse(T_reg), centre),
+                                   misses=0, last_accept_s=t, mode=TRACK, lost_since_s=None)
+            average, T_avg = FL.moving_average_update(average, T_reg, int(tc.moving_average_n))
+            out_T = {"none": T_reg, "moving_average": T_avg, "kalman": kalman.T}[FL.check_filter(tc.filter)]
+        elif tracking:
+            misses = state.misses + 1
+            if misses > int(tc.max_coast_frames) or t - state.last_accept_s > float(tc.max_coast_s):
+                flags.append("lost")
+                state = state._replace(mode=LOST, misses=0, lost_since_s=t)
+                kalman = None
+            else:
+                flags.append("coasting")
+                kalman = FL.kalman_predict(kalman, t, kcfg)
+                out_T = kalman.T
+                state = state._replace(misses=misses)
+        elif state.mode != LOST:
+            state = state._replace(mode=ACQUIRE)
+        stage["filter"] = _ms(t0)
+        stage["total"] = _ms(t_start)
+        state = state._replace(kalman=kalman, average=average)
+        est = Estimate(index=int(frame.index), timestamp_s=t, mode=mode, accepted=accepted, T_cam_femur=out_T,
+                       T_cam_femur_registered=T_reg, velocity=None if kalman is None else kalman.xi.copy(),
+                       flags=tuple(flags), fit=fit, roi_centre_rc=roi, crop_origin_rc=origin, prob=prob,
+                       stage_ms=stage)
+        return state, est
+
+
+def deliver(estimate, t_deliver, extrapolate=True):
+    """The pose as delivered at ``t_deliver`` (camera clock): extrapolated with the filter's velocity
+    over the processing latency when ``extrapolate`` (and a velocity is known), else as estimated."""
+    if estimate.T_cam_femur is None:
+        return None
+    if not extrapolate or estimate.velocity is None:
+        return estimate.T_cam_femur
+    return se3_np.exp(estimate.velocity * (float(t_deliver) - estimate.timestamp_s)) @ estimate.T_cam_femur
