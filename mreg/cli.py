@@ -29,6 +29,11 @@ def _positional(name, choices):
     return lambda sp: sp.add_argument(name, choices=choices)
 
 
+def _track_args(sp):
+    sp.add_argument("--source", default=None,
+                    help="sim | realsense[:SERIAL] | recording (.bag/.db3) | folder of frame records (default: the config's)")
+
+
 def _network_arg(sp):
     from mreg.train.commands import add_network_arg  # light: no jax import
 
@@ -46,6 +51,14 @@ COMMANDS = {
                  "evaluate a trained checkpoint (mreg evaluate segmenter|localiser)", _network_arg),
     "register": ("mreg.registration.register_cli:run", "register.py", "register a point set (PLY/NPZ) to a bone mesh",
                  lambda sp: __import__("mreg.registration.register_cli", fromlist=["add_args"]).add_args(sp)),
+    "track": ("mreg.tracking.run:run", "track.py",
+              "the online pipeline on a frame source: poses.jsonl, timings, errors where the truth is known", _track_args),
+    "record": ("mreg.io.realsense:record_cmd", "record.py",
+               "record a live RealSense D415 to OUT/recording.db3 (needs a camera)", _no_args),
+    "export-recording": ("mreg.io.realsense:export_cmd", "export_recording.py",
+                         "write frame records (--frames DIR) into a librealsense recording, OUT/recording.db3 "
+                         "or --recording FILE.db3",
+                         lambda sp: __import__("mreg.io.realsense", fromlist=["add_export_args"]).add_export_args(sp)),
 }
 
 

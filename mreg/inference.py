@@ -152,8 +152,9 @@ class Segment:
         prob_of = lambda x: jax.nn.sigmoid(module.apply(variables, x, train=False))  # noqa: E731
         predict = prob_of if tta == "none" else (lambda x: Mo.flip_average_prob(prob_of, x, tta))
 
-        def segment(xyz, valid, rgb):
-            x = Mo.unet_input(xyz, valid, channels, T.to_float_rgb(rgb) if channels == 7 else None)
+        def segment(xyz, valid, rgb, median_mm):
+            x = Mo.unet_input(xyz, valid, channels, T.to_float_rgb(rgb) if channels == 7 else None,
+                              median_mm=median_mm)
             return jnp.where(valid, predict(x[None])[0], 0.0)
 
         self._fn = jax.jit(segment)
@@ -172,8 +173,11 @@ class Segment:
             raise InferenceError(f"frame {H}x{W} is smaller than the segmenter's {self.crop}x{self.crop} crop")
         o = self.crop_origin((H, W), centre_rc)
         win = np.s_[o[0]:o[0] + self.crop, o[1]:o[1] + self.crop]
-        # the window is cut on the host: only the crop travels to the device
-        return self._fn(np.asarray(xyz)[win], valid[win], np.asarray(rgb)[win]), o
+        # the window is cut on the host (only the crop travels to the device) and its point median
+        # taken there: a selection in NumPy costs a tenth of XLA's sort
+        xyz_c, valid_c = np.ascontiguousarray(np.asarray(xyz)[win]), np.ascontiguousarray(valid[win])
+        med = Mo.point_map_median(xyz_c, valid_c)
+        return self._fn(xyz_c, valid_c, np.ascontiguousarray(np.asarray(rgb)[win]), med), o
 
 
 def crop_points(xyz, prob, origin_rc, size, stride=1, min_prob=0.5):

@@ -25,6 +25,8 @@ def get_config():
     c.hand_held.duration_s = 45.0
     c.hand_held.fps = 30.0
     c.hand_held.amplitude_deg = (15.0, 12.0, 8.0)  # peak swing, swing, axial twist
+    c.hand_held.frequency_range_hz = (0.05, 1.0)  # band of the random sinusoids that make each rotation
+    c.hand_held.max_speed_mm_s = 200.0  # the distal centre's peak speed is capped (the motion slowed) here
     c.hand_held.tracker_time_offset_s = 0.0
     c.hand_held.camera_distance_mm = 500.0
     return c

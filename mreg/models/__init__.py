@@ -12,7 +12,7 @@ import jax
 
 from mreg.models.localiser import (DEFAULT_WIDTHS, LOCALISER_INPUT_HW, PAPER_WIDTHS, Localiser,
                                    normalise_rgb, position_map)
-from mreg.models.unet import (DEFAULT_UNET, PAPER_UNET, POINT_SCALE_MM, UNET_CHANNELS, UNet,
+from mreg.models.unet import (DEFAULT_UNET, PAPER_UNET, POINT_SCALE_MM, UNET_CHANNELS, UNet, point_map_median,
                               flip_average_prob, head, normalise_point_map, unet_input)
 
 
@@ -101,5 +101,5 @@ __all__ = [
     "Localiser", "UNet", "build_model", "init_variables", "model_signature", "check_signature", "param_count",
     "ModelMismatchError", "normalise_point_map", "unet_input", "normalise_rgb", "position_map",
     "head", "LOCALISER_INPUT_HW", "PAPER_WIDTHS", "DEFAULT_WIDTHS", "PAPER_UNET", "DEFAULT_UNET",
-    "POINT_SCALE_MM", "UNET_CHANNELS", "flip_average_prob",
+    "POINT_SCALE_MM", "UNET_CHANNELS", "flip_average_prob", "point_map_median",
 ]

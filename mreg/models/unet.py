@@ -21,6 +21,7 @@ pre-training head); the module returns logits, ``activate=True`` applies the hea
 
 from __future__ import annotations
 
+import numpy as np
 import jax.numpy as jnp
 import flax.linen as nn
 
@@ -31,33 +32,44 @@ PAPER_UNET = dict(base_width=64, depth=4)
 DEFAULT_UNET = dict(base_width=16, depth=3)
 
 
-def normalise_point_map(xyz, valid, scale_mm=POINT_SCALE_MM):
+def normalise_point_map(xyz, valid, scale_mm=POINT_SCALE_MM, median_mm=None):
     """Centre a point-map crop and scale it: (..., H, W, 3) mm -> (..., H, W, 3) float32.
 
     Each coordinate has its median over the crop's valid pixels subtracted, and is divided by
     ``scale_mm`` (50 mm: a femur condyle region spans about +-1). Invalid pixels become 0; a crop
     with no valid pixel gives all zeros. Per-coordinate medians commute with the flips, rotations
     and scale jitter of ``mreg.data.transforms``, so augmenting before or after normalising is
-    the same. Used by training and inference alike.
+    the same. Used by training and inference alike. ``median_mm`` (..., 3): those medians computed
+    by the caller (``point_map_median``, on the host where a sort is cheaper than in XLA).
     """
     xyz = jnp.asarray(xyz, jnp.float32)
     valid = jnp.asarray(valid, bool)
     v = valid[..., None]
-    med = jnp.nanmedian(jnp.where(v, xyz, jnp.nan), axis=(-3, -2), keepdims=True)
+    if median_mm is None:
+        med = jnp.nanmedian(jnp.where(v, xyz, jnp.nan), axis=(-3, -2), keepdims=True)
+    else:
+        med = jnp.asarray(median_mm, jnp.float32)[..., None, None, :]
     med = jnp.where(jnp.isfinite(med), med, 0.0)
     return jnp.where(v, (xyz - med) / scale_mm, 0.0)
+
+
+def point_map_median(xyz, valid):
+    """Per-coordinate median (3,) float32 of one crop's valid points, in NumPy (NaN without any)."""
+    pts = np.asarray(xyz, np.float32)[np.asarray(valid, bool)]
+    return np.median(pts, axis=0) if len(pts) else np.full(3, np.nan, np.float32)
 
 
 UNET_CHANNELS = (3, 4, 7)  # xyz | xyz + validity | xyz + validity + rgb
 
 
-def unet_input(xyz, valid, in_channels=4, rgb=None, scale_mm=POINT_SCALE_MM):
+def unet_input(xyz, valid, in_channels=4, rgb=None, scale_mm=POINT_SCALE_MM, median_mm=None):
     """Network input (..., H, W, in_channels) from a crop: normalised xyz (mm in), then the validity
     mask (4 and 7 channels), then the colour crop ``rgb`` (..., H, W, 3), uint8 or float in [0, 1],
-    normalised as the localiser's input (7 channels only; required there)."""
+    normalised as the localiser's input (7 channels only; required there). ``median_mm``: see
+    ``normalise_point_map``."""
     if in_channels not in UNET_CHANNELS:
         raise ValueError(f"in_channels must be one of {UNET_CHANNELS}, got {in_channels}")
-    x = normalise_point_map(xyz, valid, scale_mm)
+    x = normalise_point_map(xyz, valid, scale_mm, median_mm)
     if in_channels == 3:
         return x
     x = jnp.concatenate([x, jnp.asarray(valid, jnp.float32)[..., None]], -1)

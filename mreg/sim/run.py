@@ -43,6 +43,7 @@ def protocol_frames(bench, cfg):
         h = cfg.hand_held
         traj = motion.hand_held_motion(fr.head_centre, np.eye(4), distal_centre_femur=fr.distal_centre,
                                        duration_s=float(h.duration_s), fps=float(h.fps), amplitude_deg=tuple(h.amplitude_deg),
+                                       frequency_range_hz=tuple(h.frequency_range_hz), max_speed_mm_s=float(h.max_speed_mm_s),
                                        flexion_range_deg=(knee.flexion_deg, knee.flexion_deg),
                                        tracker_time_offset_s=float(h.tracker_time_offset_s), seed=int(cfg.seed))
         eye = fr.distal_centre + float(h.camera_distance_mm) * axes.up

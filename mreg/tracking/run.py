@@ -290,14 +290,15 @@ def run(cfg, out_dir, args=None):
     """The ``mreg track`` command."""
     if args is not None and getattr(args, "source", None):
         cfg.source = args.source
+    from mreg.inference import InferenceError
+    from mreg.io.frames import FrameError
+    from mreg.io.sources import SourceError
+    from mreg.registration.icp import RegistrationError
+    from mreg.sim.anatomy import MeshError
+
     try:
         return track(cfg, out_dir)
-    except (OSError, ValueError) as e:  # an unusable source, model file or checkpoint: say which
-        from mreg.cli import UserError
+    except (TrackError, SourceError, FrameError, MeshError, InferenceError, RegistrationError) as e:
+        from mreg.cli import UserError  # an unusable source, femur model or checkpoint: say which, no traceback
 
         raise UserError(str(e)) from e
-
-
-def add_args(sp):
-    sp.add_argument("--source", default=None, help="sim | realsense[:SERIAL] | recording (.bag/.db3) | frames folder "
-                                                   "(default: the config's source)")

@@ -1,0 +1,122 @@
+"""The tracking pipeline on frames of the digital twin: acquisition, tracking, faults, the runner."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from mreg.config import load_config
+from mreg.geometry.pose_error import pose_errors
+from mreg.io.frames import save_frame
+from mreg.tracking import pipeline as PL
+from mreg.tracking.run import track
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from mreg.sim.stream import SimSource
+    from mreg.tracking.setup import load_model_for
+
+    cfg = load_config("experiments/configs/track.py", ["sim.seed=31337", "sim.static.n_poses=2",
+                                                        "sim.static.frames_per_pose=4", "pace=fast"])
+    src = SimSource(cfg.sim)
+    frames = list(src.frames())
+    pipe = PL.Pipeline.build(cfg, load_model_for(cfg, src.bench.knee))
+    return cfg, pipe, frames
+
+
+def _run(pipe, frames):
+    state, out = pipe.init_state(), []
+    for f in frames:
+        state, est = pipe.step(state, f)
+        out.append(est)
+    return out
+
+
+def _error(pipe, est, frame):
+    e = pose_errors(est.T_cam_femur, frame.truth.T_cam_femur, pipe.model.frame)
+    return float(e["translation_mm"]), float(e["rotation_deg"])
+
+
+def test_acquires_tracks_and_reacquires_after_the_camera_moves(setup):
+    cfg, pipe, frames = setup
+    ests = _run(pipe, frames)
+    assert ests[0].mode == PL.ACQUIRE and ests[0].accepted and "localise" in ests[0].stage_ms
+    for est, f in zip(ests, frames):
+        if est.accepted:
+            t, r = _error(pipe, est, f)
+            assert t < 2.0 and r < 2.0, (est.index, t, r)
+    # while tracking the localiser is off the per-frame path
+    assert all("localise" not in e.stage_ms for e in ests[1:4]) and all(e.mode == PL.TRACK for e in ests[1:4])
+    # the camera jumps to a new pose at frame 4: the tracked registration is refused, then re-acquired
+    assert not ests[4].accepted and any(f.startswith("rejected") for f in ests[4].flags)
+    assert any(e.accepted for e in ests[5:])
+    assert any(f.startswith("reacquired_after_s") for e in ests[5:] for f in e.flags)
+
+
+def test_faults_are_flagged_and_tracking_recovers(setup):
+    cfg, pipe, frames = setup
+    f0, f1, f2, f3 = frames[:4]
+    no_depth = dataclasses.replace(f2, valid=np.zeros_like(f2.valid), xyz=np.zeros_like(f2.xyz), index=3)
+    femur_gone = []  # the femur leaves the view: its pixels (and the other bones') lose their depth
+    for k, f in enumerate((f2, f3, f2, f3, f2, f3, f2)):
+        bone = np.isin(f.truth.label, (1, 2, 3))
+        femur_gone.append(dataclasses.replace(f, valid=f.valid & ~bone, xyz=np.where(bone[..., None], 0, f.xyz),
+                                              index=4 + k, timestamp_s=f0.timestamp_s + (4 + k) / 30))
+    back = [dataclasses.replace(f, index=11 + k, timestamp_s=f0.timestamp_s + (11 + k) / 30) for k, f in
+            enumerate((f2, f3))]
+    seq = [f0, dataclasses.replace(f2, index=2)] + [no_depth] + femur_gone + back  # frame 1 dropped
+    ests = _run(pipe, seq)
+    assert "dropped:1" in ests[1].flags
+    assert "no_depth" in ests[2].flags and not ests[2].accepted
+    gone = ests[3:10]
+    assert not any(e.accepted for e in gone)
+    assert any("coasting" in e.flags for e in gone) and any("lost" in e.flags for e in gone)
+    assert gone[-1].T_cam_femur is None  # lost: no pose is delivered
+    assert ests[-1].accepted and any(f.startswith("reacquired_after_s") for e in ests[10:] for f in e.flags)
+    t, r = _error(pipe, ests[-1], f3)
+    assert t < 2.0 and r < 2.0
+
+
+class _FailingSource:
+    """Delivers some frames, then the camera is unplugged."""
+
+    def __init__(self, frames, n_ok):
+        self._frames, self.n_ok, self.info, self.closed = frames, n_ok, {"kind": "test"}, False
+
+    def frames(self):
+        from mreg.io.sources import SourceError
+
+        yield from self._frames[:self.n_ok]
+        raise SourceError("camera disconnected (test)")
+
+    def close(self):
+        self.closed = True
+
+
+def test_runner_keeps_what_it_wrote_when_the_source_fails(setup, tmp_path):
+    cfg, pipe, frames = setup
+    src = _FailingSource(frames, 3)
+    res = track(cfg, tmp_path, pipeline=pipe, source=src, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "poses.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 == res["n_frames"] and src.closed
+    assert "camera disconnected" in res["source_error"]
+    assert rows[0]["accepted"] and np.asarray(rows[2]["T_cam_femur"]).shape == (4, 4)
+    assert res["errors"]["translation_mm"]["max"] < 2.0 and res["false_accepts"] == 0
+
+
+def test_mreg_track_command_on_a_frames_folder(setup, tmp_path):
+    from mreg.cli import main
+
+    cfg, pipe, frames = setup
+    for f in frames[:3]:
+        rec = {"rgb": f.rgb, "xyz": f.xyz, "valid": f.valid, "K": f.K, "timestamp_s": np.float64(f.timestamp_s)}
+        save_frame(tmp_path / "frames" / f"{f.index:06d}.npz", rec, require_truth=False)
+    out = tmp_path / "run"
+    assert main(["track", "--source", str(tmp_path / "frames"), "--out", str(out), "--config.pace=fast"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["n_frames"] == 3 and res["accepted"] >= 2 and "errors" not in res  # no ground truth here
+    assert (out / "config.json").is_file() and len((out / "poses.jsonl").read_text().splitlines()) == 3
