@@ -390,13 +390,13 @@ def test_unknown_preset_is_refused():
 def test_record_closes_the_camera_on_every_exit(tmp_path):
     fake = FakePipeline(["frame"] * 5)
     res = record(tmp_path / "r.db3", {"pipeline": fake, "width": 64, "height": 48}, n_frames=3)
-    assert res["n_frames"] == 3 and fake.stopped and res["device_id"] == "FAKE415"
-    fake = FakePipeline(["frame", KeyboardInterrupt()])
-    with pytest.raises(KeyboardInterrupt):
-        record(tmp_path / "r.db3", {"pipeline": fake}, n_frames=3)
-    assert fake.stopped
+    assert res["n_frames"] == 3 and fake.stopped and res["device_id"] == "FAKE415" and not res["interrupted"]
+    assert fake.started_with is not None  # an rs.config (with enable_record_to_file) reached the pipeline
+    fake = FakePipeline(["frame", "frame", KeyboardInterrupt()])  # Ctrl-C ends the recording
+    res = record(tmp_path / "r.db3", {"pipeline": fake}, seconds=60.0)
+    assert res["interrupted"] and res["n_frames"] == 2 and fake.stopped
     fake = FakePipeline(["frame"])
-    with pytest.raises(SourceError, match="camera disconnected"):
+    with pytest.raises(SourceError, match=r"camera disconnected .*r\.db3 holds the recording up to then \(1 frames"):
         record(tmp_path / "r.db3", {"pipeline": fake, "timeout_ms": 50}, seconds=10.0)
     assert fake.stopped
     with pytest.raises(SourceError, match=".db3 files only"):

@@ -151,7 +151,7 @@ class RealSenseSource(FrameSource):
         self._align = rs.align(rs.stream.color)
         self.info = {"kind": "realsense", "device_id": self.device_id, "width": int(width), "height": int(height),
                      "fps": float(fps), "depth_unit_mm": self.depth_unit_mm, "path": str(record_to) if record_to else None,
-                     "visual_preset": preset, "stats": self.stats}
+                     "visual_preset": preset}
 
     def frames(self):
         while self._pipeline is not None:
@@ -241,11 +241,10 @@ class RecordingSource(FrameSource):
         self.device_id = self._device_id()
         self.n_depth_frames = db3_depth_frame_count(self.path) if self.path.suffix.lower() == ".db3" else None
         self.stats = {"delivered": 0, "skipped_corrupt": 0, "unmatched": 0, "depth_frames_read": 0}
-        d, c = self._depth_profile, self._colour_profile
+        c = self._colour_profile
         self.info = {"kind": "recording", "device_id": self.device_id, "width": c.width(), "height": c.height(),
                      "fps": float(c.fps()), "depth_unit_mm": self.depth_unit_mm, "path": str(self.path),
-                     "depth_in_colour_geometry": not self._needs_align, "n_depth_frames": self.n_depth_frames,
-                     "stats": self.stats}
+                     "depth_in_colour_geometry": not self._needs_align, "n_depth_frames": self.n_depth_frames}
         self._queue = queue.Queue(maxsize=8)
         self._closing = threading.Event()
         self._listening = threading.Event()  # both sensors started
@@ -437,10 +436,12 @@ def record(out_path, source_kwargs, seconds=None, n_frames=None):
 
     ``source_kwargs`` go to ``RealSenseSource`` (serial, width, height, fps, visual_preset,
     timeout_ms, pipeline). The recording holds the camera's raw streams (depth in the depth
-    imager's geometry, colour, their intrinsics and extrinsics); playback aligns it. The
-    recorder is closed on any exit (SourceError, KeyboardInterrupt), and every frame written
-    before stays playable. Returns a dict: path, n_frames (delivered while recording), seconds,
-    device_id, stats.
+    imager's geometry, colour, their intrinsics and extrinsics); playback aligns it. Ctrl-C
+    (KeyboardInterrupt) ends the recording early (``interrupted`` True); a camera lost
+    mid-recording raises SourceError naming the file and the frames delivered. The camera and
+    its recorder are stopped on every exit, and the frames written before stay playable.
+    Returns a dict: path, n_frames (delivered while recording), seconds, interrupted,
+    device_id, stats, width, height, fps, depth_unit_mm.
     """
     if (seconds is None) == (n_frames is None):
         raise ValueError("give exactly one of seconds and n_frames")
@@ -449,17 +450,21 @@ def record(out_path, source_kwargs, seconds=None, n_frames=None):
     if out_path.exists():
         out_path.unlink()
     source = RealSenseSource(record_to=out_path, **source_kwargs)
-    n, t0 = 0, time.monotonic()
+    n, t0, interrupted = 0, time.monotonic(), False
     try:
         for _ in source.frames():
             n += 1
             if (n_frames is not None and n >= n_frames) or (seconds is not None and time.monotonic() - t0 >= seconds):
                 break
+    except KeyboardInterrupt:
+        interrupted = True
+    except SourceError as e:
+        raise SourceError(f"{e}; {out_path} holds the recording up to then ({n} frames delivered)") from e
     finally:
         source.close()
-    return {"path": str(out_path), "n_frames": n, "seconds": time.monotonic() - t0, "device_id": source.device_id,
-            "stats": dict(source.stats), "width": source.info["width"], "height": source.info["height"],
-            "fps": source.info["fps"], "depth_unit_mm": source.depth_unit_mm}
+    return {"path": str(out_path), "n_frames": n, "seconds": time.monotonic() - t0, "interrupted": interrupted,
+            "device_id": source.device_id, "stats": dict(source.stats), "width": source.info["width"],
+            "height": source.info["height"], "fps": source.info["fps"], "depth_unit_mm": source.depth_unit_mm}
 
 
 def _as_sensor_frames(frames):
