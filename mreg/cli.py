@@ -122,5 +122,27 @@ def main(argv=None):
         return 2
 
 
+def script_main(fn, default_config, argv=None, description=None):
+    """The ``--config PATH --config.a.b=v --out DIR`` interface for an experiment script: loads the
+    config, calls ``fn(cfg, out_dir) -> results``, writes DIR/config.json and DIR/results.json."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        rest, overrides = _split_overrides(argv)
+        p = argparse.ArgumentParser(description=description)
+        p.add_argument("--config", default=str(default_config))
+        p.add_argument("--out", required=True, help="output directory")
+        args = p.parse_args(rest)
+        cfg = load_config(args.config, overrides)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        results = fn(cfg, out)
+        path = write_run_files(out, cfg, results)
+        print(f"wrote {path}")
+        return 0
+    except (ConfigError, UserError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -53,9 +53,10 @@ def get_config():
     c.tracking.max_coast_frames = 5  # rejected frames in a row before tracking is declared lost
     c.tracking.max_coast_s = 0.5
     c.tracking.extrapolate = True  # deliver the pose predicted to its delivery time (latency compensated)
+    c.tracking.max_extrapolate_s = 0.1  # at most this far ahead
 
     c.kalman = ml_collections.ConfigDict(dict(
-        accel_mm_s2=2000.0, accel_deg_s2=400.0, init_speed_mm_s=200.0, init_speed_deg_s=60.0,
+        accel_mm_s2=500.0, accel_deg_s2=100.0, init_speed_mm_s=200.0, init_speed_deg_s=60.0,
         meas_cov_scale=10.0, meas_floor_mm=0.3, meas_floor_deg=0.3,
     ))
 

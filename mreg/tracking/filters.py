@@ -46,13 +46,15 @@ def check_filter(name):
 
 
 class KalmanConfig(NamedTuple):
-    accel_mm_s2: float = 2000.0  # white-noise linear acceleration of the distal femur (sigma, mm/s^2 per sqrt(Hz))
-    accel_deg_s2: float = 400.0  # angular acceleration (deg/s^2 per sqrt(Hz))
-    init_speed_mm_s: float = 200.0  # prior sigma of the velocity when tracking starts
-    init_speed_deg_s: float = 60.0
-    meas_cov_scale: float = 10.0  # the ICP's covariance is optimistic (correlated depth noise): scaled
-    meas_floor_mm: float = 0.3  # plus a floor (sigma) in axes at the distal femur
-    meas_floor_deg: float = 0.3
+    """The filter's settings (values: the ``kalman`` block of experiments/configs/track.py)."""
+
+    accel_mm_s2: float  # white-noise linear acceleration of the distal femur (sigma, mm/s^2 per sqrt(Hz))
+    accel_deg_s2: float  # angular acceleration (deg/s^2 per sqrt(Hz))
+    init_speed_mm_s: float  # prior sigma of the velocity when tracking starts
+    init_speed_deg_s: float
+    meas_cov_scale: float  # the ICP's covariance is optimistic (correlated depth noise): scaled by this
+    meas_floor_mm: float  # plus a floor (sigma) in axes at the distal femur
+    meas_floor_deg: float
 
 
 class KalmanState(NamedTuple):
@@ -72,7 +74,7 @@ def _local_cov(sigma_mm, sigma_rad):
     return np.diag([sigma_mm ** 2] * 3 + [sigma_rad ** 2] * 3)
 
 
-def measurement_cov(T_meas, icp_cov, centre_femur, cfg=KalmanConfig()):
+def measurement_cov(T_meas, icp_cov, centre_femur, cfg):
     """The measurement covariance used: ``meas_cov_scale`` x the ICP's + the floor (mapped to the camera)."""
     A = _centred_adjoint(T_meas, centre_femur)
     floor = A @ _local_cov(cfg.meas_floor_mm, np.radians(cfg.meas_floor_deg)) @ A.T
@@ -81,7 +83,7 @@ def measurement_cov(T_meas, icp_cov, centre_femur, cfg=KalmanConfig()):
     return cfg.meas_cov_scale * cov + floor
 
 
-def kalman_init(T_meas, R_meas, t, centre_femur, cfg=KalmanConfig()):
+def kalman_init(T_meas, R_meas, t, centre_femur, cfg):
     """Start at a registered pose (velocity 0 with the configured prior spread)."""
     T = np.asarray(T_meas, np.float64)
     A = _centred_adjoint(T, centre_femur)
@@ -96,7 +98,7 @@ def predicted_pose(state, t):
     return se3_np.exp(state.xi * (float(t) - state.t)) @ state.T
 
 
-def kalman_predict(state, t, cfg=KalmanConfig()):
+def kalman_predict(state, t, cfg):
     """The state propagated to time t."""
     dt = float(t) - state.t
     if dt == 0.0:

@@ -315,11 +315,13 @@ class Pipeline:
         return state, est
 
 
-def deliver(estimate, t_deliver, extrapolate=True):
+def deliver(estimate, t_deliver, extrapolate=True, max_extrapolate_s=0.1):
     """The pose as delivered at ``t_deliver`` (camera clock): extrapolated with the filter's velocity
-    over the processing latency when ``extrapolate`` (and a velocity is known), else as estimated."""
+    over the processing latency (at most ``max_extrapolate_s``) when ``extrapolate`` and a velocity
+    is known, else as estimated."""
     if estimate.T_cam_femur is None:
         return None
     if not extrapolate or estimate.velocity is None:
         return estimate.T_cam_femur
-    return se3_np.exp(estimate.velocity * (float(t_deliver) - estimate.timestamp_s)) @ estimate.T_cam_femur
+    dt = min(max(float(t_deliver) - estimate.timestamp_s, 0.0), float(max_extrapolate_s))
+    return se3_np.exp(estimate.velocity * dt) @ estimate.T_cam_femur

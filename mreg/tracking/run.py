@@ -200,7 +200,7 @@ def track(cfg, out_dir, pipeline=None, source=None, progress=True):
             t_out = time.perf_counter()
             latency_s = t_out - t_arrival
             t_deliver = frame.timestamp_s + latency_s
-            T_out = PL.deliver(est, t_deliver, bool(cfg.tracking.extrapolate))
+            T_out = PL.deliver(est, t_deliver, bool(cfg.tracking.extrapolate), float(cfg.tracking.max_extrapolate_s))
             record = est.summary()
             record.update(T_cam_femur_estimated=record["T_cam_femur"], T_cam_femur=None if T_out is None else T_out.tolist(),
                           t_deliver_s=t_deliver,
@@ -223,6 +223,12 @@ def track(cfg, out_dir, pipeline=None, source=None, progress=True):
             viewer.close()
     wall = (time.perf_counter() - t_first) if t_first else 0.0
     results = summarise(rows, reader.truth, pipeline.model, wall)
+    if reader.truth:  # the per-frame errors beside the poses
+        with open(out_dir / "errors.jsonl", "w") as f:
+            for r in rows:
+                f.write(json.dumps({k: r[k] for k in ("index", "timestamp_s", "t_deliver_s", "mode", "accepted",
+                                                      "error", "error_delivered")}) + "\n")
+        results["errors_file"] = str(out_dir / "errors.jsonl")
     results.update(setup_s=round(setup_s, 2), source=dict(getattr(source, "info", {})), pace=cfg.pace,
                    frames_dropped_by_pacing=reader.dropped, source_error=reader.error,
                    poses=str(out_dir / "poses.jsonl"))
@@ -295,10 +301,11 @@ def run(cfg, out_dir, args=None):
     from mreg.io.sources import SourceError
     from mreg.registration.icp import RegistrationError
     from mreg.sim.anatomy import MeshError
+    from mreg.tracking.viewer import ViewerError
 
     try:
         return track(cfg, out_dir)
-    except (TrackError, SourceError, FrameError, MeshError, InferenceError, RegistrationError) as e:
+    except (TrackError, SourceError, FrameError, MeshError, InferenceError, RegistrationError, ViewerError) as e:
         from mreg.cli import UserError  # an unusable source, femur model or checkpoint: say which, no traceback
 
         raise UserError(str(e)) from e

@@ -1,0 +1,200 @@
+"""Benchmark: the online tracking pipeline on fresh twin sequences, with the shipped models.
+
+    python experiments/bench_tracking.py --out runs/bench_tracking [--config.track.tracking.filter=none]
+
+Sequences (experiments/configs/bench_tracking.py; rendered once into ``cache_dir``): static
+(camera at 10 positions, 10 frames each), the default hand-held motion and a fast one. Each is
+run through ``mreg track``'s runner paced in real time (frames offered at 30 Hz, the newest
+waiting in a slot of one, as a camera's queue), so latency and dropped frames are those of a live
+camera; throughput is measured separately with every frame processed as fast as possible.
+
+Writes DIR/results.json with the keys below and DIR/dynamic_error.png (error over time):
+
+- ``throughput_hz`` (default motion, fast pacing), ``latency_ms_median`` / ``latency_ms_p95`` (frame
+  on the host -> pose out, real-time pacing, all three sequences), ``stage_ms`` (medians);
+- ``static_translation_mm_mean`` / ``static_rotation_deg_mean``: accepted poses against the truth
+  at the frame's time (paper Table 4 metrics at the distal femur centre);
+- ``init_success_rate``: static frames registered from scratch (localise, segment, global
+  initialisation) that are accepted and within 5 mm / 5 deg; ``false_accepts``: accepted poses
+  more than 5 mm or 5 deg off, over every run and the initialisation test;
+- ``dynamic_*`` / ``fast_dynamic_*``: the poses as delivered against the truth at delivery time
+  (frame time + latency), every frame with a pose; ``lost_frames``: frames of the two motions
+  delivered without an accepted registration (coasting, lost or none); ``reacquire_s_max``;
+- ``throughput_hz_paper_size``: with the paper's U-Net (base 64, depth 4; random weights, timing
+  only): 1000 / (its segment time + the rest of the measured per-frame time).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sequence_config(cfg, name):
+    """The simulate config of one sequence."""
+    from mreg.config import load_config
+
+    s = load_config(ROOT / "experiments" / "configs" / "simulate.py")
+    s.previews, s.workers = False, 2
+    if name == "static":
+        s.seed, s.protocol = cfg.static.seed, "static"
+        s.static.n_poses, s.static.frames_per_pose = cfg.static.n_poses, cfg.static.frames_per_pose
+    else:
+        b = cfg[name]
+        s.seed, s.protocol, s.hand_held.duration_s = b.seed, "hand_held", b.duration_s
+        for k in ("amplitude_deg", "frequency_range_hz", "max_speed_mm_s"):
+            if k in b:
+                s.hand_held[k] = b[k]
+    return s
+
+
+def rendered(cfg, name):
+    """The frames folder of a sequence, rendered by ``mreg simulate`` unless cached."""
+    from mreg.config import to_dict
+    from mreg.sim.run import run as simulate
+
+    s = _sequence_config(cfg, name)
+    key = hashlib.sha1(json.dumps(to_dict(s), sort_keys=True).encode()).hexdigest()[:12]
+    out = Path(cfg.cache_dir) / f"{name}_{key}"
+    if not (out / "results.json").is_file():
+        res = simulate(s, out)
+        (out / "results.json").write_text(json.dumps(res, default=str))
+    return out / "frames"
+
+
+def _run(cfg, pipeline, frames_dir, out_dir, pace):
+    from mreg.io.sources import FrameDirSource
+    from mreg.tracking.run import track
+
+    tcfg = cfg.track
+    tcfg.pace = pace
+    return track(tcfg, out_dir, pipeline=pipeline, source=FrameDirSource(frames_dir))
+
+
+def init_success(pipeline, frames_dir, n):
+    """Each of n static frames registered from scratch: (success rate, false accepts, seconds per frame)."""
+    from mreg.geometry.pose_error import pose_errors
+    from mreg.io.sources import FrameDirSource
+
+    ok = bad = 0
+    times = []
+    frames = list(FrameDirSource(frames_dir).frames())[:n]
+    for f in frames:
+        t0 = time.perf_counter()
+        _, est = pipeline.step(pipeline.init_state(), f)
+        times.append(time.perf_counter() - t0)
+        if not est.accepted:
+            continue
+        e = pose_errors(est.T_cam_femur_registered, f.truth.T_cam_femur, pipeline.model.frame)
+        good = e["translation_mm"] <= 5.0 and e["rotation_deg"] <= 5.0
+        ok += good
+        bad += not good
+    return ok / len(frames), bad, float(np.median(times)), len(frames)
+
+
+def paper_size_segment_ms(pipeline, frames_dir, repeats=20):
+    """Median time of the per-frame segment call with the paper-size U-Net (random weights)."""
+    import jax
+
+    from mreg import inference as INF
+    from mreg import models as Mo
+    from mreg.io.sources import FrameDirSource
+
+    net = pipeline.segment.net
+    module = Mo.UNet(**Mo.PAPER_UNET, in_channels=net.in_channels)
+    variables = Mo.init_variables(module, 0, (1, pipeline.segment.crop, pipeline.segment.crop, net.in_channels))
+    seg = INF.Segment(INF.Network(kind="segmenter", module=module, variables=variables, config=net.config, path="paper"))
+    f = next(iter(FrameDirSource(frames_dir).frames()))
+    centre = np.array(f.shape, np.float32) / 2
+    jax.block_until_ready(seg(f.xyz, f.valid, f.rgb, centre)[0])
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(seg(f.xyz, f.valid, f.rgb, centre)[0])
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts))
+
+
+def plot_errors(out_png, runs):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    for name, path in runs.items():
+        rows = [json.loads(line) for line in Path(path).read_text().splitlines()]
+        t = [r["timestamp_s"] for r in rows if r.get("error_delivered")]
+        for ax, key in zip(axes, ("translation_mm", "rotation_deg")):
+            ax.plot(t, [r["error_delivered"][key] for r in rows if r.get("error_delivered")], lw=0.8, label=name)
+    axes[0].set_ylabel("translation error (mm)")
+    axes[1].set_ylabel("rotation error (deg)")
+    axes[1].set_xlabel("time (s)")
+    axes[0].legend()
+    axes[0].set_title("Pose as delivered vs the truth at delivery time (distal femur centre)")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+
+
+def _mean(res, key, which="errors_delivered"):
+    e = (res.get(which) or {}).get(key)
+    return None if e is None else e["mean"]
+
+
+def bench(cfg, out_dir):
+    from mreg.tracking import pipeline as PL
+    from mreg.tracking.setup import load_model_for
+
+    t_start = time.perf_counter()
+    frames = {name: rendered(cfg, name) for name in ("static", "dynamic", "fast")}
+    pipeline = PL.Pipeline.build(cfg.track, load_model_for(cfg.track))
+    runs = {}
+    for name in ("static", "dynamic", "fast"):
+        runs[name] = _run(cfg, pipeline, frames[name], out_dir / name, "real_time")
+    speed = _run(cfg, pipeline, frames["dynamic"], out_dir / "throughput", "fast")
+    rate, init_false, init_s, n_init = init_success(pipeline, frames["static"], int(cfg.init_frames))
+    lat = np.concatenate([[r["latency_ms"] for r in map(json.loads, Path(runs[n]["poses"]).read_text().splitlines())]
+                          for n in runs])
+    stage = {k: (v["median"] if v else None) for k, v in speed["stage_ms"].items()}
+    res = {
+        "throughput_hz": speed["throughput_hz"],
+        "latency_ms_median": float(np.median(lat)), "latency_ms_p95": float(np.percentile(lat, 95)),
+        "stage_ms": stage,
+        "static_translation_mm_mean": _mean(runs["static"], "translation_mm", "errors"),
+        "static_rotation_deg_mean": _mean(runs["static"], "rotation_deg", "errors"),
+        "init_success_rate": rate, "init_frames": n_init, "init_seconds_median": init_s,
+        "false_accepts": int(sum(r["false_accepts"] for r in runs.values()) + speed["false_accepts"] + init_false),
+        "dynamic_translation_mm_mean": _mean(runs["dynamic"], "translation_mm"),
+        "dynamic_rotation_deg_mean": _mean(runs["dynamic"], "rotation_deg"),
+        "fast_dynamic_translation_mm_mean": _mean(runs["fast"], "translation_mm"),
+        "fast_dynamic_rotation_deg_mean": _mean(runs["fast"], "rotation_deg"),
+        "lost_frames": int(sum(runs[n]["n_frames"] - runs[n]["accepted"] for n in ("dynamic", "fast"))),
+        "lost_events": int(sum(runs[n]["lost_events"] for n in ("dynamic", "fast"))),
+        "reacquire_s_max": max(r["reacquire_s_max"] for r in runs.values()),
+        "runs": {n: {k: v for k, v in r.items() if k != "source"} for n, r in runs.items()},
+        "throughput_run": {k: v for k, v in speed.items() if k != "source"},
+    }
+    if cfg.paper_size:
+        seg_ms = paper_size_segment_ms(pipeline, frames["dynamic"])
+        rest = speed["stage_ms"]["total"]["median"] - speed["stage_ms"]["segment"]["median"]
+        res["segment_ms_paper_size"] = seg_ms
+        res["throughput_hz_paper_size"] = 1000.0 / (seg_ms + rest)
+    plot_errors(out_dir / "dynamic_error.png", {n: runs[n]["errors_file"] for n in ("dynamic", "fast")})
+    import jax
+
+    res.update(device=str(jax.devices()[0]), seconds=time.perf_counter() - t_start)
+    return res
+
+
+if __name__ == "__main__":
+    from mreg.cli import script_main
+
+    sys.exit(script_main(bench, ROOT / "experiments" / "configs" / "bench_tracking.py", description=__doc__))
