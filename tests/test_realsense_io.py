@@ -153,6 +153,29 @@ def test_close_mid_stream_returns(tmp_path):
     assert _within(20, first_two) == [0, 1]
 
 
+_ABANDONED_READER = r"""
+import sys
+sys.path.insert(0, {root!r})
+from mreg.io.realsense import RecordingSource
+src = RecordingSource({path!r})
+frames = src.frames()
+print(next(frames).index, next(frames).index)
+{close}
+"""
+
+
+@pytest.mark.parametrize("close", ["", "src.close()"])
+def test_exit_with_a_playback_open_or_closed_is_clean(tmp_path, close):
+    """A playback device destroyed during interpreter finalisation aborted the process (its thread calls
+    back into Python): close() releases it, and an atexit hook closes the playbacks left open."""
+    out = tmp_path / "a.db3"
+    export_recording(synthetic_frames(20), out)
+    code = _ABANDONED_READER.format(root=os.path.dirname(os.path.dirname(__file__)), path=str(out), close=close)
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0 and proc.stdout.split() == ["0", "1"], proc.stderr[-2000:]
+
+
 def test_broken_recordings_raise_source_error(tmp_path):
     (tmp_path / "text.bag").write_text("not a recording\n")
     (tmp_path / "text.db3").write_text("not a recording\n")

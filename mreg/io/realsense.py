@@ -37,12 +37,14 @@ librealsense 2.59 facts the code is built on (tests/test_realsense_io.py checks 
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import itertools
 import queue
 import sqlite3
 import threading
 import time
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +55,7 @@ from mreg.io.sources import FrameDirSource, FrameSource, SourceError, record_ind
 VISUAL_PRESETS = ("custom", "default", "hand", "high_accuracy", "high_density", "medium_density",
                   "remove_ir_pattern", "edge_enhancement")  # librealsense rs400_visual_preset names
 _END = object()  # playback finished (the status callback's marker in the frame queue)
+_PLAYING = weakref.WeakSet()  # RecordingSources whose sensors run: stopped at exit (see _stop_all_playback)
 
 
 def _rs():
@@ -307,6 +310,7 @@ class RecordingSource(FrameSource):
         self._playback.set_status_changed_callback(self._on_status)
         for sensor, profile in ((self._depth_sensor, self._depth_profile), (self._colour_sensor, self._colour_profile)):
             sensor.open(profile)
+        _PLAYING.add(self)
         for sensor in (self._depth_sensor, self._colour_sensor):
             sensor.start(self._on_frame)
         self._listening.set()
@@ -367,7 +371,8 @@ class RecordingSource(FrameSource):
             self._stop()
 
     def _stop(self):
-        # plain try/except only: this also runs when the frames() generator is collected at exit
+        if self._state == "stopped":  # also the frames() generator collected at exit, module globals gone
+            return
         self._closing.set()
         while True:  # frees a librealsense thread blocked on a full queue
             try:
@@ -381,10 +386,22 @@ class RecordingSource(FrameSource):
                         step()
                     except Exception:
                         pass
+        # Release the playback device now: destroyed later, during interpreter finalisation, its
+        # thread calls the status callback into Python and the process aborts.
+        self._depth_sensor = self._colour_sensor = self._depth_profile = self._colour_profile = None
+        self._playback = self._device = self._ctx = None
         self._state = "stopped"
+        _PLAYING.discard(self)
 
     def close(self):
         self._stop()
+
+
+@atexit.register
+def _stop_all_playback():
+    """Stop playbacks left open: a librealsense thread calling back into a finalising interpreter aborts it."""
+    for source in list(_PLAYING):
+        source.close()
 
 
 def _pair(depths, colours, tol_ms, stats):
