@@ -154,6 +154,64 @@ def test_mirrored_femur_gives_left_frame(femur, frame):
         femur_anatomical_frame(femur, "up")
 
 
+def _rigid(seed):
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = np.random.default_rng(seed).uniform(-500.0, 500.0, 3)
+    return T
+
+
+def _angle_deg(Ra, Rb):
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+@needs_bones
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_frame_moves_with_the_mesh(femur, frame, seed):
+    T = _rigid(seed)
+    moved = femur_anatomical_frame(femur.transformed(T), "right")
+    for k in A.FEMUR_LANDMARKS:
+        assert np.linalg.norm(A._apply(T, frame.landmarks[k]) - moved.landmarks[k]) < 0.01, k
+    assert _angle_deg(T[:3, :3] @ frame.T_femur_anat[:3, :3], moved.T_femur_anat[:3, :3]) < 0.01
+    assert moved.length_mm == pytest.approx(frame.length_mm) and moved.head_radius_mm == pytest.approx(frame.head_radius_mm)
+    # the mirrored femur in another frame is still refused as a right one, accepted as a left one
+    left = mirror_mesh(femur).transformed(T)
+    with pytest.raises(MeshError, match="right femur"):
+        femur_anatomical_frame(left, "right")
+    assert femur_anatomical_frame(left, "left").side == "left"
+
+
+def test_axes_guess_finds_the_long_axis_and_the_head(femur, frame):
+    up, medial = A.femur_axes_guess(femur.vertices)
+    assert up @ frame.mechanical_axis > 0.98  # the shaft (anatomical) axis runs some 5-10 deg off the mechanical axis
+    assert medial @ -frame.transepicondylar_axis > 0.9  # the head sits medially (and a little anterior)
+
+
+BP3D = A.anatomy_dir() / "femurs" / "bp3d_taro_femur_r.stl"
+
+
+@pytest.mark.skipif(not BP3D.is_file(), reason="BodyParts3D femur not found")
+def test_bodyparts3d_femur_in_its_own_file_frame():
+    # +z proximal, +x towards the subject's left (medial for this right femur), +y posterior
+    m = load_mesh(BP3D, bone="femur")
+    ff = femur_anatomical_frame(m, "right")
+    R = ff.T_femur_anat[:3, :3]
+    assert R[2, 2] > 0.95  # z: proximal = +z file
+    assert R[0, 0] < -0.95  # x: subject's right = -x file
+    assert R[1, 1] < -0.95  # y: anterior = -y file
+    assert 400.0 <= ff.length_mm <= 480.0 and 18.0 <= ff.head_radius_mm <= 28.0
+    assert 70.0 <= ff.epicondylar_width_mm <= 90.0 and 50.0 <= ff.ap_depth_mm <= 80.0
+    lm = {k: (v - ff.distal_centre) @ R for k, v in ff.landmarks.items()}
+    assert lm["lateral_epicondyle"][0] > 30 and lm["medial_epicondyle"][0] < -30
+    assert lm["trochlea"][1] > 10 and abs(lm["trochlea"][0]) < 20
+    for k in ("posterior_medial_condyle", "posterior_lateral_condyle"):
+        assert lm[k][1] < -15
+    with pytest.raises(MeshError, match="right femur"):
+        femur_anatomical_frame(mirror_mesh(m), "right")
+
+
 # --- knee assembly --------------------------------------------------------------------------
 
 @needs_bones
