@@ -16,13 +16,13 @@ intrinsics (float32 in librealsense); ``index`` = the depth frame's frame number
 The file layout and what an exported recording holds: data_specs/recording.md.
 
 librealsense 2.59 facts the code is built on (tests/test_realsense_io.py checks them):
-- ``rs.recorder`` writes .db3 (ROS2 sqlite) only; every frame is committed as it is written,
-  so a recording cut by a crash plays back up to its last frame.
+- ``rs.recorder`` writes .db3 (ROS2 sqlite) only, on its own thread, committing each frame:
+  a recording cut by a crash plays back up to the last frame that thread wrote.
 - Playback starts reading when the first sensor starts and drops the frames of a sensor not
   yet started, so pipeline playback (``enable_device_from_file`` + ``rs.pipeline``) loses
-  first frames now and then (measured: 1 run in 15 gave one frameset of 12), and its framesets
-  also pair a new depth frame with the previous colour frame. ``pause()`` before the start
-  avoids the loss but ``resume()`` then blocks for 10 s in about one run in three. Playback
+  first frames now and then, and its framesets also pair a new depth frame with the previous
+  colour frame. ``pause()`` before the start avoids the loss but ``resume()`` then blocks for
+  10 s now and then (data_specs/recording.md has the counts). Playback
   here drives the recording's sensors directly: ``context.load_device``, real time off, the
   frame callback holds the first frame until both sensors are started, every frame goes into
   a bounded queue (the blocking put holds non-real-time playback back instead of dropping),
@@ -33,6 +33,9 @@ librealsense 2.59 facts the code is built on (tests/test_realsense_io.py checks 
 - ``rs.align`` is not the identity on a depth image already in the colour geometry (it moves
   some pixels at the edges of holes), so a recording whose depth stream has the colour
   intrinsics and identity extrinsics to colour (an export) passes depth through unchanged.
+- A playback device destroyed during interpreter finalisation calls back into Python from its
+  thread and aborts the process, so ``RecordingSource.close`` releases it (and an atexit hook
+  closes playbacks left open).
 """
 
 from __future__ import annotations
