@@ -120,3 +120,33 @@ def test_mreg_track_command_on_a_frames_folder(setup, tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert res["n_frames"] == 3 and res["accepted"] >= 2 and "errors" not in res  # no ground truth here
     assert (out / "config.json").is_file() and len((out / "poses.jsonl").read_text().splitlines()) == 3
+
+
+def test_tracks_a_librealsense_recording_of_twin_frames(setup, tmp_path):
+    """Twin frames written into a real librealsense recording (z16 depth), played back and tracked:
+    the poses stay within the static accuracy of the unquantised frames."""
+    from mreg.io.realsense import RecordingSource, export_recording
+
+    cfg, pipe, frames = setup
+    path = export_recording(frames[:4], tmp_path / "twin.db3", depth_unit_mm=0.1)
+    res = track(cfg, tmp_path / "run", pipeline=pipe, source=RecordingSource(path), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "poses.jsonl").read_text().splitlines()]
+    assert res["n_frames"] == 4 and all(r["accepted"] for r in rows), [r["flags"] for r in rows]
+    for r, f in zip(rows, frames):
+        e = pose_errors(np.asarray(r["T_cam_femur_estimated"]), f.truth.T_cam_femur, pipe.model.frame)
+        assert e["translation_mm"] < 2.0 and e["rotation_deg"] < 2.0
+
+
+def test_overlay_and_rerun_recording(setup, tmp_path):
+    from mreg.tracking.overlay import overlay_image
+
+    cfg, pipe, frames = setup
+    state, est = pipe.step(pipe.init_state(), frames[0])
+    img = overlay_image(frames[0], est, pipe.model)
+    assert img.shape == frames[0].rgb.shape and img.dtype == np.uint8
+    assert np.any(np.all(img == (40, 220, 60), -1))  # the registered model's outline is drawn
+    pytest.importorskip("rerun")
+    cfg2 = load_config("experiments/configs/track.py", ["pace=fast", "output.viewer=rerun", "output.overlay_every=2"])
+    track(cfg2, tmp_path, pipeline=pipe, source=_FailingSource(frames, 3), progress=False)
+    assert (tmp_path / "track.rrd").stat().st_size > 10_000
+    assert sorted(p.name for p in (tmp_path / "overlays").iterdir()) == ["000000.png", "000002.png"]

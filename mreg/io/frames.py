@@ -137,17 +137,29 @@ def sensor_frame_from_depth(rgb, depth, depth_unit_mm, K, timestamp_s, device_id
     The point map is the pinhole deprojection (``mreg.geometry.camera.deproject_depth``), as
     ``rs2_deproject_pixel_to_point`` gives it for the D415's undistorted streams.
     """
-    from mreg.geometry.camera import deproject_depth
-
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise FrameError(f"depth must be an (H, W) image, got shape {depth.shape}")
     z = depth.astype(np.float32) * np.float32(depth_unit_mm)
     valid = depth > 0
-    xyz = deproject_depth(z, np.asarray(K, np.float64)).astype(np.float32)
-    xyz[~valid] = 0.0
+    xyz = _rays(depth.shape, np.asarray(K, np.float64)) * z[..., None]  # 0 depth gives (0, 0, 0)
     return validate_sensor_frame(SensorFrame(np.asarray(rgb), xyz, valid, np.asarray(K, np.float64),
                                              float(timestamp_s), str(device_id), int(index), truth))
+
+
+_RAYS = {}
+
+
+def _rays(shape_hw, K):
+    """Cached float32 ray directions (H, W, 3) with unit z (``mreg.geometry.camera.ray_directions``)."""
+    from mreg.geometry.camera import ray_directions
+
+    key = (tuple(shape_hw), K.tobytes())
+    if key not in _RAYS:
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        _RAYS[key] = ray_directions(*shape_hw, K).astype(np.float32)
+    return _RAYS[key]
 
 
 def quantise_to_z16(frame_or_xyz, depth_unit_mm, valid=None):
