@@ -128,7 +128,7 @@ def test_tracks_a_librealsense_recording_of_twin_frames(setup, tmp_path):
     from mreg.io.realsense import RecordingSource, export_recording
 
     cfg, pipe, frames = setup
-    path = export_recording(frames[:4], tmp_path / "twin.db3", depth_unit_mm=0.1)
+    path = export_recording(frames[:4], tmp_path / "twin.db3", depth_unit_mm=0.1)["path"]
     res = track(cfg, tmp_path / "run", pipeline=pipe, source=RecordingSource(path), progress=False)
     rows = [json.loads(line) for line in (tmp_path / "run" / "poses.jsonl").read_text().splitlines()]
     assert res["n_frames"] == 4 and all(r["accepted"] for r in rows), [r["flags"] for r in rows]

@@ -50,6 +50,8 @@ def get_config():
     c.tracking.min_points = 150  # fewer segmented points: few_points, no registration
     c.tracking.local_restarts = 8  # starts about the prediction when the tracked registration is rejected
     c.tracking.local_restart_deg = 10.0
+    c.tracking.gate_growth_mm_s = 150.0  # the prediction gates (decision.max_pred_*) widen by these per second
+    c.tracking.gate_growth_deg_s = 60.0  # since the last accepted registration, beyond one frame
     c.tracking.max_coast_frames = 5  # rejected frames in a row before tracking is declared lost
     c.tracking.max_coast_s = 0.5
     c.tracking.extrapolate = True  # deliver the pose predicted to its delivery time (latency compensated)

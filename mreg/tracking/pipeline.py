@@ -141,15 +141,22 @@ class Pipeline:
                                  float(self.tcfg.min_prob))
         return np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(w, np.float32)
 
-    def _judge(self, result, points, weights, T_cam_femur_pred):
+    def _judge(self, result, points, weights, T_cam_femur_pred, gap_s):
         """The decision on a tracked registration: its fit against the depth noise expected at the points'
-        depths, and its consistency with the prediction."""
+        depths, and its consistency with the prediction, whose gates widen with the time ``gap_s``
+        since the last accepted registration (``tracking.gate_growth_*``: the motion model's error
+        grows with the horizon)."""
         from mreg.registration import decision as DEC
         from mreg.sim.camera import expected_depth_noise_mm
 
+        tc = self.tcfg
+        dcfg = decision_config(self.cfg.decision)
+        extra = max(float(gap_s) - 1.0 / 30.0, 0.0)
+        dcfg = dcfg._replace(max_pred_mm=dcfg.max_pred_mm + float(tc.gate_growth_mm_s) * extra,
+                             max_pred_deg=dcfg.max_pred_deg + float(tc.gate_growth_deg_s) * extra)
         noise = expected_depth_noise_mm(points[weights > 0, 2])
-        return DEC.decide(result, noise, decision_config(self.cfg.decision),
-                          T_predicted=se3_np.inverse(T_cam_femur_pred), centre_model=self.model.distal_centre)
+        return DEC.decide(result, noise, dcfg, T_predicted=se3_np.inverse(T_cam_femur_pred),
+                          centre_model=self.model.distal_centre)
 
     def _register_from(self, points, weights, T_cam_femur_start):
         cfg = icp_config(self.cfg.icp)
@@ -169,9 +176,15 @@ class Pipeline:
         return I.to_numpy(type(allr)(*[a[k] for a in allr]))
 
     def _acquire(self, points, weights):
+        """Registration from scratch: the set-up prior's hypotheses first (~0.1 s), and only when that is
+        refused the full initialisation with the FPFH + RANSAC hypotheses too (seconds)."""
         from mreg.registration import global_init as GI
 
-        return GI.global_register(self.model, points, weights, global_config(self.cfg))
+        full = global_config(self.cfg)
+        g = GI.global_register(self.model, points, weights, full._replace(fpfh_seeds=0))
+        if g.decision.accept or full.fpfh_seeds == 0:
+            return g
+        return GI.global_register(self.model, points, weights, full)
 
     def _expected_roi(self, T_cam_femur_pred, centre_femur, K, shape_hw):
         uv = project(se3_np.transform_points(T_cam_femur_pred, centre_femur)[None], K)[0]
@@ -206,7 +219,11 @@ class Pipeline:
         self._register_from(points, weights, T_cam_femur)
         if int(self.tcfg.local_restarts) > 0:
             self._local_restarts(points, weights, T_cam_femur)
-        self._acquire(points, weights)
+        from mreg.registration import global_init as GI
+
+        full = global_config(self.cfg)
+        for gcfg in {full._replace(fpfh_seeds=0), full}:  # both hypothesis counts of _acquire
+            GI.global_register(self.model, points, weights, gcfg)
 
     def step(self, state, frame):
         """One frame: (state, SensorFrame) -> (state, Estimate). See the module docstring."""
@@ -252,10 +269,11 @@ class Pipeline:
                 t0 = time.perf_counter()
                 if tracking:
                     result = self._register_from(points, weights, T_pred)
-                    decision = self._judge(result, points, weights, T_pred)
+                    gap = t - state.last_accept_s
+                    decision = self._judge(result, points, weights, T_pred, gap)
                     if not decision.accept and int(tc.local_restarts) > 0:
                         retry = self._local_restarts(points, weights, T_pred)
-                        d2 = self._judge(retry, points, weights, T_pred)
+                        d2 = self._judge(retry, points, weights, T_pred, gap)
                         if d2.accept:
                             result, decision = retry, d2
                             flags.append("restarted")
