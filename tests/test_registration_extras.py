@@ -137,7 +137,8 @@ def test_register_command(mesh, field, tmp_path, request):
 def test_register_through_the_cli_with_automatic_init(mesh, field, tmp_path, request, monkeypatch):
     from mreg import cli
 
-    # points in a frame roughly aligned with the model: the view mapped to the model, rotated 30 deg
+    # points in a frame roughly aligned with the model (the view mapped to the model, rotated 30 deg): the
+    # multi-start about the identity (the default, "global", expects camera-frame points)
     pts, T_cf = S.partial_view(mesh, n_points=800, noise_mm=0.3, seed=6)
     c = S.distal_centre(mesh.vertices)
     T_off = S.perturb(np.eye(4), np.radians(30), 10.0, c, np.random.default_rng(3))
@@ -149,7 +150,7 @@ def test_register_through_the_cli_with_automatic_init(mesh, field, tmp_path, req
     monkeypatch.setitem(cli.COMMANDS, "register", ("mreg.registration.register_cli:run", "register.py",
                                                    "register a point set to a mesh", register_cli.add_args))
     rc = cli.main(["register", "--model", mesh.source, "--points", str(tmp_path / "p.ply"), "--out", str(tmp_path / "o"),
-                   f"--config.field.cache_dir={request.config.cache.mkdir('mreg_fields')}"])
+                   f"--config.field.cache_dir={request.config.cache.mkdir('mreg_fields')}", "--config.init_method=multi_start"])
     assert rc == 0
     import json
 

@@ -1,4 +1,6 @@
-"""Config of ``mreg register``: closest-point field grid and ICP solver settings (mm, rad)."""
+"""Config of ``mreg register``: closest-point field grid, initialisation, ICP solver and decision settings (mm, rad).
+
+The values are the code's defaults (GlobalConfig, ICPConfig, DecisionConfig; tested equal)."""
 
 import ml_collections
 
@@ -7,16 +9,33 @@ def get_config():
     c = ml_collections.ConfigDict()
     c.field = ml_collections.ConfigDict(dict(
         voxel_mm=1.0,        # voxel edge of the closest-point field
-        region="distal",     # "distal" (the distal length_mm of the bone) or "full"
+        region="distal",     # "distal" (the distal length_mm along the mechanical axis) or "full"
         length_mm=120.0,
         margin_mm=15.0,
         cache_dir="",        # "" = $MREG_CACHE_DIR or ~/.cache/mreg
     ))
-    c.init_method = "multi_start"  # without --init: multi_start (about the identity) | fpfh
+    c.init_method = "global"  # without --init: global (camera-frame points, any frame) | multi_start (about the identity) | fpfh
+    c.global_init = ml_collections.ConfigDict(dict(
+        prior_tilt_deg=30.0,      # set-up prior: optical axis from -anterior tilted this much towards distal
+        cap_deg=60.0,             # view directions within this of it ...
+        n_directions=24,          # ... this many, each at n_rolls rolls over the full turn
+        n_rolls=12,
+        fpfh_seeds=1,             # FPFH + RANSAC hypotheses
+        fpfh_voxel_mm=4.0,
+        fpfh_max_iteration=20000,
+        coarse_points=256,        # stage 1: every hypothesis on this many points, wide gate
+        coarse_iterations=10,
+        coarse_max_distance_mm=20.0,
+        n_refine=8,               # stage 2: the best distinct few on more points
+        refine_points=1024,
+        refine_iterations=20,
+        trim_mm=5.0,              # residual cap of the ranking cost
+        seed=0,
+    ))
     c.icp = ml_collections.ConfigDict(dict(
         max_iterations=30,
-        step_tol_mm=1e-4,
-        step_tol_rad=1e-6,
+        step_tol_mm=1e-2,    # stop when the pending step is below both (ICPConfig's defaults)
+        step_tol_rad=1e-4,
         max_distance_mm=10.0,
         trim_keep=1.0,
         kernel="l2",         # l2 | huber | tukey | geman_mcclure
@@ -27,5 +46,16 @@ def get_config():
         min_fitness=0.0,
         max_condition=1e7,
         min_thickness_mm=0.3,
+    ))
+    c.decision = ml_collections.ConfigDict(dict(
+        min_points=150,
+        min_radius_mm=12.0,       # RMS distance of the points from their centroid
+        max_rms_ratio=1.6,        # residual RMS / the noise expected at the points (with the model error)
+        model_error_mm=0.3,
+        min_fitness=0.9,
+        max_condition=1e4,
+        min_cost_margin=1.15,     # runner-up cost / best cost of the global search
+        max_pred_mm=10.0,         # tracking: gates against a predicted pose
+        max_pred_deg=10.0,
     ))
     return c

@@ -50,8 +50,11 @@ def distal_mask(vertices, frame, length_mm):
 
 
 def load_bone_model(mesh_or_path, side="right", voxel_mm=1.0, length_mm=120.0, margin_mm=15.0, cache_dir=None,
-                    units="auto"):
+                    units="auto", region="distal"):
     """A BoneModel from a femur Mesh or mesh file (STL/PLY/OBJ).
+
+    region: "distal" (the field over the distal length_mm along the mechanical axis) or "full"
+    (the whole bone; distal_vertices are still the distal ones).
 
     Raises mreg.sim.anatomy.MeshError when the file is missing or unreadable, the size fits
     neither mm nor m for a femur, or the shape is not that of a femur of this side.
@@ -74,7 +77,7 @@ def load_bone_model(mesh_or_path, side="right", voxel_mm=1.0, length_mm=120.0, m
     except (ValueError, IndexError, np.linalg.LinAlgError) as e:  # e.g. a hull or fit on a shape unlike a femur
         raise anatomy.MeshError(f"{name}: not usable as a {side} femur model: its shape does not fit a femur "
                                 f"({type(e).__name__}: {e})") from None
-    field, path = F.cached_field(mesh, voxel_mm=voxel_mm, region="distal", length_mm=length_mm, margin_mm=margin_mm,
+    field, path = F.cached_field(mesh, voxel_mm=voxel_mm, region=region, length_mm=length_mm, margin_mm=margin_mm,
                                  cache_dir=cache_dir, axis=frame.mechanical_axis)
     keep = distal_mask(mesh.vertices, frame, length_mm)
     normals = vertex_normals(mesh.vertices, mesh.triangles)

@@ -7,16 +7,18 @@ A registration is accepted only when every test passes (each failed test adds a 
 | solver | no failure bit in ``ICPResult.status`` (too few points, degenerate, outside the field, few inliers) |
 | points | ``n_valid >= min_points`` |
 | extent | ``radius_mm >= min_radius_mm`` (RMS distance from the centroid: a small blob is refused) |
-| residual | ``rmse_mm <= max_rms_ratio * sqrt(s^2 + model_error_mm^2)``, ``s`` the RMS over the points of the depth noise expected at each point's depth |
+| residual | ``rmse_mm <= max_rms_ratio * sqrt(s^2 + model_error_mm^2)``, ``s`` the RMS over the points of the residual noise expected at each (``expected_residual_mm``) |
 | inliers | ``fitness >= min_fitness`` |
 | conditioning | ``condition <= max_condition`` (the scaled Gauss-Newton Hessian; a surface that lets the bone slide) |
 | ambiguity | when a runner-up cost is given: ``runner_up_cost_mm >= min_cost_margin * cost_mm`` (another, distant pose fits nearly as well) |
 | prediction | when ``T_predicted`` is given (tracking): the pose moves ``centre_model`` by at most ``max_pred_mm`` from where the prediction puts it, and the rotation between them is at most ``max_pred_deg`` |
 
-The expected depth noise comes from the D415 model (``mreg.sim.camera.expected_depth_noise_mm``,
-Intel's ``sigma_z = z^2 subpixel / (f_px baseline)`` and the depth unit's quantisation). The
-thresholds are calibrated on simulated good and bad registrations by
-``experiments/decision_calibration.py``.
+The expected residual noise of a point is its depth noise (the D415 model,
+``mreg.sim.camera.expected_depth_noise_mm``: Intel's ``sigma_z = z^2 subpixel / (f_px baseline)``
+and the depth unit's quantisation) times ``|d . n|``: a depth error ``e`` moves the point
+``p = z d`` (``d = p / z``, the ray with unit z) by ``e d``, whose component along the model's
+normal ``n`` (in the camera frame) is the point-to-plane residual. The thresholds are calibrated
+on simulated good and bad registrations by ``experiments/decision_calibration.py``.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from mreg.registration import field as F
 from mreg.registration import icp as I
 
 
@@ -62,6 +65,25 @@ class Decision(NamedTuple):
     def summary(self):
         """A JSON-ready dict."""
         return {k: (v if k == "reasons" else bool(v) if k == "accept" else float(v)) for k, v in self._asdict().items()}
+
+
+def expected_residual_mm(field, points_cam, T_model_points, depth_noise_mm=None):
+    """Point-to-plane residual noise (N,) mm expected of camera-frame points (N, 3) at a pose.
+
+    depth_noise_mm: scalar or (N,) depth RMS; default the D415's at each point's depth.
+    """
+    import jax.numpy as jnp
+
+    p = np.asarray(points_cam, np.float64)
+    T = np.asarray(T_model_points, np.float64)
+    if depth_noise_mm is None:
+        from mreg.sim.camera import expected_depth_noise_mm
+
+        depth_noise_mm = expected_depth_noise_mm(p[:, 2])
+    _, n, _ = F.lookup_nearest(field, jnp.asarray(p @ T[:3, :3].T + T[:3, 3], jnp.float32))
+    n_cam = np.asarray(n, np.float64) @ T[:3, :3]  # the model normals in the camera frame
+    d = p / np.where(np.abs(p[:, 2:3]) > 1e-9, p[:, 2:3], 1e-9)
+    return np.asarray(depth_noise_mm, np.float64) * np.abs(np.sum(d * n_cam, 1))
 
 
 def pose_gap(T_a, T_b, centre):

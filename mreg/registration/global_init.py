@@ -68,10 +68,12 @@ class GlobalResult(NamedTuple):
     T_femur_cam: np.ndarray     # (4, 4) float64, = T_model_points of the chosen hypothesis after refinement
     icp: I.ICPResult            # the final refinement (unbatched)
     decision: DEC.Decision      # accept / reject with reasons
-    cost_mm: float              # trimmed_rms_mm of the final pose
+    cost_mm: float              # trimmed_rms_mm of the final pose (all points)
     n_hypotheses: int
     method: str                 # "prior" | "fpfh": where the chosen hypothesis came from
-    runner_up_cost_mm: float    # best cost of a second-stage hypothesis more than 5 mm / 5 deg from the chosen one
+    runner_up_cost_mm: float    # second stage: best cost of a hypothesis more than 5 mm / 5 deg from the chosen one
+    candidates: np.ndarray      # (C, 4, 4) float64 the second stage's poses (distinct hypotheses), best first
+    candidate_costs: np.ndarray  # (C,) their costs
     seconds: float
 
 
@@ -204,11 +206,45 @@ def _far(Ta, Tb, centre, min_mm, min_deg):
     return ang > min_deg or np.linalg.norm(D[:3, :3] @ centre + D[:3, 3] - centre) > min_mm
 
 
-def global_register(model, points_cam, weights=None, cfg=GlobalConfig(), expected_noise_mm=None):
+def hypotheses(model, points, weights, cfg):
+    """Initial T_model_points (K, 4, 4) of the prior and of FPFH + RANSAC, and their sources (K,) str."""
+    T_prior = prior_hypotheses(model, points, weights, cfg)
+    T_fpfh = fpfh_hypotheses(model, points, cfg)
+    return np.concatenate([T_prior, T_fpfh]), np.array(["prior"] * len(T_prior) + ["fpfh"] * len(T_fpfh))
+
+
+def _stage(field, points, weights, T0, icp_cfg, trim_mm):
+    """Refine T0 (K, 4, 4) on the points with icp_cfg (fixed iteration count); (poses (K, 4, 4) float64, costs (K,))."""
+    res, cost = _refine_and_rank(field, jnp.asarray(points), jnp.asarray(weights), jnp.asarray(T0, jnp.float32),
+                                 icp_cfg._replace(fixed_iterations=True), trim_mm)
+    return np.asarray(res.pose, np.float64), np.asarray(cost, np.float64)
+
+
+def search(model, points, weights, cfg):
+    """The two ICP stages over all hypotheses of valid points (N, 3), weights (N,).
+
+    Returns (poses (C, 4, 4), costs (C,), sources (C,)): the second stage's distinct hypotheses,
+    lowest cost first, and the number of hypotheses.
+    """
+    T0, source = hypotheses(model, points, weights, cfg)
+    centre = model.distal_centre
+    pc, wc = subsample(points, weights, cfg.coarse_points, cfg.seed)
+    c1 = cfg.icp._replace(max_iterations=cfg.coarse_iterations, max_distance_mm=cfg.coarse_max_distance_mm)
+    P1, cost1 = _stage(model.field, pc, wc, T0, c1, cfg.trim_mm)
+    keep = _distinct_best(P1, cost1, cfg.n_refine, centre)
+    T1 = np.concatenate([P1[keep], np.tile(P1[keep[-1:]], (cfg.n_refine - len(keep), 1, 1))])  # a fixed batch size
+    pr, wr = subsample(points, weights, cfg.refine_points, cfg.seed + 1)
+    P2, cost2 = _stage(model.field, pr, wr, T1, cfg.icp._replace(max_iterations=cfg.refine_iterations), cfg.trim_mm)
+    order = np.argsort(cost2[:len(keep)])
+    return P2[order], cost2[order], source[np.asarray(keep)[order]], len(T0)
+
+
+def global_register(model, points_cam, weights=None, cfg=GlobalConfig(), depth_noise_mm=None):
     """Register camera-frame points (N, 3) float32 mm (weights (N,), default ones) to a BoneModel from scratch.
 
-    expected_noise_mm: the depth noise at the points (scalar or (N,)); default the D415's at
-    each point's depth (``mreg.sim.camera.expected_depth_noise_mm``). Returns a GlobalResult.
+    depth_noise_mm: the depth noise of the valid points (scalar or (N_valid,)); default the D415's
+    at each point's depth. The decision compares the residual with the noise this gives along
+    the model normals (``decision.expected_residual_mm``). Returns a GlobalResult.
     """
     t0 = time.perf_counter()
     p = np.asarray(points_cam, np.float32)
@@ -218,45 +254,15 @@ def global_register(model, points_cam, weights=None, cfg=GlobalConfig(), expecte
     ok = np.all(np.isfinite(p), 1) & np.isfinite(w) & (w > 0)
     if ok.sum() < cfg.icp.min_points:
         raise I.RegistrationError(f"{int(ok.sum())} valid points: too few to register")
-    field = model.field
-    centre = model.distal_centre
-
-    # hypotheses
-    pc, wc = subsample(p, w, cfg.coarse_points, cfg.seed)
-    T_prior = prior_hypotheses(model, p[ok], w[ok], cfg)
-    T_fpfh = fpfh_hypotheses(model, p[ok], cfg)
-    T0 = np.concatenate([T_prior, T_fpfh])
-    source = np.array(["prior"] * len(T_prior) + ["fpfh"] * len(T_fpfh))
-
-    # stage 1: every hypothesis, few points, wide gate
-    c1 = cfg.icp._replace(max_iterations=cfg.coarse_iterations, max_distance_mm=cfg.coarse_max_distance_mm,
-                          trim_keep=1.0, fixed_iterations=True)
-    r1, cost1 = _refine_and_rank(field, jnp.asarray(pc), jnp.asarray(wc), jnp.asarray(T0, jnp.float32), c1, cfg.trim_mm)
-    P1 = np.asarray(r1.pose, np.float64)
-    keep = _distinct_best(P1, np.asarray(cost1), cfg.n_refine, centre)
-
-    # stage 2: the best few, more points, the final gate
-    pr, wr = subsample(p, w, cfg.refine_points, cfg.seed + 1)
-    T1 = P1[keep]
-    T1 = np.concatenate([T1, np.tile(T1[-1:], (cfg.n_refine - len(T1), 1, 1))])  # fixed batch size
-    c2 = cfg.icp._replace(max_iterations=cfg.refine_iterations, fixed_iterations=True)
-    r2, cost2 = _refine_and_rank(field, jnp.asarray(pr), jnp.asarray(wr), jnp.asarray(T1, jnp.float32), c2, cfg.trim_mm)
-    cost2 = np.asarray(cost2, np.float64)[:len(keep)]
-    P2 = np.asarray(r2.pose, np.float64)[:len(keep)]
-    best = int(np.argmin(cost2))
-    others = [cost2[j] for j in range(len(keep)) if _far(P2[j], P2[best], centre, 5.0, 5.0)]
-
-    # final refinement on all the points, padded to a bucket
-    pp, wp = I.pad_points(p, np.where(ok, w, 0.0).astype(np.float32))
-    pp = np.where(np.isfinite(pp), pp, 0.0).astype(np.float32)
-    res = I.icp(field, jnp.asarray(pp), jnp.asarray(wp), jnp.asarray(P2[best], jnp.float32), cfg=cfg.icp)
-    cost = float(trimmed_rms_mm(field, jnp.asarray(pp), jnp.asarray(wp), res.pose[None], cfg.trim_mm)[0])
-    if expected_noise_mm is None:
-        from mreg.sim.camera import expected_depth_noise_mm
-
-        expected_noise_mm = expected_depth_noise_mm(p[ok, 2])
+    poses, costs, sources, n_hyp = search(model, p[ok], w[ok], cfg)
+    others = [c for T, c in zip(poses[1:], costs[1:]) if _far(T, poses[0], model.distal_centre, 5.0, 5.0)]
     runner_up = float(min(others)) if others else float("inf")
-    dec = DEC.decide(res, expected_noise_mm, cfg.decision, runner_up_cost_mm=runner_up, cost_mm=cost)
+
+    pp, wp = I.pad_points(p[ok], w[ok])  # a new point count reuses the compiled solver of its bucket
+    res = I.icp(model.field, jnp.asarray(pp), jnp.asarray(wp), jnp.asarray(poses[0], jnp.float32), cfg=cfg.icp)
+    cost = float(trimmed_rms_mm(model.field, jnp.asarray(pp), jnp.asarray(wp), res.pose[None], cfg.trim_mm)[0])
+    noise = DEC.expected_residual_mm(model.field, p[ok], np.asarray(res.pose, np.float64), depth_noise_mm)
+    dec = DEC.decide(res, noise, cfg.decision, runner_up_cost_mm=runner_up, cost_mm=float(costs[0]))
     return GlobalResult(T_femur_cam=np.asarray(res.pose, np.float64), icp=res, decision=dec, cost_mm=cost,
-                        n_hypotheses=len(T0), method=str(source[keep[best]]), runner_up_cost_mm=runner_up,
-                        seconds=time.perf_counter() - t0)
+                        n_hypotheses=n_hyp, method=str(sources[0]), runner_up_cost_mm=runner_up,
+                        candidates=poses, candidate_costs=costs, seconds=time.perf_counter() - t0)

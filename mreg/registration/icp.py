@@ -70,8 +70,8 @@ class ICPConfig(NamedTuple):
     """
 
     max_iterations: int = 30
-    step_tol_mm: float = 1e-3
-    step_tol_rad: float = 1e-5
+    step_tol_mm: float = 1e-2   # the nearest-voxel field's correspondence flips leave limit cycles of steps up
+    step_tol_rad: float = 1e-4  # to ~0.08 mm / 2e-4 rad; 99 % of good registrations meet these within 30 steps
     max_distance_mm: float = 10.0
     trim_keep: float = 1.0
     kernel: str = "l2"

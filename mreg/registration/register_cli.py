@@ -1,11 +1,16 @@
-"""``mreg register --model MESH --points PLY|NPZ [--init T]``: register a point set to a mesh.
+"""``mreg register --model MESH --points PLY|NPZ [--init T]``: register a point set to a femur mesh.
 
-Points: a PLY point cloud, or an NPZ with ``points`` (N, 3) mm and optionally ``weights`` (N,).
-Init: a 4x4 T_model_points as .npy, .txt (whitespace) or .json; without it, the automatic
-initialisation of the config's ``init_method``: "multi_start" (rotations up to 45 deg about the
-identity, i.e. the points' frame roughly aligned with the model; the points' centroid put on
-the distal model centroid) or "fpfh" (Open3D FPFH + RANSAC, any orientation). Prints and returns the
-pose with its fit figures and status messages.
+Model: a femur mesh in its own file frame (any orientation; m or mm), made into a
+``bone_model.BoneModel`` (anatomical frame, closest-point field over the distal region along the
+mechanical axis). Points: a PLY point cloud, or an NPZ with ``points`` (N, 3) mm and optionally
+``weights`` (N,). Init: a 4x4 T_model_points as .npy, .txt (whitespace) or .json; without it, the
+config's ``init_method``: "global" (``global_init.global_register``: camera-frame points of the
+exposed distal femur, any camera frame), "multi_start" (rotations up to 45 deg about the
+identity: the points' frame roughly aligned with the model) or "fpfh" (Open3D FPFH + RANSAC).
+Every result is judged by ``decision.decide`` (residual against the D415 noise expected at the
+points, inliers, conditioning, extent; for "global" also ambiguity): ``ok`` in results.json is
+true only when the solver flags no failure and the decision accepts, ``accepted`` and ``reasons``
+say why. Prints and returns the pose with its fit figures, status messages and the decision.
 """
 
 from __future__ import annotations
@@ -78,51 +83,76 @@ def icp_config(cfg):
     return I.ICPConfig(**{k: cfg.icp[k] for k in cfg.icp.keys()}) if cfg is not None and "icp" in cfg else I.ICPConfig()
 
 
+def global_config(cfg):
+    """GlobalConfig from the config's ``global_init``, ``decision`` and ``icp`` blocks (keys as the fields)."""
+    from mreg.registration import decision as DEC
+    from mreg.registration import global_init as G
+
+    g = G.GlobalConfig(**{k: cfg.global_init[k] for k in cfg.global_init.keys()}) if "global_init" in cfg else G.GlobalConfig()
+    d = DEC.DecisionConfig(**{k: cfg.decision[k] for k in cfg.decision.keys()}) if "decision" in cfg else DEC.DecisionConfig()
+    return g._replace(icp=icp_config(cfg), decision=d)
+
+
 def run(cfg, out_dir, args):
     """Register ``args.points`` to ``args.model``; returns the results dict (the CLI writes it)."""
     import jax.numpy as jnp
 
     from mreg.cli import UserError
-    from mreg.registration import field as F
+    from mreg.registration import bone_model as B
+    from mreg.registration import decision as DEC
+    from mreg.registration import global_init as G
     from mreg.registration import icp as I
     from mreg.registration import init as INIT
-    from mreg.registration import synthetic as S
-    from mreg.sim.anatomy import MeshError, load_mesh
+    from mreg.sim.anatomy import MeshError
 
     try:
-        mesh = load_mesh(args.model)
         pts, w = load_points(args.points)
         T_init = load_init(args.init) if args.init else None
-        icfg = icp_config(cfg)
+        gcfg = global_config(cfg)
+        fcfg = cfg.field
+        model = B.load_bone_model(args.model, voxel_mm=fcfg.voxel_mm, length_mm=fcfg.length_mm, margin_mm=fcfg.margin_mm,
+                                  cache_dir=fcfg.cache_dir or None, region=fcfg.region)
     except (MeshError, RegisterInputError, TypeError) as e:
         raise UserError(str(e)) from e
-    fcfg = cfg.field if cfg is not None and "field" in cfg else {}
-    field, fpath = F.cached_field(mesh, voxel_mm=fcfg.get("voxel_mm", 1.0), region=fcfg.get("region", "distal"),
-                                  length_mm=fcfg.get("length_mm", 120.0), margin_mm=fcfg.get("margin_mm", 15.0),
-                                  cache_dir=fcfg.get("cache_dir") or None)
-    init_method = cfg.get("init_method", "multi_start") if cfg is not None else "multi_start"
-    if T_init is not None:
-        res = I.icp(field, jnp.asarray(pts), jnp.asarray(w), jnp.asarray(T_init, jnp.float32), cfg=icfg)
-        how = "from --init"
-    elif init_method == "fpfh":
-        v = mesh.vertices
-        T_g, _ = INIT.fpfh_ransac(pts[w > 0], v[v[:, 2] <= v[:, 2].min() + fcfg.get("length_mm", 120.0)])
-        res = I.icp(field, jnp.asarray(pts), jnp.asarray(w), jnp.asarray(T_g, jnp.float32), cfg=icfg)
-        how = "Open3D FPFH + RANSAC, then ICP"
-    elif init_method == "multi_start":
-        # rotations about the identity (points' frame roughly aligned with the model), the points'
-        # centroid placed on the centroid of the distal model
-        ms = INIT.multi_start(field, jnp.asarray(pts), jnp.asarray(w), cfg=icfg,
-                              model_centre=S.distal_centre(mesh.vertices))
-        res, how = ms.best, f"multi-start ({int(ms.scores.shape[0])} starts, best #{int(ms.index)})"
+    icfg = gcfg.icp
+    init_method = cfg.init_method
+    extra = {}
+    if T_init is None and init_method == "global":
+        try:
+            g = G.global_register(model, pts, w, gcfg)
+        except I.RegistrationError as e:
+            raise UserError(f"registration impossible: {e}") from e
+        res, dec = g.icp, g.decision
+        how = f"global ({g.n_hypotheses} hypotheses, best from {g.method}, {g.seconds:.2f} s)"
+        extra = dict(cost_mm=g.cost_mm, runner_up_cost_mm=g.runner_up_cost_mm)
     else:
-        raise UserError(f"init_method must be 'multi_start' or 'fpfh', got {init_method!r}")
+        pp, wp = I.pad_points(pts, w)  # one compiled solver per size bucket
+        P, W = jnp.asarray(pp), jnp.asarray(wp)
+        if T_init is not None:
+            res, how = I.icp(model.field, P, W, jnp.asarray(T_init, jnp.float32), cfg=icfg), "from --init"
+        elif init_method == "fpfh":
+            T_g, _ = INIT.fpfh_ransac(pts[w > 0], model.distal_vertices)
+            res = I.icp(model.field, P, W, jnp.asarray(T_g, jnp.float32), cfg=icfg)
+            how = "Open3D FPFH + RANSAC, then ICP"
+        elif init_method == "multi_start":
+            # rotations about the identity (points' frame roughly aligned with the model), the points'
+            # centroid placed on the distal centre of the model
+            ms = INIT.multi_start(model.field, P, W, cfg=icfg, model_centre=model.distal_centre)
+            res, how = ms.best, f"multi-start ({int(ms.scores.shape[0])} starts, best #{int(ms.index)})"
+        else:
+            raise UserError(f"init_method must be 'global', 'multi_start' or 'fpfh', got {init_method!r}")
+        valid = w > 0
+        noise = DEC.expected_residual_mm(model.field, pts[valid], np.asarray(res.pose, np.float64))
+        dec = DEC.decide(res, noise, gcfg.decision)
     out = I.summary(res, icfg)
-    out.update(initialisation=how, model=str(args.model), points=str(args.points), n_points=int(len(pts)),
-               field_path=str(fpath))
+    solver_ok = out["ok"]
+    out.update(ok=bool(solver_ok and dec.accept), solver_ok=solver_ok, accepted=bool(dec.accept), reasons=list(dec.reasons),
+               decision=dec.summary(), initialisation=how, model=str(args.model), points=str(args.points),
+               n_points=int(len(pts)), field_path=model.field_path, **extra)
     np.savetxt(Path(out_dir) / "T_model_points.txt", np.asarray(out["T_model_points"]))
     print("T_model_points =\n" + np.array2string(np.asarray(out["T_model_points"]), precision=4, suppress_small=True))
-    print(f"fitness {out['fitness']:.3f}  rmse {out['rmse_mm']:.3f} mm  inliers {out['n_inliers']}/{out['n_valid']}  "
-          f"iterations {out['iterations']}  converged {out['converged']}  "
-          + ("OK" if out["ok"] else "FAILED: " + "; ".join(out["messages"])))
+    print(f"fitness {out['fitness']:.3f}  rmse {out['rmse_mm']:.3f} mm (limit {dec.rms_limit_mm:.3f})  "
+          f"inliers {out['n_inliers']}/{out['n_valid']}  iterations {out['iterations']}  converged {out['converged']}  "
+          f"initialisation: {how}")
+    print("ACCEPTED" if out["ok"] else "NOT ACCEPTED: " + "; ".join(dec.reasons or out["messages"]))
     return out

@@ -16,9 +16,16 @@ D415_640x360 = camera.intrinsics_matrix(460.0, 460.0, 319.5, 179.5)
 
 
 def distal_centre(vertices, length_mm=60.0, axis=2):
-    """Centroid (3,) of the vertices within length_mm of the distal (lowest along axis) end."""
+    """Centroid (3,) of the vertices within length_mm of the distal end (lowest along axis: a file
+    axis index or a proximal direction, e.g. the mechanical axis)."""
     v = np.asarray(vertices)
-    return v[v[:, axis] <= v[:, axis].min() + length_mm].mean(0)
+    h = v @ _axis(axis)
+    return v[h <= h.min() + length_mm].mean(0)
+
+
+def _axis(axis):
+    a = np.eye(3)[int(axis)] if np.ndim(axis) == 0 else np.asarray(axis, np.float64)
+    return a / np.linalg.norm(a)
 
 
 def look_at(eye, target, up):
@@ -43,12 +50,35 @@ def anterior_inferior_camera(vertices, distance_mm=350.0, elevation_deg=35.0, az
     return look_at(c + distance_mm * d, c, up=np.array([0.0, 0.0, 1.0]))
 
 
+def setup_camera(frame, rng, distance_mm=(300.0, 700.0), cone_deg=35.0, flexion_deg=(30.0, 90.0),
+                 roll_deg=(-30.0, 30.0), flip_prob=0.5, aim_jitter_mm=10.0):
+    """T_femur_cam (4, 4) of a camera placed as in the twin's set-up, in the mesh's coordinates.
+
+    frame: the femur's FemurFrame. The camera looks at the distal centre (+ a jitter in a ball of
+    aim_jitter_mm) from distance_mm (uniform), from a direction uniform on the cap of cone_deg
+    about the leg's 'up' (anterior tilted distally by half a flexion uniform in flexion_deg, as
+    ``mreg.sim.scene.leg_axes`` gives it), image up along the femur's long axis rolled by roll_deg
+    (uniform), turned upside down with probability flip_prob.
+    """
+    from mreg.sim import motion
+
+    R = frame.T_femur_anat[:3, :3]
+    half = np.radians(rng.uniform(*flexion_deg)) / 2.0
+    up = R @ np.array([0.0, np.cos(half), -np.sin(half)])
+    d = motion.sample_cap(up, np.radians(cone_deg), rng)
+    aim = frame.distal_centre + motion.sample_cap(rng.standard_normal(3), np.pi, rng) * aim_jitter_mm * rng.uniform() ** (1 / 3)
+    roll = np.radians(rng.uniform(*roll_deg)) + (np.pi if rng.uniform() < flip_prob else 0.0)
+    return motion.look_at(aim + rng.uniform(*distance_mm) * d, aim, frame.mechanical_axis, roll)
+
+
 def partial_view(mesh, T_femur_cam=None, n_points=3000, noise_mm=0.0, distal_mm=100.0, K=D415_640x360,
-                 size=(360, 640), seed=0):
+                 size=(360, 640), seed=0, axis=2):
     """Ray-cast a partial view of the mesh; returns (points_cam (n, 3) float64, T_cam_femur (4, 4)).
 
-    Keeps hits within distal_mm of the distal end, draws n_points of them at random
-    (all if fewer) and adds Gaussian noise of noise_mm RMS along the viewing rays (depth).
+    Keeps hits within distal_mm of the distal end (lowest along axis: a file axis index or the
+    proximal direction, e.g. the mechanical axis), draws n_points of them at random (all if
+    fewer) and adds Gaussian noise along the viewing rays (depth): noise_mm RMS, or a callable
+    of the depth (mm) giving the RMS per point (e.g. ``mreg.sim.camera.expected_depth_noise_mm``).
     """
     import open3d as o3d
 
@@ -65,12 +95,14 @@ def partial_view(mesh, T_femur_cam=None, n_points=3000, noise_mm=0.0, distal_mm=
     t = scene.cast_rays(rays)["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t)
     p_fem = o_fem + t[:, None] * d_fem
-    zmin = np.asarray(mesh.vertices)[:, 2].min()
-    keep = np.flatnonzero(hit & (p_fem[:, 2] <= zmin + distal_mm))
+    a = _axis(axis)
+    h = np.where(hit, np.where(hit[:, None], p_fem, 0.0) @ a, np.inf)
+    keep = np.flatnonzero(h <= (np.asarray(mesh.vertices) @ a).min() + distal_mm)
     rng = np.random.default_rng(seed)
     if len(keep) > n_points:
         keep = np.sort(rng.choice(keep, n_points, replace=False))  # raster order, as from a depth image
-    z = t[keep] + noise_mm * rng.standard_normal(len(keep))
+    sigma = noise_mm(t[keep]) if callable(noise_mm) else noise_mm  # t is the depth: the rays have unit z
+    z = t[keep] + sigma * rng.standard_normal(len(keep))
     pts = z[:, None] * d_cam[keep]
     return pts, np.asarray(se3.inverse(T_femur_cam), np.float64)
 
