@@ -75,9 +75,11 @@ def test_recovers_known_pose_from_noiseless_view_with_field(field, view, mesh):
         assert bool(r.converged) and int(r.status) == I.OK and float(r.fitness) == 1.0
         assert float(r.rmse_mm) < 0.05
     # a final refinement with exact closest points on the triangles (host callback) removes the
-    # remaining nearest-voxel error almost entirely
+    # remaining nearest-voxel error almost entirely (exact correspondences have no limit cycles, so the
+    # tolerances can be far below the defaults, which are set for the nearest-voxel field)
     corr = C.mesh_exact_correspond(mesh.vertices, mesh.triangles)
-    ref = I.icp(None, P, None, r.pose, cfg=I.ICPConfig(max_iterations=5), correspond=corr)
+    ref = I.icp(None, P, None, r.pose, cfg=I.ICPConfig(max_iterations=5, step_tol_mm=1e-4, step_tol_rad=1e-6),
+                correspond=corr)
     dmm, ddeg = S.pose_error(np.asarray(ref.pose), T_true, c)
     assert dmm < 1e-3 and ddeg < 1e-3, (dmm, ddeg)
 
