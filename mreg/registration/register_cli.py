@@ -103,6 +103,7 @@ def run(cfg, out_dir, args):
     from mreg.registration import global_init as G
     from mreg.registration import icp as I
     from mreg.registration import init as INIT
+    from mreg.registration import synthetic as S
     from mreg.sim.anatomy import MeshError
 
     try:
@@ -136,8 +137,9 @@ def run(cfg, out_dir, args):
             how = "Open3D FPFH + RANSAC, then ICP"
         elif init_method == "multi_start":
             # rotations about the identity (points' frame roughly aligned with the model), the points'
-            # centroid placed on the distal centre of the model
-            ms = INIT.multi_start(model.field, P, W, cfg=icfg, model_centre=model.distal_centre)
+            # centroid placed on the centroid of the distal 60 mm of the model
+            ms = INIT.multi_start(model.field, P, W, cfg=icfg,
+                                  model_centre=S.distal_centre(model.mesh.vertices, axis=model.frame.mechanical_axis))
             res, how = ms.best, f"multi-start ({int(ms.scores.shape[0])} starts, best #{int(ms.index)})"
         else:
             raise UserError(f"init_method must be 'global', 'multi_start' or 'fpfh', got {init_method!r}")
