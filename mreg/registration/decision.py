@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import jax
 import numpy as np
 
 from mreg.registration import field as F
@@ -67,21 +68,26 @@ class Decision(NamedTuple):
         return {k: (v if k == "reasons" else bool(v) if k == "accept" else float(v)) for k, v in self._asdict().items()}
 
 
+@jax.jit
+def _model_normals(field, points_model):
+    return F.lookup_nearest(field, points_model)[1]
+
+
 def expected_residual_mm(field, points_cam, T_model_points, depth_noise_mm=None):
     """Point-to-plane residual noise (N,) mm expected of camera-frame points (N, 3) at a pose.
 
     depth_noise_mm: scalar or (N,) depth RMS; default the D415's at each point's depth.
     """
-    import jax.numpy as jnp
-
     p = np.asarray(points_cam, np.float64)
     T = np.asarray(T_model_points, np.float64)
     if depth_noise_mm is None:
         from mreg.sim.camera import expected_depth_noise_mm
 
         depth_noise_mm = expected_depth_noise_mm(p[:, 2])
-    _, n, _ = F.lookup_nearest(field, jnp.asarray(p @ T[:3, :3].T + T[:3, 3], jnp.float32))
-    n_cam = np.asarray(n, np.float64) @ T[:3, :3]  # the model normals in the camera frame
+    # one jitted lookup per point-count bucket (an eager lookup compiles each op for every new count)
+    x, _ = I.pad_points((p @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+    n = np.asarray(_model_normals(field, x))[:len(p)]
+    n_cam = n.astype(np.float64) @ T[:3, :3]  # the model normals in the camera frame
     d = p / np.where(np.abs(p[:, 2:3]) > 1e-9, p[:, 2:3], 1e-9)
     return np.asarray(depth_noise_mm, np.float64) * np.abs(np.sum(d * n_cam, 1))
 

@@ -258,7 +258,9 @@ def global_register(model, points_cam, weights=None, cfg=GlobalConfig(), depth_n
     others = [c for T, c in zip(poses[1:], costs[1:]) if _far(T, poses[0], model.distal_centre, 5.0, 5.0)]
     runner_up = float(min(others)) if others else float("inf")
 
-    pp, wp = I.pad_points(p[ok], w[ok])  # a new point count reuses the compiled solver of its bucket
+    # padded to the bucket of the input's length: a new count of valid points among a fixed number of
+    # inputs (the tracker's crop) reuses one compiled solver, and any input length reuses its bucket's
+    pp, wp = I.pad_points(p[ok], w[ok], buckets=(I.bucket_size(len(p)),))
     res = I.icp(model.field, jnp.asarray(pp), jnp.asarray(wp), jnp.asarray(poses[0], jnp.float32), cfg=cfg.icp)
     cost = float(trimmed_rms_mm(model.field, jnp.asarray(pp), jnp.asarray(wp), res.pose[None], cfg.trim_mm)[0])
     noise = DEC.expected_residual_mm(model.field, p[ok], np.asarray(res.pose, np.float64), depth_noise_mm)

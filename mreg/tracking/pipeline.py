@@ -142,19 +142,18 @@ class Pipeline:
         return np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(w, np.float32)
 
     def _judge(self, result, points, weights, T_cam_femur_pred, gap_s):
-        """The decision on a tracked registration: its fit against the depth noise expected at the points'
-        depths, and its consistency with the prediction, whose gates widen with the time ``gap_s``
+        """The decision on a tracked registration: its fit against the residual noise the D415 is expected to
+        leave at the points (``decision.expected_residual_mm``, as for the global initialisation), and its consistency with the prediction, whose gates widen with the time ``gap_s``
         since the last accepted registration (``tracking.gate_growth_*``: the motion model's error
         grows with the horizon)."""
         from mreg.registration import decision as DEC
-        from mreg.sim.camera import expected_depth_noise_mm
 
         tc = self.tcfg
         dcfg = decision_config(self.cfg.decision)
         extra = max(float(gap_s) - 1.0 / 30.0, 0.0)
         dcfg = dcfg._replace(max_pred_mm=dcfg.max_pred_mm + float(tc.gate_growth_mm_s) * extra,
                              max_pred_deg=dcfg.max_pred_deg + float(tc.gate_growth_deg_s) * extra)
-        noise = expected_depth_noise_mm(points[weights > 0, 2])
+        noise = DEC.expected_residual_mm(self.model.field, points[weights > 0], result.pose)
         return DEC.decide(result, noise, dcfg, T_predicted=se3_np.inverse(T_cam_femur_pred),
                           centre_model=self.model.distal_centre)
 
@@ -221,9 +220,13 @@ class Pipeline:
             self._local_restarts(points, weights, T_cam_femur)
         from mreg.registration import global_init as GI
 
+        from mreg.registration import decision as DEC
+
         full = global_config(self.cfg)
         for gcfg in {full._replace(fpfh_seeds=0), full}:  # both hypothesis counts of _acquire
             GI.global_register(self.model, points, weights, gcfg)
+        for b in (b for b in I.POINT_BUCKETS if b <= n):  # the decision's lookups, one per point-count bucket
+            DEC.expected_residual_mm(self.model.field, points[:b], np.linalg.inv(T_cam_femur))
 
     def step(self, state, frame):
         """One frame: (state, SensorFrame) -> (state, Estimate). See the module docstring."""
