@@ -13,8 +13,7 @@ Registrations (``experiments/configs/decision_calibration.py``):
   centre and moved 0-10 mm, judged as it is (ICP with no iterations);
 - ``ground_truth``: the true pose, judged as it is;
 - ``wrong_bone``: twin frames registered from scratch to another person's femur (all wrong);
-- ``blob``: compact and flat point sets (40 points 2 mm across, 300 points 10 mm across, a
-  plane patch) registered from scratch (all wrong).
+- ``blob``: compact, flat and spherical point sets (``blobs``) registered from scratch (all wrong).
 
 A registration is good when the pose is within success_mm (at the distal centre) and
 success_deg of the truth. Each is judged by ``decision.decide`` with the config's thresholds;
@@ -80,17 +79,21 @@ def synthetic_frames(cfg, model, rng, n):
 
 
 def blobs(rng, n):
-    """Point sets that are no femur view: tiny and compact blobs, flat patches (camera frame, ~500 mm away)."""
+    """Point sets that are no femur view (camera frame, ~500 mm away): 40 points 2 mm across, 300 points
+    10 mm across, plane patches 30 and 60 mm across (0.3 mm noise), a spherical cap 60 mm across."""
     for k in range(n):
         c = np.array([0.0, 0.0, 500.0]) + rng.uniform(-50, 50, 3)
-        kind = k % 3
+        kind = k % 5
         if kind == 0:
             p = c + rng.uniform(-1.0, 1.0, (40, 3))
         elif kind == 1:
             p = c + rng.uniform(-5.0, 5.0, (300, 3))
-        else:
-            uv = rng.uniform(-15.0, 15.0, (800, 2))
+        elif kind in (2, 3):
+            uv = rng.uniform(-15.0, 15.0, (800, 2)) * (1 if kind == 2 else 2)
             p = c + np.stack([uv[:, 0], uv[:, 1], 0.3 * rng.standard_normal(800)], 1)
+        else:
+            uv = rng.uniform(-30.0, 30.0, (1500, 2))
+            p = c + np.stack([uv[:, 0], uv[:, 1], -np.sqrt(50.0 ** 2 - np.sum(uv ** 2, 1))], 1)
         yield p.astype(np.float32)
 
 
@@ -278,12 +281,16 @@ def by_kind(rows, dcfg):
 
 
 def sweep(rows, dcfg, name, values):
+    """Accept rates of good poses, of wrong poses (other than wrong_bone) and of wrong_bone registrations
+    as one threshold runs through values, the others as configured."""
     good = np.array([r["good"] for r in rows], bool)
+    wb = np.array([r["kind"] == "wrong_bone" for r in rows], bool)
     out = []
     for v in values:
         acc = _accepts(rows, dcfg._replace(**{name: float(v)}))
-        out.append(dict(value=float(v), good_accept_rate=float(acc[good].mean()), bad_accept_rate=float(acc[~good].mean()),
-                        bad_accepted=int((acc & ~good).sum())))
+        out.append(dict(value=float(v), good_accept_rate=float(acc[good].mean()),
+                        bad_accept_rate=float(acc[~good & ~wb].mean()), bad_accepted=int((acc & ~good & ~wb).sum()),
+                        wrong_bone_accept_rate=float(acc[wb].mean()) if wb.any() else float("nan")))
     return out
 
 
@@ -307,19 +314,25 @@ def plot(path, results, rows, dcfg):
     fig, ax = plt.subplots(1, 2, figsize=(12, 5))
     for name, style in (("max_rms_ratio", "o-"), ("min_fitness", "s-")):
         sw = results["sweeps"][name]
-        ax[0].plot([s["bad_accept_rate"] for s in sw], [s["good_accept_rate"] for s in sw], style, ms=3, label=f"sweep {name}")
+        good = [s["good_accept_rate"] for s in sw]
+        line, = ax[0].plot([s["bad_accept_rate"] for s in sw], good, style, ms=3, label=f"{name}: wrong poses")
+        ax[0].plot([s["wrong_bone_accept_rate"] for s in sw], good, style, ms=2, mfc="none", alpha=0.5,
+                   color=line.get_color(), label=f"{name}: wrong bone")
         cur = min(sw, key=lambda s: abs(s["value"] - getattr(dcfg, name)))
         ax[0].plot(cur["bad_accept_rate"], cur["good_accept_rate"], "k*", ms=12)
-    ax[0].set_xlabel("wrong poses accepted (fraction)")
+    ax[0].set_xlabel("accepted (fraction of the wrong poses / of the wrong-bone registrations)")
     ax[0].set_ylabel("good poses accepted (fraction)")
     ax[0].set_xscale("symlog", linthresh=1e-3)
     ax[0].set_title("one threshold swept, the others fixed (star: configured)")
-    ax[0].legend()
+    ax[0].legend(fontsize=8)
     ax[0].grid(alpha=0.3)
-    for good, colour in ((True, "tab:green"), (False, "tab:red")):
-        sel = [r for r in rows if r["good"] == good and "refused_before" not in r]
+    classes = (("good", "tab:green", lambda r: r["good"]),
+               ("wrong pose", "tab:red", lambda r: not r["good"] and r["kind"] != "wrong_bone"),
+               ("wrong bone", "tab:orange", lambda r: r["kind"] == "wrong_bone"))
+    for label, colour, pick in classes:
+        sel = [r for r in rows if pick(r) and "refused_before" not in r]
         ax[1].scatter([r["noise_mm"] for r in sel], [min(r["rmse_mm"], 10.0) for r in sel], s=6, c=colour, alpha=0.5,
-                      label=("good" if good else "wrong") + f" ({len(sel)})")
+                      label=f"{label} ({len(sel)})")
     xs = np.linspace(0.0, 2.0, 50)
     ax[1].plot(xs, dcfg.max_rms_ratio * np.hypot(xs, dcfg.model_error_mm), "k-", label="residual limit")
     ax[1].set_xlabel("expected residual noise at the points (RMS, mm)")

@@ -80,7 +80,7 @@ def test_blob_and_plane_refused(model):
     plane = np.concatenate([uv, np.full((800, 1), 500.0)], 1).astype(np.float32)
     T[:3, 3] = model.distal_centre - plane.mean(0)
     d = DEC.decide(judge(model, plane, T, iterations=30), 0.8)
-    assert not d.accept
+    assert not d.accept and any("flat" in r for r in d.reasons)
 
 
 def test_prediction_gates(model, view):

@@ -32,7 +32,7 @@ def get_config():
     c.file_frames = 2                 # the model in its file frame and in random rigid frames
     c.perturb_deg = (6.0, 20.0)       # perturbed true poses, judged without refinement
     c.perturb_mm = (0.0, 10.0)
-    c.blobs = 10                      # compact / flat point sets registered from scratch
+    c.blobs = 15                      # compact / flat / spherical point sets registered from scratch
     c.success_mm = 5.0                # a pose within both is good
     c.success_deg = 5.0
     c.field_cache_dir = ""            # "" = $MREG_CACHE_DIR or ~/.cache/mreg

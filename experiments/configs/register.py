@@ -49,12 +49,13 @@ def get_config():
     ))
     c.decision = ml_collections.ConfigDict(dict(
         min_points=150,
-        min_radius_mm=12.0,       # RMS distance of the points from their centroid
-        max_rms_ratio=1.6,        # residual RMS / the noise expected at the points (with the model error)
+        min_radius_mm=15.0,       # RMS distance of the points from their centroid
+        min_thickness_mm=1.0,     # their smallest standard deviation
+        max_rms_ratio=1.4,        # residual RMS / the noise expected at the points (with the model error)
         model_error_mm=0.3,
-        min_fitness=0.9,
-        max_condition=1e4,
-        min_cost_margin=1.15,     # runner-up cost / best cost of the global search
+        min_fitness=0.95,
+        max_condition=150.0,
+        min_cost_margin=1.2,      # runner-up cost / best cost of the global search
         max_pred_mm=10.0,         # tracking: gates against a predicted pose
         max_pred_deg=10.0,
     ))

@@ -7,6 +7,7 @@ A registration is accepted only when every test passes (each failed test adds a 
 | solver | no failure bit in ``ICPResult.status`` (too few points, degenerate, outside the field, few inliers) |
 | points | ``n_valid >= min_points`` |
 | extent | ``radius_mm >= min_radius_mm`` (RMS distance from the centroid: a small blob is refused) |
+| flatness | ``thickness_mm >= min_thickness_mm`` (the points' smallest standard deviation: a flat patch is refused) |
 | residual | ``rmse_mm <= max_rms_ratio * sqrt(s^2 + model_error_mm^2)``, ``s`` the RMS over the points of the residual noise expected at each (``expected_residual_mm``) |
 | inliers | ``fitness >= min_fitness`` |
 | conditioning | ``condition <= max_condition`` (the scaled Gauss-Newton Hessian; a surface that lets the bone slide) |
@@ -33,15 +34,17 @@ from mreg.registration import icp as I
 
 
 class DecisionConfig(NamedTuple):
-    """Thresholds of decide() (static, hashable)."""
+    """Thresholds of decide() (static, hashable); the residual, inlier, conditioning and ambiguity
+    thresholds as calibrated by experiments/decision_calibration.py (data_specs/registration.md)."""
 
     min_points: int = 150
-    min_radius_mm: float = 12.0
-    max_rms_ratio: float = 1.6
+    min_radius_mm: float = 15.0
+    min_thickness_mm: float = 1.0
+    max_rms_ratio: float = 1.4
     model_error_mm: float = 0.3
-    min_fitness: float = 0.9
-    max_condition: float = 1e4
-    min_cost_margin: float = 1.15
+    min_fitness: float = 0.95
+    max_condition: float = 150.0
+    min_cost_margin: float = 1.2
     max_pred_mm: float = 10.0
     max_pred_deg: float = 10.0
 
@@ -58,6 +61,7 @@ class Decision(NamedTuple):
     condition: float
     n_valid: int
     radius_mm: float
+    thickness_mm: float
     cost_mm: float
     runner_up_cost_mm: float
     pred_mm: float
@@ -123,6 +127,9 @@ def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None
         reasons.append(f"too few points: {n_valid} < {cfg.min_points}")
     if not radius >= cfg.min_radius_mm:
         reasons.append(f"points too compact: RMS radius {radius:.1f} mm < {cfg.min_radius_mm:g} mm")
+    thickness = float(r.thickness_mm)
+    if not thickness >= cfg.min_thickness_mm:
+        reasons.append(f"points too flat: thickness {thickness:.2f} mm < {cfg.min_thickness_mm:g} mm (a plane fits the bone anywhere)")
     if not rms <= limit:
         reasons.append(f"residual too large: RMS {rms:.2f} mm > {limit:.2f} mm "
                        f"({cfg.max_rms_ratio:g} x the expected {s:.2f} mm noise with {cfg.model_error_mm:g} mm model error)")
@@ -144,5 +151,5 @@ def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None
             reasons.append(f"inconsistent with the prediction: {pred_mm:.1f} mm / {pred_deg:.1f} deg away "
                            f"(gates {cfg.max_pred_mm:g} mm / {cfg.max_pred_deg:g} deg)")
     return Decision(accept=not reasons, reasons=reasons, rms_mm=rms, rms_limit_mm=limit, expected_noise_mm=s,
-                    fitness=fit, condition=cond, n_valid=n_valid, radius_mm=radius, cost_mm=cost,
+                    fitness=fit, condition=cond, n_valid=n_valid, radius_mm=radius, thickness_mm=thickness, cost_mm=cost,
                     runner_up_cost_mm=runner, pred_mm=pred_mm, pred_deg=pred_deg)
