@@ -452,14 +452,13 @@ def _epicondyles(v, up, anterior, s):
 def femur_anatomical_frame(mesh, side="right"):
     """The femur's anatomical frame and landmarks from the mesh alone. Returns a FemurFrame.
 
-    mesh: femur Mesh in mm, in any orientation and position (the file's own frame). The axes are
-    found from the shape (``femur_axes_guess``, then the femoral head's sphere fit), then refined to
-    a fixed point: the epicondyles are the extreme vertices along the medial direction of the
-    current frame, the mechanical axis runs from their midpoint to the head centre and the
-    transepicondylar line gives x; repeated until the epicondyles stop changing (at most 10
-    rounds). The result moves with the mesh: a rigidly moved mesh gives the moved frame.
-    The side decides which way is anterior (right: anterior = medial x up); a femur whose condyles
-    then project anteriorly of the shaft is the other side's (MeshError).
+    mesh: femur Mesh in mm, in any orientation and position (the file's own frame). Rough axes come
+    from the shape (``femur_axes_guess``: shaft axis, head end, medial side); the side then fixes
+    anterior (right: medial x up), and a femur whose condyles project anteriorly of the shaft is
+    the other side's (MeshError). The femoral head is fitted, the anterior seed of the epicondyle
+    search is the normal of the posterior condylar line, and the landmark code runs in two passes
+    (long axis: the shaft axis, then the mechanical axis). Every step is computed in the mesh's own
+    coordinates, so a rigidly moved mesh gives the moved frame (data_specs/anatomy.md).
     """
     s = _side_sign(side)
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -472,9 +471,9 @@ def femur_anatomical_frame(mesh, side="right"):
     except MeshError as e:
         raise MeshError(f"femur does not look like a {side} femur: {e}") from None
     _check_side(v, up, anterior, side)
-    ex = -_posterior_condylar_direction(v, up, -anterior)  # anterior seed
+    seed = -_posterior_condylar_direction(v, up, -anterior)  # anterior
     for _ in range(2):  # pass 1: the shaft axis as long axis; pass 2: the mechanical axis found in pass 1
-        i_med, i_lat = _epicondyles(v, up, _orthogonalise(ex, up), s)
+        i_med, i_lat = _epicondyles(v, up, _orthogonalise(seed, up), s)
         med_epi, lat_epi = v[i_med], v[i_lat]
         centre = 0.5 * (med_epi + lat_epi)
         up = _unit(head_c - centre)
