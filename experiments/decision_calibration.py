@@ -233,10 +233,12 @@ FIGURES = ("n_valid", "n_inliers", "fitness", "rmse_mm", "condition", "radius_mm
 def anatomical_error(T_model_cam, model, T_true_model_cam, true_model):
     """(mm, deg) between the anatomical frame where a registration to ``model`` puts it and where it truly is
     (``true_model`` at its true pose): the origins' distance (distal centres) and the relative rotation."""
-    A_est = np.linalg.inv(T_model_cam) @ model.frame.T_femur_anat
-    A_true = np.linalg.inv(T_true_model_cam) @ true_model.frame.T_femur_anat
-    R = A_est[:3, :3].T @ A_true[:3, :3]
-    return float(np.linalg.norm(A_est[:3, 3] - A_true[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    from mreg.geometry import se3_np
+
+    A_est = se3_np.inverse(T_model_cam) @ model.frame.T_femur_anat  # T_cam_anat
+    A_true = se3_np.inverse(T_true_model_cam) @ true_model.frame.T_femur_anat
+    return (float(np.linalg.norm(A_est[:3, 3] - A_true[:3, 3])),
+            float(se3_np.rotation_angle_deg(A_est[:3, :3].T @ A_true[:3, :3])))
 
 
 def as_result(row):

@@ -24,11 +24,12 @@ on simulated good and bad registrations by ``experiments/decision_calibration.py
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import numpy as np
 
+from mreg.geometry import se3_np
 from mreg.registration import field as F
 from mreg.registration import icp as I
 
@@ -98,10 +99,9 @@ def expected_residual_mm(field, points_cam, T_model_points, depth_noise_mm=None)
 
 def pose_gap(T_a, T_b, centre):
     """(mm, deg) between two T_model_points: how far centre (model frame) lands apart, and the relative rotation."""
-    D = np.asarray(T_a, np.float64) @ np.linalg.inv(np.asarray(T_b, np.float64))
+    D = np.asarray(T_a, np.float64) @ se3_np.inverse(np.asarray(T_b, np.float64))
     c = np.asarray(centre, np.float64)
-    ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(np.linalg.norm(D[:3, :3] @ c + D[:3, 3] - c)), float(ang)
+    return float(np.linalg.norm(se3_np.transform_points(D, c) - c)), float(se3_np.rotation_angle_deg(D[:3, :3]))
 
 
 def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None, centre_model=None,

@@ -20,20 +20,20 @@ first all of them on ``coarse_points`` points with a wide gate, then the ``n_ref
 ``trimmed_rms_mm``: the weighted RMS of the point-to-plane residuals with each point's residual
 capped at ``trim_mm`` and points outside the field counted at ``trim_mm``. The best
 hypothesis is refined once more on all the points (padded to a size bucket, so a new point
-count reuses a compiled solver) and judged by ``decision.decide``.
+count reuses a compiled solver) and judged by ``decision.decide``, with the second stage's best
+cost of a hypothesis more than 5 mm / 5 deg away as the runner-up (the ambiguity test).
 """
 
 from __future__ import annotations
 
 import functools
 import time
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mreg.geometry import se3
 from mreg.registration import decision as DEC
 from mreg.registration import field as F
 from mreg.registration import icp as I
@@ -201,9 +201,8 @@ def _distinct_best(poses, costs, k, centre, min_mm=5.0, min_deg=5.0):
 
 
 def _far(Ta, Tb, centre, min_mm, min_deg):
-    D = Ta @ np.linalg.inv(Tb)
-    ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
-    return ang > min_deg or np.linalg.norm(D[:3, :3] @ centre + D[:3, 3] - centre) > min_mm
+    mm, deg = DEC.pose_gap(Ta, Tb, centre)
+    return mm > min_mm or deg > min_deg
 
 
 def hypotheses(model, points, weights, cfg):
