@@ -303,10 +303,10 @@ def _fit_head(v, up, medial):
             break
         sel = new
     if not 10.0 < r < 45.0:
-        raise MeshError(f"femoral head sphere fit gave radius {r:.1f} mm: not a femur in the expected axes?")
+        raise MeshError(f"femoral head sphere fit gave radius {r:.1f} mm: not a femur?")
     if c @ medial <= 0.5 * (ml.min() + ml.max()):
         raise MeshError("the femoral head is not on the medial side of the proximal femur (the greater "
-                        "trochanter is lateral): wrong side= for this mesh, or not in the file axes")
+                        "trochanter is lateral): wrong side= for this mesh?")
     return c, r, int(sel.sum())
 
 
