@@ -50,7 +50,7 @@ def twin_frames(cfg):
     sim.hand_held.duration_s = float(cfg.hand_held_s)
     for session in range(int(cfg.sessions)):
         flex = float(cfg.flexions_deg[session % len(cfg.flexions_deg)])
-        bench = make_bench(sim, session=session, flexion_deg=flex)
+        bench = make_bench(sim, session=session, flexion_deg=flex, exposure=float(cfg.exposures[session % len(cfg.exposures)]))
         specs = []
         for protocol, stride in (("static", 1), ("hand_held", int(cfg.hand_held_stride))):
             sim.protocol = protocol
@@ -302,7 +302,7 @@ def figures(rows, pick):
     ratio = [r["rmse_mm"] / r["noise_mm"] for r in sel]
     fit = [r["fitness"] for r in sel]
     cond = [r["condition"] for r in sel]
-    margin = [r["runner_up"] / r["cost"] for r in sel if r.get("cost") is not None]
+    margin = [r["runner_up"] / r["cost"] for r in sel if r.get("cost") is not None and np.isfinite(r["runner_up"])]
     pct = lambda x: dict(zip(("p0", "p1", "p5", "p50", "p95", "p99", "p100"), np.percentile(x, [0, 1, 5, 50, 95, 99, 100]).tolist())) if x else {}  # noqa: E731
     return dict(n=len(sel), rms_over_noise=pct(ratio), fitness=pct(fit), condition=pct(cond), cost_margin=pct(margin))
 

@@ -1,6 +1,6 @@
 """Config of experiments/decision_calibration.py: which good and bad registrations to simulate.
 
-Twin frames (the twin as experiments/configs/simulate.py sets it up): ``sessions`` benches (one knee flexion each, from ``flexions_deg``), each with
+Twin frames (the twin as experiments/configs/simulate.py sets it up): ``sessions`` benches (one knee flexion and wound exposure each, from ``flexions_deg`` and ``exposures``), each with
 ``static_poses`` camera poses of the static protocol and every ``hand_held_stride``-th frame of
 ``hand_held_s`` seconds of the hand-held protocol. Synthetic views: ``synthetic_views`` ray-cast
 views (``registration.synthetic``) per model file, the model in ``file_frames`` random rigid
@@ -18,7 +18,8 @@ def get_config():
     c = ml_collections.ConfigDict()
     c.anatomy_dir = ""                # "" -> $MREG_ANATOMY_DIR or ../shared/data/anatomy
     c.sessions = 4
-    c.flexions_deg = (30.0, 55.0, 75.0, 90.0)
+    c.flexions_deg = (30.0, 55.0, 75.0, 90.0)  # session i: flexions_deg[i % len], exposures[i % len]
+    c.exposures = (0.7,)              # scene.exposure: 0 small window .. 1 maximum
     c.static_poses = 40
     c.static_distance_mm = (300.0, 700.0)
     c.static_cone_deg = 35.0
