@@ -20,6 +20,8 @@ Writes DIR/results.json with the keys below and DIR/dynamic_error.png (error ove
 - ``dynamic_*`` / ``fast_dynamic_*``: the poses as delivered against the truth at delivery time
   (frame time + latency), every frame with a pose; ``lost_frames``: frames of the two motions
   delivered without an accepted registration (coasting, lost or none); ``reacquire_s_max``;
+- ``filters``: the delivered errors of the two motions with each output filter (``kalman``, the
+  default; ``none``, the registrations themselves; ``moving_average``, the paper's);
 - ``throughput_hz_paper_size``: with the paper's U-Net (base 64, depth 4; random weights, timing
   only): 1000 / (its segment time + the rest of the measured per-frame time).
 """
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -70,10 +73,13 @@ def rendered(cfg, name):
 
 
 def _run(cfg, pipeline, frames_dir, out_dir, pace):
+    return _run_with(cfg.track, pipeline, frames_dir, out_dir, pace)
+
+
+def _run_with(tcfg, pipeline, frames_dir, out_dir, pace):
     from mreg.io.sources import FrameDirSource
     from mreg.tracking.run import track
 
-    tcfg = cfg.track
     tcfg.pace = pace
     return track(tcfg, out_dir, pipeline=pipeline, source=FrameDirSource(frames_dir))
 
@@ -149,6 +155,52 @@ def _mean(res, key, which="errors_delivered"):
     return None if e is None else e["mean"]
 
 
+def _fmt(x, nd=2):
+    return "—" if x is None else f"{x:.{nd}f}"
+
+
+def report(res, cfg):
+    """The results as markdown (written to DIR/results.md, and to ``cfg.docs_path`` when set)."""
+    r, st = res, res["stage_ms"]
+    lines = [
+        "# Tracking on the digital twin (`experiments/bench_tracking.py`)", "",
+        f"Written by `python experiments/bench_tracking.py --out DIR` ({res['device']}, "
+        f"{res['seconds']:.0f} s). Fresh sequences (seeds {cfg.static.seed}, {cfg.dynamic.seed}, {cfg.fast.seed}; "
+        "never used in training), the shipped models, the pipeline as `mreg track` runs it "
+        f"(output filter `{cfg.track.tracking.filter}`), frames offered at 30 Hz in real time (the newest "
+        "waits in a slot of one). Errors at the distal femur centre (translation) and about the screw axis "
+        "(rotation); dynamic errors are those of the pose as delivered against the truth at delivery time.", "",
+        "| | paper (cadaver, 4-core i7) | mreg |", "|---|---|---|",
+        f"| static error | 2.74 mm / 6.66° | {_fmt(r['static_translation_mm_mean'])} mm / {_fmt(r['static_rotation_deg_mean'])}° |",
+        f"| dynamic error, default hand-held motion | 10–12 mm | {_fmt(r['dynamic_translation_mm_mean'])} mm / "
+        f"{_fmt(r['dynamic_rotation_deg_mean'])}° |",
+        f"| dynamic error, fast motion | — | {_fmt(r['fast_dynamic_translation_mm_mean'])} mm / "
+        f"{_fmt(r['fast_dynamic_rotation_deg_mean'])}° |",
+        f"| update rate | 5–6 Hz | {_fmt(r['throughput_hz'], 1)} Hz (every frame, as fast as possible) |",
+        f"| latency (frame on the host -> pose) | 188 ms per update | median {_fmt(r['latency_ms_median'], 1)} ms, "
+        f"p95 {_fmt(r['latency_ms_p95'], 1)} ms |",
+        f"| registration from scratch (static frames) | — | {100 * r['init_success_rate']:.1f} % of {r['init_frames']} "
+        f"within 5 mm / 5° and accepted, {_fmt(1e3 * r['init_seconds_median'], 0)} ms median |",
+        f"| wrong poses accepted (> 5 mm or 5°) | — | {r['false_accepts']} |",
+        f"| frames without an accepted registration (two motions) | — | {r['lost_frames']} "
+        f"({r['lost_events']} losses, re-acquired in at most {_fmt(r['reacquire_s_max'])} s) |", "",
+        "Median time per stage (ms, every frame processed): " + ", ".join(
+            f"{k} {_fmt(v, 1)}" for k, v in st.items() if v is not None) + ".", "",
+    ]
+    if "throughput_hz_paper_size" in r:
+        lines += [f"With the paper-size U-Net (base width 64, depth 4; timing only) the segment step takes "
+                  f"{_fmt(r['segment_ms_paper_size'], 1)} ms: {_fmt(r['throughput_hz_paper_size'], 1)} Hz.", ""]
+    lines += ["Output filters on the same frames (delivered error, mean; translation p95):", "",
+              "| filter | default motion | fast motion |", "|---|---|---|"]
+    for f, by in r["filters"].items():
+        cells = [f"{_fmt(by[n]['translation_mm_mean'])} mm / {_fmt(by[n]['rotation_deg_mean'])}° "
+                 f"(p95 {_fmt(by[n]['translation_mm_p95'])} mm)" for n in ("dynamic", "fast")]
+        lines.append(f"| {f} | " + " | ".join(cells) + " |")
+    lines += ["", "![errors over time](bench_tracking_dynamic_error.png)" if cfg.docs_path else
+              "![errors over time](dynamic_error.png)", ""]
+    return "\n".join(lines)
+
+
 def bench(cfg, out_dir):
     from mreg.tracking import pipeline as PL
     from mreg.tracking.setup import load_model_for
@@ -160,6 +212,13 @@ def bench(cfg, out_dir):
     for name in ("static", "dynamic", "fast"):
         runs[name] = _run(cfg, pipeline, frames[name], out_dir / name, "real_time")
     speed = _run(cfg, pipeline, frames["dynamic"], out_dir / "throughput", "fast")
+    # the output filters side by side on the two motions (same frames, same pacing)
+    filters = {"kalman": {n: runs[n] for n in ("dynamic", "fast")}}
+    for name in cfg.compare_filters:
+        fcfg = cfg.track.copy_and_resolve_references()
+        fcfg.tracking.filter = name
+        fpipe = PL.Pipeline(cfg=fcfg, model=pipeline.model, localise=pipeline.localise, segment=pipeline.segment)
+        filters[name] = {n: _run_with(fcfg, fpipe, frames[n], out_dir / f"{n}_{name}", "real_time") for n in ("dynamic", "fast")}
     rate, init_false, init_s, n_init = init_success(pipeline, frames["static"], int(cfg.init_frames))
     lat = np.concatenate([[r["latency_ms"] for r in map(json.loads, Path(runs[n]["poses"]).read_text().splitlines())]
                           for n in runs])
@@ -179,6 +238,9 @@ def bench(cfg, out_dir):
         "lost_frames": int(sum(runs[n]["n_frames"] - runs[n]["accepted"] for n in ("dynamic", "fast"))),
         "lost_events": int(sum(runs[n]["lost_events"] for n in ("dynamic", "fast"))),
         "reacquire_s_max": max(r["reacquire_s_max"] for r in runs.values()),
+        "filters": {f: {n: {"translation_mm_mean": _mean(r, "translation_mm"), "rotation_deg_mean": _mean(r, "rotation_deg"),
+                            "translation_mm_p95": (r["errors_delivered"]["translation_mm"] or {}).get("p95")}
+                        for n, r in by.items()} for f, by in filters.items()},
         "runs": {n: {k: v for k, v in r.items() if k != "source"} for n, r in runs.items()},
         "throughput_run": {k: v for k, v in speed.items() if k != "source"},
     }
@@ -190,7 +252,17 @@ def bench(cfg, out_dir):
     plot_errors(out_dir / "dynamic_error.png", {n: runs[n]["errors_file"] for n in ("dynamic", "fast")})
     import jax
 
-    res.update(device=str(jax.devices()[0]), seconds=time.perf_counter() - t_start)
+    import platform
+
+    res.update(device=f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, {platform.processor() or platform.machine()}",
+               seconds=time.perf_counter() - t_start)
+    md = report(res, cfg)
+    (out_dir / "results.md").write_text(md)
+    if cfg.docs_path:
+        import shutil
+
+        Path(cfg.docs_path).write_text(md)
+        shutil.copy(out_dir / "dynamic_error.png", Path(cfg.docs_path).with_name("bench_tracking_dynamic_error.png"))
     return res
 
 

@@ -23,6 +23,8 @@ def get_config():
     c.dynamic = ml_collections.ConfigDict(dict(seed=9002, duration_s=20.0))
     c.fast = ml_collections.ConfigDict(dict(seed=9003, duration_s=20.0, amplitude_deg=(25.0, 20.0, 10.0),
                                             frequency_range_hz=(0.1, 1.2), max_speed_mm_s=230.0))
+    c.compare_filters = ("none", "moving_average")  # also run the two motions with these output filters
     c.init_frames = 100  # static frames registered from scratch each (init_success_rate)
-    c.paper_size = True  # also time the per-frame segmenter at the paper's size (random weights)
+    c.paper_size = True
+    c.docs_path = ""  # also write the markdown report here (docs/tracking.md) and the plot beside it  # also time the per-frame segmenter at the paper's size (random weights)
     return c

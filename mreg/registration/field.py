@@ -170,7 +170,7 @@ def save_field(path, field, key="", params=None):
     """Write a field to ``path`` (npz; see data_specs/registration.md)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")  # per process: workers may build the same field
     np.savez(tmp, table=rowmajor_table(field), origin=np.asarray(field.origin, np.float64),
              voxel_mm=np.float64(field.voxel_mm), shape=np.asarray(field.shape, np.int64),
              key=np.str_(key), params=np.str_(json.dumps(params or {}, sort_keys=True)),
