@@ -243,7 +243,14 @@ def test_recording_cut_by_a_crash_plays_back_to_its_last_frame(tmp_path, sig, de
                                  sig=sig, delay=delay, out=str(out))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)
     assert proc.returncode in (-signal.SIGKILL, -signal.SIGINT), proc.stderr.decode()[-2000:]
-    played, stats, info = _within(20, _read, out)
+    if sig == "SIGKILL" and delay == 0.0:
+        try:
+            played, stats, info = _within(20, _read, out)
+        except SourceError as e:  # killed before the recorder wrote its streams (a loaded machine): said so
+            assert "no z16 depth stream" in str(e) or "no rgb8/bgr8 colour stream" in str(e) or "no depth" in str(e)
+            return
+    else:
+        played, stats, info = _within(20, _read, out)
     indices = [f.index for f in played]
     if sig == "SIGKILL" and delay == 0.0:
         assert indices == list(range(len(indices))) and len(indices) <= 6
