@@ -27,6 +27,7 @@ config); ``step`` is a function of (state, frame) alone: no I/O, no clock, no gl
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import NamedTuple, Optional
 
@@ -135,6 +136,23 @@ class Pipeline:
     def tcfg(self):
         return self.cfg.tracking
 
+    # the solvers' static settings, built once from the config (a ConfigDict read is slow per frame)
+    @functools.cached_property
+    def icp_cfg(self):
+        return icp_config(self.cfg.icp)
+
+    @functools.cached_property
+    def decision_cfg(self):
+        return decision_config(self.cfg.decision)
+
+    @functools.cached_property
+    def kalman_cfg(self):
+        return kalman_config(self.cfg.kalman)
+
+    @functools.cached_property
+    def global_cfg(self):
+        return global_config(self.cfg)
+
     def _points(self, frame, prob, origin):
         s = self.segment.crop
         pts, w = INF.crop_points(frame.xyz, np.asarray(prob), origin, s, int(self.tcfg.point_stride),
@@ -142,14 +160,15 @@ class Pipeline:
         return np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(w, np.float32)
 
     def _judge(self, result, points, weights, T_cam_femur_pred, gap_s):
-        """The decision on a tracked registration: its fit against the residual noise the D415 is expected to
-        leave at the points (``decision.expected_residual_mm``, as for the global initialisation), and its consistency with the prediction, whose gates widen with the time ``gap_s``
-        since the last accepted registration (``tracking.gate_growth_*``: the motion model's error
-        grows with the horizon)."""
+        """The decision on a tracked registration: its fit against the residual noise the D415 is expected
+        to leave at the points (``decision.expected_residual_mm``, as for the global initialisation),
+        and its consistency with the prediction, whose gates widen with the time ``gap_s`` since the
+        last accepted registration (``tracking.gate_growth_*``: the motion model's error grows with
+        the horizon)."""
         from mreg.registration import decision as DEC
 
         tc = self.tcfg
-        dcfg = decision_config(self.cfg.decision)
+        dcfg = self.decision_cfg
         extra = max(float(gap_s) - 1.0 / 30.0, 0.0)
         dcfg = dcfg._replace(max_pred_mm=dcfg.max_pred_mm + float(tc.gate_growth_mm_s) * extra,
                              max_pred_deg=dcfg.max_pred_deg + float(tc.gate_growth_deg_s) * extra)
@@ -158,9 +177,8 @@ class Pipeline:
                           centre_model=self.model.distal_centre)
 
     def _register_from(self, points, weights, T_cam_femur_start):
-        cfg = icp_config(self.cfg.icp)
         return I.to_numpy(I.icp(self.model.field, jnp.asarray(points), jnp.asarray(weights),
-                                jnp.asarray(se3_np.inverse(T_cam_femur_start), jnp.float32), cfg=cfg))
+                                jnp.asarray(se3_np.inverse(T_cam_femur_start), jnp.float32), cfg=self.icp_cfg))
 
     def _local_restarts(self, points, weights, T_cam_femur_pred):
         """ICP from ``tracking.local_restarts`` starts about the prediction (rotations about the visible
@@ -168,10 +186,9 @@ class Pipeline:
         n = int(self.tcfg.local_restarts)
         rot = INIT.rotation_set(max(n - 1, 1), (float(self.tcfg.local_restart_deg),))[:n]
         T0 = INIT.initial_poses(points, weights, rot, T_guess=se3_np.inverse(T_cam_femur_pred))
-        cfg = icp_config(self.cfg.icp)
         allr = I.icp_batch(self.model.field, jnp.asarray(points), jnp.asarray(weights), jnp.asarray(T0, jnp.float32),
-                           cfg=cfg)
-        k = int(jnp.argmin(INIT.selection_cost(allr, cfg)))
+                           cfg=self.icp_cfg)
+        k = int(jnp.argmin(INIT.selection_cost(allr, self.icp_cfg)))
         return I.to_numpy(type(allr)(*[a[k] for a in allr]))
 
     def _acquire(self, points, weights):
@@ -179,7 +196,7 @@ class Pipeline:
         refused the full initialisation with the FPFH + RANSAC hypotheses too (seconds)."""
         from mreg.registration import global_init as GI
 
-        full = global_config(self.cfg)
+        full = self.global_cfg
         g = GI.global_register(self.model, points, weights, full._replace(fpfh_seeds=0))
         if g.decision.accept or full.fpfh_seeds == 0:
             return g
@@ -222,7 +239,7 @@ class Pipeline:
 
         from mreg.registration import decision as DEC
 
-        full = global_config(self.cfg)
+        full = self.global_cfg
         for gcfg in {full._replace(fpfh_seeds=0), full}:  # both hypothesis counts of _acquire
             GI.global_register(self.model, points, weights, gcfg)
         for b in (b for b in I.POINT_BUCKETS if b <= n):  # the decision's lookups, one per point-count bucket
@@ -232,7 +249,7 @@ class Pipeline:
         """One frame: (state, SensorFrame) -> (state, Estimate). See the module docstring."""
         t_start = time.perf_counter()
         tc = self.tcfg
-        kcfg = kalman_config(self.cfg.kalman)
+        kcfg = self.kalman_cfg
         t = float(frame.timestamp_s)
         flags, fit, stage = [], {}, {}
         if state.lost_since_s is None:
