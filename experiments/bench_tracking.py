@@ -128,6 +128,19 @@ def paper_size_segment_ms(pipeline, frames_dir, repeats=20):
     return 1e3 * float(np.median(ts))
 
 
+def motion_speed(frames_dir, model):
+    """Speed of the distal femur centre in the camera frame over a sequence: (mean, peak) mm/s."""
+    from mreg.geometry import se3_np
+    from mreg.io.sources import FrameDirSource
+
+    ts, ps = [], []
+    for f in FrameDirSource(frames_dir).frames():
+        ts.append(f.timestamp_s)
+        ps.append(se3_np.transform_points(f.truth.T_cam_femur, model.distal_centre))
+    v = np.linalg.norm(np.diff(ps, axis=0), axis=1) / np.diff(ts)
+    return float(v.mean()), float(v.max())
+
+
 def plot_errors(out_png, runs):
     import matplotlib
 
@@ -159,6 +172,11 @@ def _fmt(x, nd=2):
     return "—" if x is None else f"{x:.{nd}f}"
 
 
+def _speed(r, name):
+    s = r["speed_mm_s"][name]
+    return f"distal femur {s['mean']:.0f} mm/s mean, {s['peak']:.0f} peak"
+
+
 def report(res, cfg):
     """The results as markdown (written to DIR/results.md, and to ``cfg.docs_path`` when set)."""
     r, st = res, res["stage_ms"]
@@ -170,11 +188,15 @@ def report(res, cfg):
         f"(output filter `{cfg.track.tracking.filter}`), frames offered at 30 Hz in real time (the newest "
         "waits in a slot of one). Errors at the distal femur centre (translation) and about the screw axis "
         "(rotation); dynamic errors are those of the pose as delivered against the truth at delivery time.", "",
+        "The sequences show the femur the networks were trained on (the twin's Visible Human femur), seen by "
+        "the twin's one D415 unit in its scene; the twin is still easier than an operating room (colour, "
+        "device-to-device distortion, clutter), so read these as what the method does on the twin, not as "
+        "cadaver figures.", "",
         "| | paper (cadaver, 4-core i7) | mreg |", "|---|---|---|",
         f"| static error | 2.74 mm / 6.66° | {_fmt(r['static_translation_mm_mean'])} mm / {_fmt(r['static_rotation_deg_mean'])}° |",
-        f"| dynamic error, default hand-held motion | 10–12 mm | {_fmt(r['dynamic_translation_mm_mean'])} mm / "
-        f"{_fmt(r['dynamic_rotation_deg_mean'])}° |",
-        f"| dynamic error, fast motion | — | {_fmt(r['fast_dynamic_translation_mm_mean'])} mm / "
+        f"| dynamic error, default hand-held motion ({_speed(r, 'dynamic')}) | 10–12 mm | "
+        f"{_fmt(r['dynamic_translation_mm_mean'])} mm / {_fmt(r['dynamic_rotation_deg_mean'])}° |",
+        f"| dynamic error, fast motion ({_speed(r, 'fast')}) | — | {_fmt(r['fast_dynamic_translation_mm_mean'])} mm / "
         f"{_fmt(r['fast_dynamic_rotation_deg_mean'])}° |",
         f"| update rate | 5–6 Hz | {_fmt(r['throughput_hz'], 1)} Hz (every frame, as fast as possible) |",
         f"| latency (frame on the host -> pose) | 188 ms per update | median {_fmt(r['latency_ms_median'], 1)} ms, "
@@ -183,7 +205,8 @@ def report(res, cfg):
         f"within 5 mm / 5° and accepted, {_fmt(1e3 * r['init_seconds_median'], 0)} ms median |",
         f"| wrong poses accepted (> 5 mm or 5°) | — | {r['false_accepts']} |",
         f"| frames without an accepted registration (two motions) | — | {r['lost_frames']} "
-        f"({r['lost_events']} losses, re-acquired in at most {_fmt(r['reacquire_s_max'])} s) |", "",
+        f"({r['lost_events']} losses of track) |",
+        f"| re-acquisition after a loss (any run) | — | at most {_fmt(r['reacquire_s_max'])} s of camera time |", "",
         "Median time per stage (ms, every frame processed): " + ", ".join(
             f"{k} {_fmt(v, 1)}" for k, v in st.items() if v is not None) + ".", "",
     ]
@@ -238,6 +261,7 @@ def bench(cfg, out_dir):
         "lost_frames": int(sum(runs[n]["n_frames"] - runs[n]["accepted"] for n in ("dynamic", "fast"))),
         "lost_events": int(sum(runs[n]["lost_events"] for n in ("dynamic", "fast"))),
         "reacquire_s_max": max(r["reacquire_s_max"] for r in runs.values()),
+        "speed_mm_s": {n: dict(zip(("mean", "peak"), motion_speed(frames[n], pipeline.model))) for n in ("dynamic", "fast")},
         "filters": {f: {n: {"translation_mm_mean": _mean(r, "translation_mm"), "rotation_deg_mean": _mean(r, "rotation_deg"),
                             "translation_mm_p95": (r["errors_delivered"]["translation_mm"] or {}).get("p95")}
                         for n, r in by.items()} for f, by in filters.items()},
