@@ -129,6 +129,7 @@ def simulate(cfg, gcfg):
     def add(kind, res, noise, good, err, protocol, runner_up=None, cost=None, **extra):
         rows.append(dict(kind=kind, protocol=protocol, good=bool(good), err_mm=float(err[0]), err_deg=float(err[1]),
                          **{k: float(getattr(res, k)) for k in FIGURES}, status=int(res.status),
+                         covariance=np.asarray(res.covariance, np.float64).tolist(),
                          noise_mm=float(np.sqrt(np.mean(np.square(noise)))), runner_up=runner_up, cost=cost, **extra))
 
     def from_scratch(kind, m, fr, truth=True):
@@ -245,8 +246,8 @@ def as_result(row):
     """An ICPResult (NumPy) carrying a row's figures, for decide()."""
     from mreg.registration import icp as I
 
-    z6 = np.zeros((6, 6))
-    return I.ICPResult(pose=np.eye(4), n_outside=0, hessian=z6, covariance=z6, iterations=0, converged=True,
+    return I.ICPResult(pose=np.eye(4), n_outside=0, hessian=np.zeros((6, 6)), covariance=np.asarray(row["covariance"]),
+                       iterations=0, converged=True,
                        status=row["status"], **{k: row[k] for k in FIGURES})
 
 
@@ -298,13 +299,17 @@ def sweep(rows, dcfg, name, values):
 
 def figures(rows, pick):
     """Distributions of the tested figures over the picked rows."""
+    from mreg.registration import decision as DEC
+
     sel = [r for r in rows if pick(r) and "refused_before" not in r]
     ratio = [r["rmse_mm"] / r["noise_mm"] for r in sel]
     fit = [r["fitness"] for r in sel]
     cond = [r["condition"] for r in sel]
+    rot = [DEC.rotation_std_deg(r["covariance"]) for r in sel]
     margin = [r["runner_up"] / r["cost"] for r in sel if r.get("cost") is not None and np.isfinite(r["runner_up"])]
     pct = lambda x: dict(zip(("p0", "p1", "p5", "p50", "p95", "p99", "p100"), np.percentile(x, [0, 1, 5, 50, 95, 99, 100]).tolist())) if x else {}  # noqa: E731
-    return dict(n=len(sel), rms_over_noise=pct(ratio), fitness=pct(fit), condition=pct(cond), cost_margin=pct(margin))
+    return dict(n=len(sel), rms_over_noise=pct(ratio), fitness=pct(fit), condition=pct(cond), rot_std_deg=pct(rot),
+                cost_margin=pct(margin))
 
 
 def plot(path, results, rows, dcfg):

@@ -107,3 +107,12 @@ def test_ambiguity_needs_a_margin(model, view):
     assert DEC.decide(res, noise, runner_up_cost_mm=2.0, cost_mm=0.7).accept
     d = DEC.decide(res, noise, runner_up_cost_mm=0.75, cost_mm=0.7)
     assert not d.accept and any("ambiguous" in r for r in d.reasons)
+
+
+def test_rotation_spread_from_the_covariance():
+    C = np.zeros((6, 6))
+    C[:3, :3] = np.eye(3) * 100.0  # translation variance does not count
+    C[3:, 3:] = np.diag([1e-6, 4e-6, np.radians(2.0) ** 2])
+    assert DEC.rotation_std_deg(C) == pytest.approx(2.0)
+    C[4, 4] = np.nan
+    assert DEC.rotation_std_deg(C) == np.inf

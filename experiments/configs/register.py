@@ -55,6 +55,7 @@ def get_config():
         model_error_mm=0.3,
         min_fitness=0.95,
         max_condition=150.0,
+        max_rot_std_deg=1.0,      # largest rotation standard deviation in the fit's covariance
         min_cost_margin=1.2,      # runner-up cost / best cost of the global search
         max_pred_mm=10.0,         # tracking: gates against a predicted pose
         max_pred_deg=10.0,

@@ -11,6 +11,7 @@ A registration is accepted only when every test passes (each failed test adds a 
 | residual | ``rmse_mm <= max_rms_ratio * sqrt(s^2 + model_error_mm^2)``, ``s`` the RMS over the points of the residual noise expected at each (``expected_residual_mm``) |
 | inliers | ``fitness >= min_fitness`` |
 | conditioning | ``condition <= max_condition`` (the scaled Gauss-Newton Hessian; a surface that lets the bone slide) |
+| rotation spread | ``rot_std_deg <= max_rot_std_deg``: the largest standard deviation of the rotation in ``ICPResult.covariance`` (``sigma^2 H^-1``; a fit that leaves a turn of the bone loosely held) |
 | ambiguity | when a runner-up cost is given: ``runner_up_cost_mm >= min_cost_margin * cost_mm`` (another, distant pose fits nearly as well) |
 | prediction | when ``T_predicted`` is given (tracking): the pose moves ``centre_model`` by at most ``max_pred_mm`` from where the prediction puts it, and the rotation between them is at most ``max_pred_deg`` |
 
@@ -45,6 +46,7 @@ class DecisionConfig(NamedTuple):
     model_error_mm: float = 0.3
     min_fitness: float = 0.95
     max_condition: float = 150.0
+    max_rot_std_deg: float = 1.0
     min_cost_margin: float = 1.2
     max_pred_mm: float = 10.0
     max_pred_deg: float = 10.0
@@ -60,6 +62,7 @@ class Decision(NamedTuple):
     expected_noise_mm: float
     fitness: float
     condition: float
+    rot_std_deg: float
     n_valid: int
     radius_mm: float
     thickness_mm: float
@@ -95,6 +98,14 @@ def expected_residual_mm(field, points_cam, T_model_points, depth_noise_mm=None)
     n_cam = n.astype(np.float64) @ T[:3, :3]  # the model normals in the camera frame
     d = p / np.where(np.abs(p[:, 2:3]) > 1e-9, p[:, 2:3], 1e-9)
     return np.asarray(depth_noise_mm, np.float64) * np.abs(np.sum(d * n_cam, 1))
+
+
+def rotation_std_deg(covariance):
+    """Largest standard deviation (deg) of the rotation in a (6, 6) pose covariance ((v, w) ordering)."""
+    C = np.asarray(covariance, np.float64)[3:, 3:]
+    if not np.all(np.isfinite(C)):
+        return float("inf")
+    return float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(0.5 * (C + C.T))[-1], 0.0))))
 
 
 def pose_gap(T_a, T_b, centre):
@@ -137,6 +148,9 @@ def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None
         reasons.append(f"too few inliers: fitness {fit:.3f} < {cfg.min_fitness:g}")
     if not cond <= cfg.max_condition:
         reasons.append(f"ill-conditioned: condition {cond:.3g} > {cfg.max_condition:.3g} (the surface lets the pose slide)")
+    rot_std = rotation_std_deg(r.covariance)
+    if not rot_std <= cfg.max_rot_std_deg:
+        reasons.append(f"rotation loosely held: standard deviation {rot_std:.2f} deg > {cfg.max_rot_std_deg:g} deg")
     cost = float("nan") if cost_mm is None else float(cost_mm)
     runner = float("inf") if runner_up_cost_mm is None else float(runner_up_cost_mm)
     if runner_up_cost_mm is not None and cost_mm is not None and not runner >= cfg.min_cost_margin * cost:
@@ -151,5 +165,5 @@ def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None
             reasons.append(f"inconsistent with the prediction: {pred_mm:.1f} mm / {pred_deg:.1f} deg away "
                            f"(gates {cfg.max_pred_mm:g} mm / {cfg.max_pred_deg:g} deg)")
     return Decision(accept=not reasons, reasons=reasons, rms_mm=rms, rms_limit_mm=limit, expected_noise_mm=s,
-                    fitness=fit, condition=cond, n_valid=n_valid, radius_mm=radius, thickness_mm=thickness, cost_mm=cost,
+                    fitness=fit, condition=cond, rot_std_deg=rot_std, n_valid=n_valid, radius_mm=radius, thickness_mm=thickness, cost_mm=cost,
                     runner_up_cost_mm=runner, pred_mm=pred_mm, pred_deg=pred_deg)
