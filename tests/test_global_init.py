@@ -177,3 +177,32 @@ def test_register_command_from_scratch_in_another_file_frame(moved_model, cache,
     args = ap.parse_args(["--model", str(tmp_path / "femur_moved.stl"), "--points", str(tmp_path / "blob.npz")])
     out = register_cli.run(cfg, tmp_path, args)
     assert not out["ok"] and not out["accepted"] and out["reasons"]
+
+
+def test_prior_hypotheses_put_the_points_centroid_on_the_visible_centroid(moved_model):
+    cfg = G.GlobalConfig(n_directions=3, n_rolls=2)
+    rng = np.random.default_rng(0)
+    pts = rng.normal(0.0, 10.0, (200, 3)) + [0.0, 0.0, 500.0]
+    w = rng.uniform(0.5, 1.0, 200)
+    T = G.prior_hypotheses(moved_model, pts, w, cfg)
+    pbar = (w[:, None] * pts).sum(0) / w.sum()
+    R = moved_model.frame.T_femur_anat[:3, :3] @ G.prior_rotations_anat(cfg)
+    np.testing.assert_allclose(T[:, :3, :3], R, atol=1e-12)
+    c = G.visible_centroids(moved_model, R[:, :, 2])
+    np.testing.assert_allclose(T[:, :3, :3] @ pbar + T[:, :3, 3], c, atol=1e-9)
+    # a camera in front of the knee sees the anterior surface: the centroid lies anterior of the distal centre
+    ant = moved_model.frame.anterior_axis
+    assert (c[0] - moved_model.distal_centre) @ ant > 10.0
+
+
+def test_trimmed_rms_caps_residuals_and_counts_outside_points(moved_model):
+    rng = np.random.default_rng(1)
+    surf = moved_model.distal_vertices[rng.choice(len(moved_model.distal_vertices), 400)]
+    far = np.full((100, 3), 1e4)  # outside the field
+    pts = np.concatenate([surf, far]).astype(np.float32)
+    w = np.ones(len(pts), np.float32)
+    cost = G.trimmed_rms_mm(moved_model.field, jnp.asarray(pts), jnp.asarray(w), jnp.eye(4)[None], 5.0)
+    # vertices lie on the surface (residual ~0 up to the voxel lookup), the 100 outside points count 5 mm each
+    assert float(cost[0]) == pytest.approx(np.sqrt(100 * 25.0 / 500), rel=0.05)
+    w[400:] = 0.0
+    assert float(G.trimmed_rms_mm(moved_model.field, jnp.asarray(pts), jnp.asarray(w), jnp.eye(4)[None], 5.0)[0]) < 0.2
