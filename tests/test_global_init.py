@@ -170,7 +170,7 @@ def test_register_command_from_scratch_in_another_file_frame(moved_model, cache,
     register_cli.add_args(ap)
     args = ap.parse_args(["--model", str(tmp_path / "femur_moved.stl"), "--points", str(tmp_path / "p.npz")])
     out = register_cli.run(cfg, tmp_path, args)
-    json.dumps(out)
+    json.dumps(out, allow_nan=False)  # strict JSON: no inf / nan
     assert out["ok"] and out["accepted"] and out["reasons"] == [] and out["initialisation"].startswith("global")
     e = S.pose_error(np.asarray(out["T_model_points"]), T_true, moved_model.distal_centre)
     assert e[0] < 1.5 and e[1] < 1.5, e

@@ -148,9 +148,11 @@ def run(cfg, out_dir, args):
         dec = DEC.decide(res, noise, gcfg.decision)
     out = I.summary(res, icfg)
     solver_ok = out["ok"]
+    finite = lambda v: None if isinstance(v, float) and not np.isfinite(v) else v  # noqa: E731  (strict JSON)
     out.update(ok=bool(solver_ok and dec.accept), solver_ok=solver_ok, accepted=bool(dec.accept), reasons=list(dec.reasons),
-               decision=dec.summary(), initialisation=how, model=str(args.model), points=str(args.points),
-               n_points=int(len(pts)), field_path=model.field_path, **extra)
+               decision={k: finite(v) for k, v in dec.summary().items()}, initialisation=how, model=str(args.model),
+               points=str(args.points), n_points=int(len(pts)), field_path=model.field_path,
+               **{k: finite(v) for k, v in extra.items()})
     np.savetxt(Path(out_dir) / "T_model_points.txt", np.asarray(out["T_model_points"]))
     print("T_model_points =\n" + np.array2string(np.asarray(out["T_model_points"]), precision=4, suppress_small=True))
     print(f"fitness {out['fitness']:.3f}  rmse {out['rmse_mm']:.3f} mm (limit {dec.rms_limit_mm:.3f})  "
