@@ -49,7 +49,8 @@ COMMANDS = {
     "sweep": ("mreg.train.commands:sweep_cmd", "sweep.py", "vmapped hyperparameter sweep: table + validation-curve plot", _no_args),
     "evaluate": ("mreg.train.commands:evaluate_cmd", "train_segmenter.py",
                  "evaluate a trained checkpoint (mreg evaluate segmenter|localiser)", _network_arg),
-    "register": ("mreg.registration.register_cli:run", "register.py", "register a point set (PLY/NPZ) to a bone mesh",
+    "register": ("mreg.registration.register_cli:run", "register.py",
+                 "register a point set (PLY/NPZ, camera frame) to a femur mesh in its own file frame",
                  lambda sp: __import__("mreg.registration.register_cli", fromlist=["add_args"]).add_args(sp)),
     "track": ("mreg.tracking.run:run", "track.py",
               "the online pipeline on a frame source: poses.jsonl, timings, errors where the truth is known", _track_args),
@@ -103,8 +104,21 @@ def _resolve(target):
     return getattr(importlib.import_module(mod), fn)
 
 
+def _persistent_compilation_cache():
+    """Compiled XLA programs kept on disk between runs ($MREG_CACHE_DIR/jax, else ~/.cache/mreg/jax), so a
+    command's jitted solvers and networks compile once per machine, not once per run. JAX reads these
+    settings from the environment when it is first imported; an explicit setting wins."""
+    import os
+
+    root = Path(os.environ.get("MREG_CACHE_DIR") or Path.home() / ".cache" / "mreg")
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(root / "jax"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "jax" not in sys.modules:
+        _persistent_compilation_cache()
     try:
         rest, overrides = _split_overrides(argv)
         args = build_parser().parse_args(rest)

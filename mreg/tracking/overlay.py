@@ -14,7 +14,8 @@ COLOURS = {"accepted": (40, 220, 60), "coasting": (255, 170, 0), "rejected": (23
 
 def overlay_image(frame, est, model, max_points=4000):
     """RGB uint8 (H, W, 3): the femur probability tinted inside the crop (its box drawn), and the
-    model's distal surface projected at the estimated pose (green accepted, orange coasting)."""
+    camera-facing side of the model's distal surface projected at the estimated pose (green
+    accepted, orange coasting)."""
     import cv2
 
     img = frame.rgb.copy()
@@ -26,10 +27,13 @@ def overlay_image(frame, est, model, max_points=4000):
         img[r0:r0 + s, c0:c0 + s] = np.clip(win * (1 - 0.5 * p) + 0.5 * p * np.array([255.0, 230.0, 0.0]), 0, 255)
         cv2.rectangle(img, (c0, r0), (c0 + s - 1, r0 + s - 1), (255, 255, 255), 1)
     if est.T_cam_femur is not None:
-        v = model.distal_vertices[:: max(1, len(model.distal_vertices) // max_points)]
-        uv = np.round(project(se3_np.transform_points(est.T_cam_femur, v), frame.K)).astype(int)
+        step = max(1, len(model.distal_vertices) // max_points)
+        v = se3_np.transform_points(est.T_cam_femur, model.distal_vertices[::step])
+        n = model.distal_normals[::step] @ est.T_cam_femur[:3, :3].T
+        facing = np.sum(n * v, 1) < 0  # the side of the model that faces the camera
+        uv = np.round(project(v, frame.K)).astype(int)
         H, W = frame.shape
-        ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        ok = facing & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
         colour = COLOURS["accepted" if est.accepted else "coasting"]
         img[uv[ok, 1], uv[ok, 0]] = colour
     label = f"#{est.index} {est.mode} {'ok' if est.accepted else ' '.join(f.split(':')[0] for f in est.flags)}"
