@@ -245,79 +245,64 @@ class Pipeline:
         for b in (b for b in I.POINT_BUCKETS if b <= n):  # the decision's lookups, one per point-count bucket
             DEC.expected_residual_mm(self.model.field, points[:b], np.linalg.inv(T_cam_femur))
 
-    def step(self, state, frame):
-        """One frame: (state, SensorFrame) -> (state, Estimate). See the module docstring."""
-        t_start = time.perf_counter()
+    def _observe(self, state, frame, T_pred, flags, fit, stage):
+        """Localise (acquiring) or place the crop from the prediction (tracking), segment, register and
+        judge. Returns (roi, crop origin, prob, points, weights, ICP result, decision); the last four
+        None where the frame gave nothing to register (its flags say why)."""
         tc = self.tcfg
-        kcfg = self.kalman_cfg
-        t = float(frame.timestamp_s)
-        flags, fit, stage = [], {}, {}
-        if state.lost_since_s is None:
-            state = state._replace(lost_since_s=t)
-        if state.last_index >= 0 and frame.index > state.last_index + 1:
-            flags.append(f"dropped:{frame.index - state.last_index - 1}")
-        state = state._replace(last_index=max(int(frame.index), state.last_index))
-        tracking = state.mode == TRACK and state.kalman is not None
-        T_pred = FL.predicted_pose(state.kalman, t) if tracking else None
-        mode = TRACK if tracking else (LOST if state.mode == LOST else ACQUIRE)
-
-        n_valid = int(np.count_nonzero(frame.valid))
-        roi = origin = prob = T_reg = None
-        accepted, result = False, None
-        if n_valid < int(tc.min_valid_pixels):
+        if int(np.count_nonzero(frame.valid)) < int(tc.min_valid_pixels):
             flags.append("no_depth")
-        else:
-            roi_ok = True
-            if tracking:
-                roi, roi_ok = self._expected_roi(T_pred, state.centre_visible_femur, frame.K, frame.shape)
-                if not roi_ok:
-                    flags.append("predicted_outside_image")
-            if not tracking or not roi_ok:
-                t0 = time.perf_counter()
-                roi = np.asarray(self.localise(frame.rgb), np.float32)
-                stage["localise"] = _ms(t0)
+            return None, None, None, None, None, None, None
+        roi_ok = T_pred is not None
+        if roi_ok:
+            roi, roi_ok = self._expected_roi(T_pred, state.centre_visible_femur, frame.K, frame.shape)
+            if not roi_ok:
+                flags.append("predicted_outside_image")
+        if not roi_ok:
             t0 = time.perf_counter()
-            prob, origin = self.segment(frame.xyz, frame.valid, frame.rgb, roi)
-            prob = np.asarray(prob)
-            points, weights = self._points(frame, prob, origin)
-            stage["segment"] = _ms(t0)
-            n_points = int(np.count_nonzero(weights))
-            fit["n_points"] = n_points
-            if n_points < int(tc.min_points):
-                flags.append("few_points")
-            else:
-                t0 = time.perf_counter()
-                if tracking:
-                    result = self._register_from(points, weights, T_pred)
-                    gap = t - state.last_accept_s
-                    decision = self._judge(result, points, weights, T_pred, gap)
-                    if not decision.accept and int(tc.local_restarts) > 0:
-                        retry = self._local_restarts(points, weights, T_pred)
-                        d2 = self._judge(retry, points, weights, T_pred, gap)
-                        if d2.accept:
-                            result, decision = retry, d2
-                            flags.append("restarted")
-                else:
-                    g = self._acquire(points, weights)
-                    result, decision = g.icp, g.decision
-                    fit["hypotheses"] = int(g.n_hypotheses)
-                stage["register"] = _ms(t0)
-                T_reg = se3_np.inverse(np.asarray(result.pose, np.float64))
-                accepted = bool(decision.accept)
-                fit.update(rmse_mm=float(result.rmse_mm), fitness=float(result.fitness),
-                           iterations=int(result.iterations), n_inliers=int(result.n_inliers))
-                fit.update({k: (v if np.isfinite(v) else None) for k, v in decision.summary().items()
-                            if k not in ("accept", "reasons")})
-                if not accepted:
-                    flags.append("rejected:" + "; ".join(decision.reasons))
-
+            roi = np.asarray(self.localise(frame.rgb), np.float32)
+            stage["localise"] = _ms(t0)
         t0 = time.perf_counter()
-        kalman, average, out_T = state.kalman, state.average, None
-        if accepted:
+        prob, origin = self.segment(frame.xyz, frame.valid, frame.rgb, roi)
+        prob = np.asarray(prob)
+        points, weights = self._points(frame, prob, origin)
+        stage["segment"] = _ms(t0)
+        fit["n_points"] = int(np.count_nonzero(weights))
+        if fit["n_points"] < int(tc.min_points):
+            flags.append("few_points")
+            return roi, origin, prob, None, None, None, None
+        t0 = time.perf_counter()
+        if T_pred is not None:
+            result = self._register_from(points, weights, T_pred)
+            gap = float(frame.timestamp_s) - state.last_accept_s
+            decision = self._judge(result, points, weights, T_pred, gap)
+            if not decision.accept and int(tc.local_restarts) > 0:
+                retry = self._local_restarts(points, weights, T_pred)
+                d2 = self._judge(retry, points, weights, T_pred, gap)
+                if d2.accept:
+                    result, decision = retry, d2
+                    flags.append("restarted")
+        else:
+            g = self._acquire(points, weights)
+            result, decision = g.icp, g.decision
+            fit["hypotheses"] = int(g.n_hypotheses)
+        stage["register"] = _ms(t0)
+        fit.update(rmse_mm=float(result.rmse_mm), fitness=float(result.fitness), iterations=int(result.iterations),
+                   n_inliers=int(result.n_inliers))
+        fit.update({k: (v if np.isfinite(v) else None) for k, v in decision.summary().items()
+                    if k not in ("accept", "reasons")})
+        if not decision.accept:
+            flags.append("rejected:" + "; ".join(decision.reasons))
+        return roi, origin, prob, points, weights, result, decision
+
+    def _fuse(self, state, t, T_reg, result, points, weights, tracking, flags, fit):
+        """The filters and the mode after this frame: (state, output pose or None)."""
+        tc, kcfg = self.tcfg, self.kalman_cfg
+        kalman, average = state.kalman, state.average
+        if T_reg is not None:  # an accepted registration
             R = FL.measurement_cov(T_reg, result.covariance, self.model.distal_centre, kcfg)
             if tracking:
-                kalman = FL.kalman_predict(kalman, t, kcfg)
-                kalman, nis = FL.kalman_update(kalman, T_reg, R)
+                kalman, nis = FL.kalman_update(FL.kalman_predict(kalman, t, kcfg), T_reg, R)
                 fit["nis"] = round(nis, 3)
             else:
                 kalman = FL.kalman_init(T_reg, R, t, self.model.distal_centre, kcfg)
@@ -326,28 +311,44 @@ class Pipeline:
                 flags.append(f"{'reacquired' if again else 'acquired'}_after_s:{t - state.lost_since_s:.3f}")
             w = weights.astype(np.float64)
             centre = (w[:, None] * points).sum(0) / w.sum()
-            state = state._replace(centre_visible_femur=se3_np.transform_points(se3_np.inverse(T_reg), centre),
-                                   misses=0, last_accept_s=t, mode=TRACK, lost_since_s=None)
             average, T_avg = FL.moving_average_update(average, T_reg, int(tc.moving_average_n))
-            out_T = {"none": T_reg, "moving_average": T_avg, "kalman": kalman.T}[FL.check_filter(tc.filter)]
-        elif tracking:
+            state = state._replace(centre_visible_femur=se3_np.transform_points(se3_np.inverse(T_reg), centre),
+                                   misses=0, last_accept_s=t, mode=TRACK, lost_since_s=None, kalman=kalman,
+                                   average=average)
+            return state, {"none": T_reg, "moving_average": T_avg, "kalman": kalman.T}[FL.check_filter(tc.filter)]
+        if tracking:
             misses = state.misses + 1
             if misses > int(tc.max_coast_frames) or t - state.last_accept_s > float(tc.max_coast_s):
                 flags.append("lost")
-                state = state._replace(mode=LOST, misses=0, lost_since_s=t)
-                kalman = None
-            else:
-                flags.append("coasting")
-                kalman = FL.kalman_predict(kalman, t, kcfg)
-                out_T = kalman.T
-                state = state._replace(misses=misses)
-        elif state.mode != LOST:
-            state = state._replace(mode=ACQUIRE)
+                return state._replace(mode=LOST, misses=0, lost_since_s=t, kalman=None), None
+            flags.append("coasting")
+            kalman = FL.kalman_predict(kalman, t, kcfg)
+            return state._replace(misses=misses, kalman=kalman), kalman.T
+        return (state if state.mode == LOST else state._replace(mode=ACQUIRE)), None
+
+    def step(self, state, frame):
+        """One frame: (state, SensorFrame) -> (state, Estimate). See the module docstring."""
+        t_start = time.perf_counter()
+        t = float(frame.timestamp_s)
+        flags, fit, stage = [], {}, {}
+        if state.lost_since_s is None:
+            state = state._replace(lost_since_s=t)
+        if state.last_index >= 0 and frame.index > state.last_index + 1:
+            flags.append(f"dropped:{frame.index - state.last_index - 1}")
+        state = state._replace(last_index=max(int(frame.index), state.last_index))
+        tracking = state.mode == TRACK and state.kalman is not None
+        mode = TRACK if tracking else (LOST if state.mode == LOST else ACQUIRE)
+        T_pred = FL.predicted_pose(state.kalman, t) if tracking else None
+
+        roi, origin, prob, points, weights, result, decision = self._observe(state, frame, T_pred, flags, fit, stage)
+        T_reg = None if result is None else se3_np.inverse(np.asarray(result.pose, np.float64))
+        accepted = decision is not None and bool(decision.accept)
+        t0 = time.perf_counter()
+        state, out_T = self._fuse(state, t, T_reg if accepted else None, result, points, weights, tracking, flags, fit)
         stage["filter"] = _ms(t0)
         stage["total"] = _ms(t_start)
-        state = state._replace(kalman=kalman, average=average)
         est = Estimate(index=int(frame.index), timestamp_s=t, mode=mode, accepted=accepted, T_cam_femur=out_T,
-                       T_cam_femur_registered=T_reg, velocity=None if kalman is None else kalman.xi.copy(),
+                       T_cam_femur_registered=T_reg, velocity=None if state.kalman is None else state.kalman.xi.copy(),
                        flags=tuple(flags), fit=fit, roi_centre_rc=roi, crop_origin_rc=origin, prob=prob,
                        stage_ms=stage)
         return state, est
