@@ -150,3 +150,22 @@ def test_overlay_and_rerun_recording(setup, tmp_path):
     track(cfg2, tmp_path, pipeline=pipe, source=_FailingSource(frames, 3), progress=False)
     assert (tmp_path / "track.rrd").stat().st_size > 10_000
     assert sorted(p.name for p in (tmp_path / "overlays").iterdir()) == ["000000.png", "000002.png"]
+
+
+def test_nothing_compiles_after_the_warm_up(setup, caplog):
+    """Tracking, a loss and a re-acquisition run on programs compiled by warm_up: no frame pays for XLA."""
+    import logging
+
+    import jax
+
+    cfg, pipe, frames = setup
+    pipe.warm_up(frames[0].shape)
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            ests = _run(pipe, frames)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    assert sum(e.accepted for e in ests) >= 6 and any(e.mode == PL.LOST for e in ests)
+    compiled = [r.getMessage()[:120] for r in caplog.records if "Compiling" in r.getMessage()]
+    assert compiled == []
