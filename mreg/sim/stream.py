@@ -52,9 +52,7 @@ class SimSource:
         _BENCH[(self._cfg_json, self.session)] = bench  # in-process rendering reuses it
         specs = list(enumerate(protocol_frames(bench, cfg)))[int(start):]
         self.specs = specs[:int(n_frames)] if n_frames else specs
-        self.femur_frame = bench.knee.femur_frame
-        self.femur_mesh = bench.knee.meshes["femur"] if hasattr(bench.knee, "meshes") else None
-        self.bench = bench
+        self.bench = bench  # its knee holds the femur mesh and frame the frames show
         self.device_id = f"sim:{int(cfg.camera.device_seed)}"
         self.info = {"kind": "sim", "device_id": self.device_id, "protocol": cfg.protocol,
                      "width": int(cfg.camera.width), "height": int(cfg.camera.height),
