@@ -147,3 +147,26 @@ def test_make_dataset_small_run_resumes_without_duplicates(tmp_path):
     assert len(data["xyz"]) == res["n_captures"]
     assert len({(int(s), int(p)) for s, p in zip(data["session"], data["camera_pose_id"])}) == res["n_captures"]
     assert 0.5 < res["auto_label_iou_mean"] <= 1.0
+
+
+@pytest.mark.slow
+def test_make_dataset_on_ray_stores_the_same_shards_as_local_processes(tmp_path):
+    pytest.importorskip("ray")
+    common = ["--config.n_sessions=2", "--config.poses_per_session=1", "--config.n_samples=2",
+              "--config.workers=2", "--config.tracker.probe_points=600", "--config.labelling.average_frames=2"]
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    assert cli.main(["make-dataset", "--out", str(local), *common]) == 0
+    assert cli.main(["make-dataset", "--out", str(on_ray), *common, "--config.executor=ray"]) == 0
+    res = json.loads((on_ray / "results.json").read_text())
+    assert res["executor"] == "ray" and res["n_sessions"] == 2
+    a, b = ds.load_dataset(local), ds.load_dataset(on_ray)
+    assert a.keys() == b.keys() and len(a["xyz"]) == res["n_captures"] > 0
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_unknown_executor_is_a_clear_error():
+    from mreg.data.executors import ExecutorError, run_sessions
+
+    with pytest.raises(ExecutorError, match="executor must be one of"):
+        run_sessions(print, print, [(1,)], executor="slurm")

@@ -12,7 +12,8 @@ from mreg.sim.defaults import sim_config
 
 def get_config():
     c = sim_config()
-    c.workers = 2
+    c.workers = 2  # worker processes ("local") or local Ray CPUs ("ray" without $RAY_ADDRESS)
+    c.executor = "local"  # "local" (processes on this machine) | "ray" (a Ray cluster: $RAY_ADDRESS, else a local one)
     c.n_sessions = 4  # bench set-ups: each its own knee flexion, exposure, calibration, probe scan
     c.poses_per_session = 5  # camera poses per session (one capture each)
     c.n_samples = 100  # augmented samples (>= captures; the first n_captures are unaugmented)

@@ -4,28 +4,23 @@ Each capture session (one bench set-up: knee flexion, incision size, hand-eye
 calibration, probe scan) is one unit of work and one shard; a finished session
 leaves DIR/shards/shard_NNNNN.npz and DIR/shards/session_NNNNN.json. A rerun skips
 finished sessions, so an interrupted run resumes without lost or duplicated
-samples (every session is seeded by its index alone).
+samples (every session is seeded by its index alone). Sessions run in this process, on
+local worker processes or as Ray tasks (``executor``, see ``mreg.data.executors``).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections import Counter
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from mreg.data import dataset as ds
+from mreg.data.executors import check_executor, run_sessions
 from mreg.data.labelling import LabellingError, auto_label, averaged_frame, label_kwargs, mask_iou
 from mreg.io.frames import LABELS, FrameError, validate_frame
-
-
-# worker processes are spawned, not forked: the parent may already run JAX threads
-_SPAWN = multiprocessing.get_context("spawn")
 
 
 def session_plan(cfg, session):
@@ -72,14 +67,13 @@ def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg, label_frame=No
     return record, None
 
 
-def make_session(cfg_json, session, out_dir):
-    """Worker: simulate, label and store one session; returns its stats dict."""
+def simulate_session(cfg_json, session):
+    """Worker: simulate and label one session; returns (records, stats). Writes nothing."""
     import ml_collections
 
     from mreg.sim import capture, motion, scene
 
     cfg = ml_collections.ConfigDict(json.loads(cfg_json))
-    out_dir = Path(out_dir)
     flexion, exposure = session_plan(cfg, session)
     bench = capture.make_bench(cfg, session, flexion_deg=flexion, exposure=exposure)
     fr = bench.knee.femur_frame
@@ -104,12 +98,19 @@ def make_session(cfg_json, session, out_dir):
             skipped[why] += 1
         else:
             records.append(rec)
+    stats = {"session": session, "n_captures": len(records), "skipped": dict(skipped), "flexion_deg": flexion,
+             "exposure": exposure, "auto_label_iou": [float(r["auto_label_iou"]) for r in records]}
+    return records, stats
+
+
+def store_session(out_dir, records, stats):
+    """Write a simulated session's shard, then its done-marker; returns the stats with the shard's name."""
+    out_dir = Path(out_dir)
+    session = int(stats["session"])
     shard = out_dir / "shards" / f"shard_{session:05d}.npz"
     if records:
         ds.write_shard(shard, records)
-    stats = {"session": session, "n_captures": len(records), "skipped": dict(skipped), "flexion_deg": flexion,
-             "exposure": exposure, "shard": shard.name if records else None,
-             "auto_label_iou": [float(r["auto_label_iou"]) for r in records]}
+    stats = dict(stats, shard=shard.name if records else None)
     tmp = out_dir / "shards" / f"session_{session:05d}.json.tmp"
     tmp.parent.mkdir(parents=True, exist_ok=True)
     tmp.write_text(json.dumps(stats))
@@ -138,17 +139,15 @@ def run(cfg, out_dir, args=None):
             done.pop(s, None)
             todo.append(s)
     resumed = len(done)
-    workers = max(1, min(int(cfg.workers), os.cpu_count() or 1, len(todo) or 1))
+    executor = check_executor(str(cfg.executor))
     with tqdm(total=int(cfg.n_sessions), initial=resumed, desc="make-dataset", unit="session") as bar:
-        if workers == 1:
-            for s in todo:
-                done[s] = make_session(cfg_json, s, out_dir)
-                bar.update(1)
-        else:
-            with ProcessPoolExecutor(workers, mp_context=_SPAWN) as ex:
-                for st in ex.map(make_session, [cfg_json] * len(todo), todo, [str(out_dir)] * len(todo)):
-                    done[st["session"]] = st
-                    bar.update(1)
+        def store(result):
+            st = store_session(out_dir, *result)
+            done[st["session"]] = st
+            bar.update(1)
+
+        run_sessions(simulate_session, store, [(cfg_json, s) for s in todo], executor=executor,
+                     workers=int(cfg.workers))
     sessions = [done[s] for s in sorted(done)]
     shards = [st["shard"] for st in sessions if st["shard"]]
     n_captures = sum(st["n_captures"] for st in sessions)
@@ -174,6 +173,7 @@ def run(cfg, out_dir, args=None):
         "auto_label_iou_min": float(ious.min()),
         "skipped": {"total": int(sum(skipped.values())), **{k: int(v) for k, v in skipped.items()}},
         "resumed_sessions": resumed,
+        "executor": executor,
         "seconds": time.perf_counter() - t0,
         "dataset_dir": str(out_dir),
     }
