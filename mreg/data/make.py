@@ -29,6 +29,21 @@ def session_plan(cfg, session):
     return float(rng.uniform(*cfg.flexion_range_deg)), float(rng.uniform(*cfg.exposure_range))
 
 
+def session_views(cfg, session):
+    """(bench, camera poses) of a dataset session: its set-up and its static-protocol views (femur frame = world)."""
+    from mreg.sim import capture, motion, scene
+
+    flexion, exposure = session_plan(cfg, session)
+    bench = capture.make_bench(cfg, session, flexion_deg=flexion, exposure=exposure)
+    fr = bench.knee.femur_frame
+    axes = scene.leg_axes(bench.knee)
+    rng = np.random.default_rng([int(cfg.seed), session, 11])
+    poses = motion.static_protocol(int(cfg.poses_per_session), 1, fr.distal_centre, rng=rng,
+                                   distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
+                                   up_world=axes.up, image_up_world=axes.thigh_up)
+    return bench, poses
+
+
 def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg, label_frame=None):
     """Label a frame record and cut its 160x160 ROI. Returns (record, None) or (None, skip reason).
 
@@ -71,17 +86,11 @@ def simulate_session(cfg_json, session):
     """Worker: simulate and label one session; returns (records, stats). Writes nothing."""
     import ml_collections
 
-    from mreg.sim import capture, motion, scene
+    from mreg.sim import capture
 
     cfg = ml_collections.ConfigDict(json.loads(cfg_json))
-    flexion, exposure = session_plan(cfg, session)
-    bench = capture.make_bench(cfg, session, flexion_deg=flexion, exposure=exposure)
-    fr = bench.knee.femur_frame
-    axes = scene.leg_axes(bench.knee)
-    rng = np.random.default_rng([int(cfg.seed), session, 11])
-    poses = motion.static_protocol(int(cfg.poses_per_session), 1, fr.distal_centre, rng=rng,
-                                   distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
-                                   up_world=axes.up, image_up_world=axes.thigh_up)
+    bench, poses = session_views(cfg, session)
+    flexion, exposure = bench.knee.flexion_deg, bench.exposure
     rc = capture.raycaster_for(bench, np.eye(4))
     records, skipped = [], Counter()
     min_fraction = float(cfg.labelling.get("average_min_fraction", 0.5))  # of a burst's frames, for its mean point map
