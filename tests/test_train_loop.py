@@ -286,3 +286,22 @@ def test_training_with_averaging_evaluates_and_ships_the_average(tmp_path):
     per_raw = L.evaluate_arrays(task, St.make_eval_step(task), raw, data["test"], 8)
     assert float(np.mean(per_raw["loc_error_px"])) == pytest.approx(r["test_without_ema"]["loc_error_px_mean"],
                                                                     rel=1e-5)
+
+
+def test_init_from_starts_from_the_trained_weights(seg_data, tmp_path):
+    cfg = seg_cfg(**{"train.epochs": 1, "train.ckpt_every_steps": 0})
+    L.train(cfg, seg_data, tmp_path / "a", progress=False)
+    _, trained, _ = L.load_trained(tmp_path / "a" / "checkpoints")
+    # lr 0: fine-tuning keeps the weights it started from, so they must be the trained ones
+    tuned = seg_cfg(**{"train.epochs": 1, "train.ckpt_every_steps": 0, "optim.lr": 0.0,
+                       "train.init_from": str(tmp_path / "a" / "checkpoints")})
+    L.train(tuned, seg_data, tmp_path / "b", progress=False)
+    _, state, _ = L.load_trained(tmp_path / "b" / "checkpoints")
+    fresh = St.init_state(St.make_task(cfg), 0)
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), trained.params, state.params)
+    assert all(jax.tree_util.tree_leaves(same))
+    moved = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), fresh.params, state.params)
+    assert not all(jax.tree_util.tree_leaves(moved))
+    other = seg_cfg(**{"model.base_width": 8, "train.init_from": str(tmp_path / "a" / "checkpoints")})
+    with pytest.raises(St.DataMismatchError, match="init_from=.*do not match"):
+        L.init_from_trained(St.init_state(St.make_task(other), 0), str(tmp_path / "a" / "checkpoints"))

@@ -37,7 +37,8 @@ def get_config():
     # weights (horizon ~1 / (1 - decay) = 500 steps, 6 epochs)
     c.train = dict(batch_size=16, eval_batch_size=32, epochs=100, patience=15, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
-                   data_parallel=False, resume=True, progress=True, ema_decay=0.998)
+                   data_parallel=False, resume=True, progress=True, ema_decay=0.998,
+                   init_from="")  # a trained checkpoint folder (e.g. models/localiser): fine-tune from its weights
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
                   crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256,
                   labels="auto")  # or "ground_truth": the centre of the true femur pixels (an oracle)

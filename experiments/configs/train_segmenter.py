@@ -28,7 +28,8 @@ def get_config():
                    clip_norm=1.0, b1=0.9, b2=0.999)
     c.train = dict(batch_size=16, eval_batch_size=32, epochs=30, patience=6, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="weighted_iou", monitor_mode="max",
-                   data_parallel=False, resume=True, progress=True)
+                   data_parallel=False, resume=True, progress=True,
+                   init_from="")  # a trained checkpoint folder (e.g. models/segmenter): fine-tune from its weights
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
                   stored_size=160, n_synthetic=256, downscale=1.0,
                   labels="auto")  # or "ground_truth": train and test on the simulator's labels (an oracle)

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import jax
+import jax.numpy as jnp
 from tqdm.auto import tqdm
 
 from mreg import metrics as M
@@ -172,6 +173,9 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
     if resume and ckpt.latest_step() is not None:
         state, meta = ckpt.restore(state)
         log(event="resume", step=int(state.step))
+    elif St.cfg_get(cfg, "train.init_from", ""):
+        state = init_from_trained(state, str(cfg.train.init_from))
+        log(event="init_from", checkpoint=str(cfg.train.init_from))
     state = put_state(state)
     keys = task.input_keys
     t_start = time.perf_counter() - float(meta["train_seconds"])
@@ -249,6 +253,25 @@ def _param_count(params):
     from mreg.models import param_count
 
     return param_count(jax.device_get(params))
+
+
+def init_from_trained(state, ckpt_dir):
+    """``state`` with the weights (and moving averages) of a trained checkpoint of the same model.
+
+    The optimizer, step and random key stay ``state``'s own: training starts afresh from those
+    weights (fine-tuning on new data). A checkpoint of another architecture is a
+    ``St.DataMismatchError`` naming the difference.
+    """
+    _, trained, _ = load_trained(ckpt_dir, "best")
+    for name in ("params", "batch_stats"):
+        want = jax.tree_util.tree_map(lambda a: (tuple(a.shape), str(a.dtype)), getattr(state, name))
+        have = jax.tree_util.tree_map(lambda a: (tuple(a.shape), str(a.dtype)), getattr(trained, name))
+        if want != have:
+            raise St.DataMismatchError(f"train.init_from={ckpt_dir}: its {name} do not match this config's model "
+                                       "(another architecture or input channels)")
+    weights = {"params": trained.params, "batch_stats": trained.batch_stats}
+    ema = None if state.ema is None else jax.tree_util.tree_map(jnp.asarray, weights)
+    return state.replace(params=weights["params"], batch_stats=weights["batch_stats"], ema=ema)
 
 
 def load_trained(ckpt_dir, which="best"):
