@@ -40,8 +40,15 @@ def _network_arg(sp):
     add_network_arg(sp)
 
 
+def _report_args(sp):
+    sp.add_argument("dir", help="a run folder with results.json (e.g. of mreg demo)")
+
+
 # name -> (module:function, default config file, help, add_extra_args(subparser))
 COMMANDS = {
+    "demo": ("mreg.demo:run", "demo.py",
+             "the paper's static and dynamic experiments, shortened, on the twin with the shipped models: "
+             "paper-vs-mreg table, report folder (report.md, plots, results.json)", _no_args),
     "simulate": ("mreg.sim.run:run", "simulate.py", "render simulated D415 frames of the exposed knee", _no_args),
     "make-dataset": ("mreg.data.make:run", "dataset.py", "simulate, auto-label and store a training dataset", _no_args),
     "train": ("mreg.train.commands:train_cmd", "train_segmenter.py",
@@ -60,6 +67,7 @@ COMMANDS = {
                          "write frame records (--frames DIR) into a librealsense recording, OUT/recording.db3 "
                          "or --recording FILE.db3",
                          lambda sp: __import__("mreg.io.realsense", fromlist=["add_export_args"]).add_export_args(sp)),
+    "report": ("mreg.demo:report_cmd", None, "rebuild DIR/report.md and its plots from DIR/results.json", _report_args),
 }
 
 
@@ -92,9 +100,10 @@ def build_parser():
     sub = p.add_subparsers(dest="command", required=True)
     for name, (_, cfg_file, help_, add_args) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_)
-        sp.add_argument("--config", default=str(DEFAULT_CONFIGS / cfg_file) if cfg_file else None,
-                        help=f"experiment config (default experiments/configs/{cfg_file})")
-        sp.add_argument("--out", default=f"runs/{name}", help="output directory")
+        if cfg_file:
+            sp.add_argument("--config", default=str(DEFAULT_CONFIGS / cfg_file),
+                            help=f"experiment config (default experiments/configs/{cfg_file})")
+            sp.add_argument("--out", default=f"runs/{name}", help="output directory")
         add_args(sp)
     return p
 
@@ -123,6 +132,9 @@ def main(argv=None):
         rest, overrides = _split_overrides(argv)
         args = build_parser().parse_args(rest)
         target = COMMANDS[args.command][0]
+        if COMMANDS[args.command][1] is None:  # a command over an existing run folder: no config, no run files
+            print(f"wrote {_resolve(target)(args.dir)}")
+            return 0
         cfg = load_config(args.config, overrides) if args.config else None
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,124 @@
+"""`mreg demo`: the paper's static and dynamic experiments, shortened, end to end, and their report.
+
+Renders the two sequences of one bench (experiments/configs/demo.py), tracks each with the shipped
+models as `mreg track` does (every static frame; the motion offered in real time, the newest frame
+waiting in a slot of one, as from a live camera), and writes DIR/results.json (``static``, ``dynamic``: error summaries;
+``update_ms``; ``seconds``), DIR/report.md with the paper's tables beside mreg's figures, and the
+plots (``mreg.report``). ``mreg report DIR`` rebuilds the report from those files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mreg import report
+
+
+def sequence_config(cfg, name):
+    """The simulate config of the ``static`` or ``dynamic`` sequence of the demo's bench."""
+    sim = cfg.track.sim.copy_and_resolve_references()
+    sim.seed, sim.previews = int(cfg.seed), False
+    if name == "static":
+        sim.protocol = "static"
+        sim.static.n_poses, sim.static.frames_per_pose = int(cfg.static.n_poses), int(cfg.static.frames_per_pose)
+    else:
+        sim.protocol = "hand_held"
+        sim.hand_held.duration_s = float(cfg.dynamic.duration_s)
+    return sim
+
+
+def rendered(sim_cfg, cache_dir, fallback_dir):
+    """The frames folder of a sequence: rendered by `mreg simulate` into ``cache_dir`` (keyed by the
+    config) unless already there; into ``fallback_dir`` when ``cache_dir`` is ""."""
+    from mreg.config import to_dict
+    from mreg.sim.run import run as simulate
+
+    if cache_dir:
+        key = hashlib.sha1(json.dumps(to_dict(sim_cfg), sort_keys=True).encode()).hexdigest()[:12]
+        out = Path(cache_dir) / f"{sim_cfg.protocol}_{key}"
+    else:
+        out = Path(fallback_dir)
+    if not (out / "results.json").is_file():
+        res = simulate(sim_cfg, out)
+        (out / "results.json").write_text(json.dumps(res, default=str))
+    return out / "frames"
+
+
+def _update_ms(poses_path):
+    rows = [json.loads(line) for line in Path(poses_path).read_text().splitlines() if line.strip()]
+    return [r["stage_ms"].get("total") for r in rows]
+
+
+def run(cfg, out_dir, args=None):
+    """The `mreg demo` command."""
+    import jax
+
+    from mreg.io.sources import FrameDirSource
+    from mreg.sim.capture import make_bench
+    from mreg.tracking import pipeline as PL
+    from mreg.tracking.run import track
+    from mreg.tracking.setup import load_model_for
+
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    sims = {name: sequence_config(cfg, name) for name in ("static", "dynamic")}
+    frames = {name: rendered(s, cfg.cache_dir, out_dir / f"frames_{name}") for name, s in sims.items()}
+    knee = make_bench(sims["static"], 0).knee  # the patient: both sequences are of this bench
+    tcfg = cfg.track.copy_and_resolve_references()
+    pipeline = PL.Pipeline.build(tcfg, load_model_for(tcfg, knee))
+    runs = {}
+    for name in ("static", "dynamic"):
+        tcfg.pace = "fast" if name == "static" else "real_time"  # every static frame; the motion as a live camera
+        tcfg.output.overlay_every = int(cfg.overlay_every) if name == "dynamic" else 0
+        runs[name] = track(tcfg, out_dir / name, pipeline=pipeline, source=FrameDirSource(frames[name]))
+    static_err = report.read_errors(out_dir / "static" / "errors.jsonl", "error")
+    dynamic_err = report.read_errors(out_dir / "dynamic" / "errors.jsonl", "error_delivered")
+    upd = {name: _update_ms(out_dir / name / "poses.jsonl") for name in runs}
+    res = {
+        "static": dict(report.error_summary(static_err), accepted=runs["static"]["accepted"]),
+        "dynamic": dict(report.error_summary(dynamic_err, report.ERROR_KEYS[:2]),
+                        frames_without_pose=runs["dynamic"]["frames_without_pose"]),
+        "update_ms": dict(report.summary(upd["static"] + upd["dynamic"]),
+                          static=report.summary(upd["static"]), dynamic=report.summary(upd["dynamic"])),
+        "false_accepts": int(runs["static"]["false_accepts"] + runs["dynamic"]["false_accepts"]),
+        "throughput_hz": runs["dynamic"]["throughput_hz"],
+        "latency_ms_median": runs["dynamic"]["latency_ms"]["median"],
+        "files": {"static_errors": "static/errors.jsonl", "dynamic_errors": "dynamic/errors.jsonl"},
+        "run": {"static_frames": runs["static"]["n_frames"], "static_poses": int(cfg.static.n_poses),
+                "dynamic_frames": runs["dynamic"]["n_frames"] + runs["dynamic"]["frames_dropped_by_pacing"],
+                "dynamic_frames_processed": runs["dynamic"]["n_frames"], "dynamic_s": float(cfg.dynamic.duration_s),
+                "femur": knee.meshes["femur"].source or knee.meshes["femur"].name,
+                "device": f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, "
+                          f"{platform.processor() or platform.machine()}"},
+    }
+    overlays = sorted((out_dir / "dynamic" / "overlays").glob("*.png"))
+    if overlays:
+        shutil.copy(overlays[0], out_dir / "overlay.png")
+        res["overlay"] = "overlay.png"
+    res["seconds"] = time.perf_counter() - t_start
+    (out_dir / "results.json").write_text(json.dumps(res, indent=2, default=_json_default))
+    path = report.write_report(out_dir, res)
+    print(report.paper_table(res))
+    print(f"report: {path}")
+    return res
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(type(o))
+
+
+def report_cmd(directory):
+    """`mreg report DIR`: rebuild DIR/report.md and its plots from DIR/results.json."""
+    return report.write_report(directory)

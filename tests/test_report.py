@@ -1,0 +1,72 @@
+"""mreg.report (the paper beside mreg) and `mreg report` / `mreg demo` end to end."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mreg import cli, report
+
+
+def test_summary_matches_numpy():
+    x = np.random.default_rng(0).normal(2.0, 0.5, 200)
+    s = report.summary(list(x) + [None, float("nan")])
+    assert s["n"] == 200
+    assert s["mean"] == pytest.approx(x.mean()) and s["sd"] == pytest.approx(x.std(ddof=1))
+    half = 1.96 * x.std(ddof=1) / np.sqrt(200)
+    np.testing.assert_allclose(s["ci95"], [x.mean() - half, x.mean() + half])
+    assert report.summary([]) is None
+
+
+def _fake_run(tmp_path, static_mm=0.5, dynamic_mm=2.0):
+    rng = np.random.default_rng(1)
+    for name, mm, key in (("static", static_mm, "error"), ("dynamic", dynamic_mm, "error_delivered")):
+        (tmp_path / name).mkdir()
+        with open(tmp_path / name / "errors.jsonl", "w") as f:
+            for i in range(30):
+                e = {k: float(rng.normal(0.5, 0.1)) for k in report.ERROR_KEYS}
+                e["translation_mm"] = float(mm + rng.normal(0, 0.05))
+                f.write(json.dumps({"index": i, "timestamp_s": i / 30, "accepted": i != 3, key: e,
+                                    "error" if key != "error" else "error_delivered": None}) + "\n")
+    st = report.error_summary(report.read_errors(tmp_path / "static" / "errors.jsonl", "error"))
+    dy = report.error_summary(report.read_errors(tmp_path / "dynamic" / "errors.jsonl", "error_delivered"),
+                              report.ERROR_KEYS[:2])
+    res = {"static": dict(st, accepted=29), "dynamic": dict(dy, frames_without_pose=0),
+           "update_ms": {"static": report.summary([40.0, 42.0]), "dynamic": report.summary([30.0, 31.0])},
+           "files": {"static_errors": "static/errors.jsonl", "dynamic_errors": "dynamic/errors.jsonl"},
+           "seconds": 1.0, "false_accepts": 0}
+    (tmp_path / "results.json").write_text(json.dumps(res))
+    return res
+
+
+def test_report_rebuilds_from_the_run_folder_and_says_what_is_missed(tmp_path):
+    res = _fake_run(tmp_path)
+    assert res["static"]["translation_mm"]["n"] == 29  # the rejected frame is not a static error
+    assert cli.main(["report", str(tmp_path)]) == 0
+    text = (tmp_path / "report.md").read_text()
+    assert "2.74 ± 1.13" in text and "6.66 ± 3.07" in text and "187.8 ± 14.0" in text  # the paper's Tables 4-6
+    assert "≤ 1: met" in text  # static translation 0.5 mm
+    excess = res["dynamic"]["translation_mm"]["mean"] - 1.5
+    assert f"missed by {excess:.2f}" in text  # dynamic translation 2 mm against 1.5
+    for png in ("static_errors.png", "dynamic_error.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+
+
+def test_report_of_a_folder_without_results_is_a_clear_error(tmp_path, capsys):
+    assert cli.main(["report", str(tmp_path)]) == 2
+    assert "no results to report" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_and_writes_the_keys_it_promises(tmp_path):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--out", str(out), "--config.static.n_poses=2", "--config.static.frames_per_pose=2",
+                     "--config.dynamic.duration_s=1.0", "--config.cache_dir=", "--config.overlay_every=10"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    for section, key in (("static", "translation_mm"), ("static", "rotation_deg"), ("dynamic", "translation_mm"),
+                         ("dynamic", "rotation_deg")):
+        assert res[section][key]["mean"] >= 0.0
+    assert res["update_ms"]["median"] > 0 and res["seconds"] > 0
+    assert res["run"]["static_frames"] == 4 and res["run"]["dynamic_frames"] == 30
+    assert (out / "report.md").is_file() and (out / "overlay.png").is_file()
+    assert json.loads((out / "config.json").read_text())["static"]["n_poses"] == 2
