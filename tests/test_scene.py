@@ -134,3 +134,34 @@ def test_bad_parameters_raise():
         build_scene(k, n_retractors=-1)
     with pytest.raises(SceneError, match="landmark"):
         build_scene(types.SimpleNamespace(meshes=k.meshes, T_femur_bone=k.T_femur_bone, landmarks={}))
+
+
+def test_clutter_off_gives_the_tidy_scene_bit_for_bit(knee):
+    from mreg.sim.defaults import sim_config
+
+    off = sim_config().scene
+    off.clutter, off.n_retractors = False, 2
+    for seed, exposure in ((3, 0.7), (11, 0.4)):
+        a = build_scene(knee, exposure=exposure, seed=seed)
+        b = build_scene(knee, exposure=exposure, n_retractors=int(off.n_retractors), seed=seed, clutter=off,
+                        clutter_key=(0, seed))
+        assert [(p.name, p.label, p.material) for p in a] == [(p.name, p.label, p.material) for p in b]
+        for p, q in zip(a, b):
+            np.testing.assert_array_equal(p.mesh.vertices, q.mesh.vertices)
+            np.testing.assert_array_equal(p.mesh.triangles, q.mesh.triangles)
+    # the old materials keep their ids
+    assert MATERIALS[:10] == ("bone", "cartilage", "skin", "fat", "muscle", "remnant", "metal", "drape", "table", "rig")
+
+
+def test_clutter_leaves_the_leg_and_the_wound_walls_alone(knee):
+    from mreg.sim.defaults import sim_config
+
+    on = sim_config().scene
+    tidy = {p.name: p for p in build_scene(knee, exposure=0.7, seed=3)}
+    busy = {p.name: p for p in build_scene(knee, exposure=0.7, n_retractors=-1, seed=3, clutter=on, clutter_key=(0, 3))}
+    for name in ("femur_bone", "femur_cartilage", "tibia_bone", "fibula"):
+        np.testing.assert_array_equal(tidy[name].mesh.vertices, busy[name].mesh.vertices)
+    assert "patella" in tidy and "patella_cartilage" in busy and "patella_bone" in busy
+    n_pat = len(tidy["patella"].mesh.triangles)
+    assert len(busy["patella_bone"].mesh.triangles) + len(busy["patella_cartilage"].mesh.triangles) == n_pat
+    assert 0.1 < len(busy["patella_cartilage"].mesh.triangles) / n_pat < 0.6

@@ -77,6 +77,7 @@ def make_session(cfg_json, session, out_dir):
     import ml_collections
 
     from mreg.sim import capture, motion, scene
+    from mreg.sim.view import view_kwargs
 
     cfg = ml_collections.ConfigDict(json.loads(cfg_json))
     out_dir = Path(out_dir)
@@ -87,7 +88,7 @@ def make_session(cfg_json, session, out_dir):
     rng = np.random.default_rng([int(cfg.seed), session, 11])
     poses = motion.static_protocol(int(cfg.poses_per_session), 1, fr.distal_centre, rng=rng,
                                    distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
-                                   up_world=axes.up, image_up_world=axes.thigh_up)
+                                   up_world=axes.up, image_up_world=axes.thigh_up, **view_kwargs(cfg, bench))
     rc = capture.raycaster_for(bench, np.eye(4))
     records, skipped = [], Counter()
     min_fraction = float(cfg.labelling.get("average_min_fraction", 0.5))  # of a burst's frames, for its mean point map

@@ -194,7 +194,9 @@ def d415(width=640, height=360, colour_width=None, colour_height=None, **overrid
 # metal retractors give the highlights that saturate the imagers; with the default threshold 0.5
 # a specularity <= 0.5 never does. Keys in the order of mreg.sim.scene.MATERIALS (material ids).
 SPECULARITY_BY_MATERIAL = {"bone": 0.7, "cartilage": 0.9, "skin": 0.3, "fat": 0.6, "muscle": 0.6,
-                           "remnant": 0.6, "metal": 1.0, "drape": 0.0, "table": 0.8, "rig": 0.5}
+                           "remnant": 0.6, "metal": 1.0, "drape": 0.0, "table": 0.8, "rig": 0.5,
+                           "glove": 0.4, "gauze": 0.0, "gauze_bloody": 0.6, "plastic": 0.7, "marker": 1.0,
+                           "drape_blue": 0.0, "drape_green": 0.0, "floor": 0.6, "wall": 0.0, "equipment": 0.6}
 
 
 def default_noise_config():

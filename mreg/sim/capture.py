@@ -65,7 +65,8 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
         parametric=bool(cfg.parametric_femur),
     )
     exposure = float(cfg.scene.exposure if exposure is None else exposure)
-    parts = scenelib.build_scene(knee, exposure=exposure, n_retractors=int(cfg.scene.n_retractors), seed=seed * 1000 + session)
+    parts = scenelib.build_scene(knee, exposure=exposure, n_retractors=int(cfg.scene.n_retractors), seed=seed * 1000 + session,
+                                 clutter=cfg.scene, clutter_key=(seed, session))
     cam = d415cam.d415(int(cfg.camera.width), int(cfg.camera.height))
     noise_cfg = d415cam.default_noise_config()
     noise_cfg.enabled = bool(cfg.camera.noise)

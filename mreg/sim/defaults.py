@@ -27,7 +27,28 @@ def sim_config():
 
     c.scene = ml_collections.ConfigDict()
     c.scene.exposure = 0.7  # 0 small window .. 1 maximum exposure
-    c.scene.n_retractors = 2
+    c.scene.n_retractors = -1  # retractors on the wound rim: -1 a number drawn per session in retractor_count_range, else this many
+    c.scene.clutter = True  # the props of mreg/sim/props.py (hands, marker, sponges, suction, ...); False (with
+    #                         n_retractors = 2, view = "centred"): the tidy scene and views of before, bit for bit
+    c.scene.retractor_count_range = (0, 4)  # (low, high) inclusive, when n_retractors = -1
+    c.scene.retractor_shapes = ("hohmann", "rake", "rod")  # shapes drawn for each retractor (clutter on)
+    c.scene.n_hands_max = 2  # gloved hands per session: 0 .. n_hands_max, uniform
+    c.scene.hand_cover_range = (0.0, 0.3)  # fraction of the wound opening the hands cover (along the wound's normal)
+    c.scene.hand_hold_prob = 0.4  # a hand holds a retractor's grip (when a free one is there) instead of resting on the margin
+    c.scene.femur_marker = True  # the tracker's femur marker (pins, clamp, array, spheres) where the bench mounts it
+    c.scene.n_sponges_max = 3  # gauze sponges per session: 0 .. n_sponges_max, uniform
+    c.scene.sponge_blood_prob = 0.5  # a sponge is blood-soaked
+    c.scene.suction_prob = 0.6  # a Yankauer suction tip and tube are in the wound
+    c.scene.wound_contents = True  # menisci on the plateau and the infrapatellar fat pad
+    c.scene.incision_distal_mm = (0.0, 40.0)  # the arthrotomy runs on distally by this much (mm, uniform): the plateau shows
+    c.scene.drape_materials = ("drape", "drape_blue", "drape_green")  # drape colours drawn per session (teal, blue, green)
+    c.scene.room = True  # floor, walls, ceiling and OR equipment instead of a void
+    c.scene.wall_distance_mm = (2500.0, 4500.0)  # each wall's distance from the knee (mm, uniform)
+    c.scene.equipment_distance_mm = (1500.0, 4000.0)  # OR equipment's distance from the knee (mm, uniform)
+    c.scene.floor_below_table_mm = (800.0, 1000.0)  # table-top height above the floor (mm, uniform)
+    c.scene.view = "offset"  # capture poses: "offset" puts the distal femur centre at a random pixel of the central
+    #                          view_fraction of the image; "centred" aims at it (the views of before)
+    c.scene.view_fraction = 0.6  # the central share of the image width and height the distal centre lands in ("offset")
 
     c.tracker = ml_collections.ConfigDict()
     c.tracker.fiducial_noise_mm = 0.1  # marker-origin RMS of the optical tracker

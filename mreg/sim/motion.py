@@ -98,6 +98,11 @@ def static_protocol(
     aim_jitter_mm=10.0,
     fps=30.0,
     move_time_s=3.0,
+    view="centred",
+    K=None,
+    image_size=None,
+    view_fraction=0.6,
+    view_rng=None,
 ):
     """Stage 1: the camera at ``n_poses`` fixed positions around the knee, ``frames_per_pose`` frames each.
 
@@ -109,9 +114,15 @@ def static_protocol(
     the nominal view) rotated by a roll uniform in roll_range_deg. The pose is identical for
     all frames of a pose (per-frame sensor noise is the renderer's job).
 
+    ``view="offset"``: the camera, placed as above, is then turned about its centre so that the
+    target lands at a pixel uniform in the central ``view_fraction`` of the width and height of
+    an image of ``image_size`` (W, H) pixels with intrinsics ``K`` (drawn from ``view_rng``,
+    default ``rng``, after the pose's other draws); the aim jitter is drawn but not applied
+    (the target is exactly at that pixel, key ``target_rc``). ``"centred"``: as before.
+
     Returns a list of n_poses * frames_per_pose dicts with T_world_cam (4, 4), timestamp_s,
-    camera_pose_id, frame_in_pose, distance_mm, aim_world (3,). Timestamps run at ``fps``
-    within a pose, with ``move_time_s`` between poses.
+    camera_pose_id, frame_in_pose, distance_mm, aim_world (3,) (and target_rc (2,) for
+    "offset"). Timestamps run at ``fps`` within a pose, with ``move_time_s`` between poses.
     """
     if not (isinstance(n_poses, (int, np.integer)) and n_poses >= 1):
         raise MotionError(f"n_poses must be a positive int, got {n_poses!r}")
@@ -126,6 +137,12 @@ def static_protocol(
         raise MotionError(f"fps must be > 0 and move_time_s >= 0, got {fps}, {move_time_s}")
     if aim_jitter_mm < 0 or aim_jitter_mm >= lo:
         raise MotionError(f"aim_jitter_mm must be in [0, {lo}) mm, got {aim_jitter_mm}")
+    if view not in ("centred", "offset"):
+        raise MotionError(f"view must be 'centred' or 'offset', got {view!r}")
+    if view == "offset" and (K is None or image_size is None):
+        raise MotionError("view='offset' needs the camera's K and image_size (W, H)")
+    if not 0.0 <= view_fraction <= 1.0:
+        raise MotionError(f"view_fraction must lie in [0, 1], got {view_fraction}")
     target = _vec3(target_world, "target_world")
     nominal = _unit(up_world if view_dir_world is None else view_dir_world, "view_dir_world")
     if image_up_world is None:
@@ -144,7 +161,16 @@ def static_protocol(
             jitter = sample_cap(rng.standard_normal(3), np.pi, rng) * aim_jitter_mm * rng.uniform() ** (1 / 3)
         aim = target + jitter
         roll = np.radians(rng.uniform(*roll_range_deg))
-        T = look_at(aim + dist * direction, aim, img_up, roll)
+        extra = {}
+        if view == "offset":
+            from mreg.sim.view import aim_target_at_pixel, sample_target_px
+
+            aim = target
+            target_rc = sample_target_px(rng if view_rng is None else view_rng, image_size, view_fraction)
+            T = aim_target_at_pixel(look_at(aim + dist * direction, aim, img_up, roll), target, K, target_rc)
+            extra = {"target_rc": target_rc}
+        else:
+            T = look_at(aim + dist * direction, aim, img_up, roll)
         for f in range(int(frames_per_pose)):
             frames.append({
                 "T_world_cam": T.copy(),
@@ -153,6 +179,7 @@ def static_protocol(
                 "frame_in_pose": f,
                 "distance_mm": float(dist),
                 "aim_world": aim.copy(),
+                **{k: v.copy() for k, v in extra.items()},
             })
         t0 += frames_per_pose / fps + move_time_s
     return frames

@@ -26,6 +26,7 @@ _SPAWN = multiprocessing.get_context("spawn")
 def protocol_frames(bench, cfg):
     """List of per-frame specs: dict(T_world_cam, T_world_femur, T_world_femur_tracker, timestamp_s, ids)."""
     from mreg.sim import motion, scene
+    from mreg.sim.view import view_kwargs
 
     knee = bench.knee
     fr = knee.femur_frame
@@ -35,7 +36,7 @@ def protocol_frames(bench, cfg):
         s = cfg.static
         poses = motion.static_protocol(int(s.n_poses), int(s.frames_per_pose), fr.distal_centre, rng=rng,
                                        distance_range_mm=tuple(s.distance_mm), cone_deg=float(s.cone_deg),
-                                       up_world=axes.up, image_up_world=axes.thigh_up)
+                                       up_world=axes.up, image_up_world=axes.thigh_up, **view_kwargs(cfg, bench))
         return [dict(T_world_cam=p["T_world_cam"], T_world_femur=np.eye(4), T_world_femur_tracker=None,
                      timestamp_s=p["timestamp_s"], camera_pose_id=p["camera_pose_id"], frame_in_pose=p["frame_in_pose"])
                 for p in poses]

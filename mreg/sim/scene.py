@@ -22,7 +22,11 @@ import numpy as np
 from mreg.io.frames import LABELS, LABEL_NAMES
 from mreg.sim.anatomy import Mesh
 
-MATERIALS = ("bone", "cartilage", "skin", "fat", "muscle", "remnant", "metal", "drape", "table", "rig")
+MATERIALS = ("bone", "cartilage", "skin", "fat", "muscle", "remnant", "metal", "drape", "table", "rig",
+             # the clutter of props.py (appended: the first ten keep their ids)
+             "glove", "gauze", "gauze_bloody", "plastic", "marker", "drape_blue", "drape_green", "floor", "wall",
+             "equipment")
+DRAPE_MATERIALS = ("drape", "drape_blue", "drape_green")  # teal, blue, green
 MATERIAL_IDS = {m: i for i, m in enumerate(MATERIALS)}
 
 BONE_LABELS = {"femur": LABELS["femur"], "tibia": LABELS["tibia"], "fibula": LABELS["tibia"], "patella": LABELS["patella"]}
@@ -702,19 +706,39 @@ def _split_articular(mesh, ax, bone):
 
 
 def build_scene(knee, *, exposure=0.7, n_retractors=2, remnants=True, seed=0, drapes=True, rig=True, table=True,
-                retractors=True):
+                retractors=True, clutter=None, clutter_key=(0, 0)):
     """The full surgical scene for a Knee, as a list of SceneMesh in the femur frame (mm).
 
     ``exposure`` in [0, 1] sets the incision (0: small window over the trochlea, 1: maximum
     exposure of the distal femur); ``n_retractors`` retractors hook the wound edges (medial and
-    lateral first); ``remnants`` adds tissue patches on the femur near the rim; ``seed`` drives
-    all random shape detail. About 100-140k triangles in all.
+    lateral first; -1: a number drawn in ``clutter.retractor_count_range``); ``remnants`` adds
+    tissue patches on the femur near the rim; ``seed`` drives all random shape detail. About
+    100-140k triangles in all.
+
+    ``clutter``: None, or the ``scene`` config block (mreg/sim/defaults.py); with
+    ``clutter.clutter`` on, the wound and room get the props of ``mreg.sim.props`` (retractors
+    of several shapes, gloved hands, the femur marker, sponges, suction, menisci, fat pad, the
+    patella's cartilage, a distally longer incision, drapes of several colours, the operating
+    room), all drawn from ``np.random.default_rng([*clutter_key, 184])`` (``clutter_key`` =
+    (config seed, capture session)); the parts of the tidy scene keep their order and come first.
+    With ``clutter`` None or off (and ``n_retractors`` >= 0) the scene is exactly the tidy one.
     """
     if not 0.0 <= float(exposure) <= 1.0:
         raise SceneError(f"exposure must lie in [0, 1], got {exposure}")
-    if int(n_retractors) < 0 or int(n_retractors) > 6:
-        raise SceneError(f"n_retractors must be 0..6, got {n_retractors}")
+    if int(n_retractors) < -1 or int(n_retractors) > 6:
+        raise SceneError(f"n_retractors must be -1 (drawn) or 0..6, got {n_retractors}")
+    if int(n_retractors) == -1 and clutter is None:
+        raise SceneError("n_retractors = -1 draws the number from the scene config: pass clutter=cfg.scene")
     rng = np.random.default_rng(seed)
+    prng = np.random.default_rng([int(k) for k in clutter_key] + [184])
+    on = clutter is not None and bool(clutter.clutter)
+    if int(n_retractors) == -1:
+        lo, hi = (int(k) for k in clutter.retractor_count_range)
+        if not 0 <= lo <= hi <= 6:
+            raise SceneError(f"scene.retractor_count_range must be 0 <= low <= high <= 6, got {(lo, hi)}")
+        n_retractors = int(prng.integers(lo, hi + 1))
+    if on:
+        from mreg.sim import props
     ax = leg_axes(knee)
     bones = _bone_meshes(knee)
     parts = []
@@ -722,11 +746,16 @@ def build_scene(knee, *, exposure=0.7, n_retractors=2, remnants=True, seed=0, dr
         if name in ("femur", "tibia"):
             for sub, mat in _split_articular(mesh, ax, name):
                 parts.append(SceneMesh(sub, BONE_LABELS[name], mat, sub.name))
+        elif name == "patella" and on:
+            for sub, mat in props.split_patella(mesh, np.asarray(knee.T_femur_bone["patella"])[:3, :3]):
+                parts.append(SceneMesh(sub, BONE_LABELS[name], mat, sub.name))
         else:
             parts.append(SceneMesh(mesh, BONE_LABELS.get(name, LABELS["background"]), "bone", name))
     bone_scene = _raycasting_scene(list(bones.values()))
     env = build_envelope(knee, bones, seed=int(rng.integers(1 << 31)))
     inc = make_incision(knee, env, float(exposure))
+    if on:  # the arthrotomy runs on to the tibial tuberosity
+        inc = dataclasses.replace(inc, s_lo=inc.s_lo - float(prng.uniform(*clutter.incision_distal_mm)))
     ss, tt = np.meshgrid(env.s, env.theta, indexing="ij")
     cut = inc.inside(ss, tt, env.radius)
     parts.append(SceneMesh(_envelope_mesh(env, cut, "skin"), LABELS["soft_tissue"], "skin", "skin"))
@@ -743,29 +772,76 @@ def build_scene(knee, *, exposure=0.7, n_retractors=2, remnants=True, seed=0, dr
         if len(on_femur):
             for patch in _remnants(bones["femur"], on_femur, rng, n_patches=6 + int(4 * exposure)):
                 parts.append(SceneMesh(patch, LABELS["soft_tissue"], "remnant", patch.name))
-    if retractors and n_retractors > 0:
+    wound = grips = None
+    if on:
+        wound = props.make_wound(P0, e, Pb, to_c)
+    if retractors and n_retractors > 0 and on:
+        ret_parts, grips = props.retractors(wound, n_retractors, tuple(clutter.retractor_shapes),
+                                            props.BoneClearance(bones.values()), prng)
+        parts.extend(ret_parts)
+    elif retractors and n_retractors > 0:
         n = len(P0)
         starts = [n // 4, 3 * n // 4, n // 2, 0, n // 8, 5 * n // 8][:n_retractors]
         for k, j in enumerate(starts):
             j = (j + int(rng.integers(-6, 7))) % n
             r = _retractor(P0[j], e[j], Pb[j], to_c[j], rng, f"retractor_{k}")
             parts.append(SceneMesh(r, LABELS["instrument"], "metal", r.name))
+    sleeve_mat = sheet_mat = "drape"
+    if on:
+        choices = tuple(clutter.drape_materials)
+        if not choices or any(m not in DRAPE_MATERIALS for m in choices):
+            raise SceneError(f"scene.drape_materials must be a non-empty subset of {DRAPE_MATERIALS}, got {choices}")
+        sleeve_mat = choices[int(prng.integers(len(choices)))]
+        sheet_mat = choices[int(prng.integers(len(choices)))] if prng.uniform() < 0.3 else sleeve_mat
     if drapes:
         margin = 60.0
         for rng_s, nm in (((inc.s_hi + margin, env.s[-1] - 5.0), "drape_thigh"), ((env.s[0] + 5.0, inc.s_lo - margin), "drape_shin")):
             sl = _drape_sleeve(env, rng_s, rng, name=nm)
             if sl is not None:
-                parts.append(SceneMesh(sl, LABELS["background"], "drape", nm))
-    if table or rig or drapes:
+                parts.append(SceneMesh(sl, LABELS["background"], sleeve_mat, nm))
+    top = None
+    if table or rig or drapes or on:
         tab, sheet, top = _table_and_sheet(env, ax, rng)
         if table:
             parts.append(SceneMesh(tab, LABELS["background"], "table", "table"))
         if drapes:
-            parts.append(SceneMesh(sheet, LABELS["background"], "drape", "drape_sheet"))
+            parts.append(SceneMesh(sheet, LABELS["background"], sheet_mat, "drape_sheet"))
         if rig:
             for p in _rig(env, ax, top, rng):
                 parts.append(SceneMesh(p, LABELS["background"], "rig", p.name))
+    if on:
+        parts.extend(_clutter(knee, bones, ax, wound, grips or [], top, sleeve_mat, clutter, prng))
     return parts
+
+
+def _clutter(knee, bones, ax, wound, grips, table_top, sleeve_mat, cfg, prng):
+    """The props of ``mreg.sim.props`` for a scene with clutter on (see build_scene), in a fixed draw order."""
+    from mreg.sim import props
+
+    clearance = props.BoneClearance(bones.values())
+    out = []
+    if bool(cfg.wound_contents):
+        out += props.menisci(knee, bones, prng)
+        out += props.fat_pad(knee, clearance, prng)
+    if bool(cfg.femur_marker):
+        T = np.linalg.inv(props.femur_marker_pose(knee))
+        from mreg.sim.tracker import default_femur_marker
+
+        out += props.femur_marker(bones["femur"], T, default_femur_marker().fiducials_mm)
+    n_hands = int(prng.integers(0, int(cfg.n_hands_max) + 1))
+    hands, _ = props.gloved_hands(wound, grips, ax.up, clearance, prng, n_hands=n_hands,
+                                  cover_range=tuple(cfg.hand_cover_range), hold_prob=float(cfg.hand_hold_prob),
+                                  sleeve_material=sleeve_mat)
+    out += hands
+    out += props.sponges(wound, clearance, prng, n=int(prng.integers(0, int(cfg.n_sponges_max) + 1)),
+                         blood_prob=float(cfg.sponge_blood_prob))
+    if prng.uniform() < float(cfg.suction_prob):
+        out += props.suction(wound, clearance, table_top, ax.up, prng)
+    if bool(cfg.room):
+        out += props.operating_room(ax, table_top, prng, wall_distance_mm=tuple(cfg.wall_distance_mm),
+                                    equipment_distance_mm=tuple(cfg.equipment_distance_mm),
+                                    floor_below_table_mm=tuple(cfg.floor_below_table_mm), drape_material=sleeve_mat)
+    return out
 
 
 def scene_triangle_count(parts):
