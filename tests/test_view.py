@@ -81,3 +81,15 @@ def test_femur_centre_and_crop_share():
         femur_crop_share(np.zeros((100, 100), np.uint8), (50, 50))
     r = sample_target_px(np.random.default_rng(0), (640, 360), 0.0)
     np.testing.assert_allclose(r, [179.5, 319.5])
+
+
+def test_offset_view_distance_density():
+    kw = dict(rng=np.random.default_rng(3), distance_range_mm=(400.0, 1000.0), view="offset", K=K, image_size=(640, 360))
+    d0 = np.array([f["distance_mm"] for f in motion.static_protocol(4000, 1, np.zeros(3), **kw)])
+    kw["rng"] = np.random.default_rng(3)
+    d2 = np.array([f["distance_mm"] for f in motion.static_protocol(4000, 1, np.zeros(3), view_distance_power=2.0, **kw)])
+    assert d0.min() >= 400 and d2.min() >= 400 and d0.max() <= 1000 and d2.max() <= 1000
+    assert np.mean(d0) == pytest.approx(700.0, abs=10.0)
+    # density ~ d**2 on [400, 1000]: mean = 3/4 (1000^4 - 400^4) / (1000^3 - 400^3)
+    assert np.mean(d2) == pytest.approx(0.75 * (1e12 - 400.0**4) / (1e9 - 400.0**3), abs=10.0)
+    assert np.all(np.diff(d2[np.argsort(d0)]) >= 0)  # the same draws, mapped monotonically

@@ -49,6 +49,8 @@ def sim_config():
     c.scene.view = "offset"  # capture poses: "offset" puts the distal femur centre at a random pixel of the central
     #                          view_fraction of the image; "centred" aims at it (the views of before)
     c.scene.view_fraction = 0.6  # the central share of the image width and height the distal centre lands in ("offset")
+    c.scene.view_distance_power = 2.0  # "offset": camera distance density ~ d**power on distance_mm (2: uniform over the
+    #                                    shell's volume, which gives the paper's femur share of the crop, ~0.075)
 
     c.tracker = ml_collections.ConfigDict()
     c.tracker.fiducial_noise_mm = 0.1  # marker-origin RMS of the optical tracker

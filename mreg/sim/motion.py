@@ -103,6 +103,7 @@ def static_protocol(
     image_size=None,
     view_fraction=0.6,
     view_rng=None,
+    view_distance_power=0.0,
 ):
     """Stage 1: the camera at ``n_poses`` fixed positions around the knee, ``frames_per_pose`` frames each.
 
@@ -118,7 +119,9 @@ def static_protocol(
     target lands at a pixel uniform in the central ``view_fraction`` of the width and height of
     an image of ``image_size`` (W, H) pixels with intrinsics ``K`` (drawn from ``view_rng``,
     default ``rng``, after the pose's other draws); the aim jitter is drawn but not applied
-    (the target is exactly at that pixel, key ``target_rc``). ``"centred"``: as before.
+    (the target is exactly at that pixel, key ``target_rc``), and the distance has the density
+    ``d ** view_distance_power`` on distance_range_mm (0: uniform; 2: uniform over the volume of
+    the spherical shell), from the same uniform draw. ``"centred"``: as before.
 
     Returns a list of n_poses * frames_per_pose dicts with T_world_cam (4, 4), timestamp_s,
     camera_pose_id, frame_in_pose, distance_mm, aim_world (3,) (and target_rc (2,) for
@@ -143,6 +146,8 @@ def static_protocol(
         raise MotionError("view='offset' needs the camera's K and image_size (W, H)")
     if not 0.0 <= view_fraction <= 1.0:
         raise MotionError(f"view_fraction must lie in [0, 1], got {view_fraction}")
+    if not -1.0 < view_distance_power <= 8.0:
+        raise MotionError(f"view_distance_power must lie in (-1, 8], got {view_distance_power}")
     target = _vec3(target_world, "target_world")
     nominal = _unit(up_world if view_dir_world is None else view_dir_world, "view_dir_world")
     if image_up_world is None:
@@ -156,6 +161,9 @@ def static_protocol(
     for p in range(int(n_poses)):
         direction = sample_cap(nominal, np.radians(cone_deg), rng)
         dist = rng.uniform(lo, hi)
+        if view == "offset" and view_distance_power != 0.0:
+            q = float(view_distance_power) + 1.0  # inverse CDF of the density d**power on [lo, hi]
+            dist = (lo**q + (dist - lo) / max(hi - lo, 1e-300) * (hi**q - lo**q)) ** (1.0 / q) if hi > lo else lo
         jitter = np.zeros(3)
         if aim_jitter_mm > 0:
             jitter = sample_cap(rng.standard_normal(3), np.pi, rng) * aim_jitter_mm * rng.uniform() ** (1 / 3)

@@ -34,7 +34,7 @@ import numpy as np
 from mreg.io.frames import LABELS
 from mreg.sim import scene as scenelib
 from mreg.sim.scene import SceneError, SceneMesh, _box, _concat, _cylinder, _grid_triangles, _mesh, _polyline_spline, \
-    _raycasting_scene, _smooth_noise, _sphere, _sweep_rect, _unit
+    _raycasting_scene, _sphere, _sweep_rect, _unit
 
 CLEARANCE_MM = 1.0  # least distance of a lifted prop's vertices from the bones
 SPHERE_RADIUS_MM = 5.75  # passive reflective marker sphere (11.5 mm)
@@ -369,7 +369,7 @@ def wound_coverage(wound, meshes, spacing_mm=1.5):
 
 
 def gloved_hands(wound, grips, up, clearance, rng, *, n_hands, cover_range, hold_prob, sleeve_material,
-                 max_iter=14):
+                 max_iter=10):
     """SceneMesh parts of ``n_hands`` gloved hands and their total wound coverage.
 
     Each hand holds a free retractor grip with probability ``hold_prob``, else rests at a random rim
@@ -393,7 +393,9 @@ def gloved_hands(wound, grips, up, clearance, rng, *, n_hands, cover_range, hold
         else:
             j = (j_used + k * n_rim // 2 + int(rng.integers(-20, 21))) % n_rim
             resting.append((k, j, rng.uniform(np.radians(12), np.radians(35)), thumb, rng.uniform(0.1, 0.45)))
-    base = wound_coverage(wound, [g for g, _ in placed])
+    while placed and wound_coverage(wound, [m for h in placed for m in h]) > hi:
+        placed.pop()  # a grip over the wound: that hand lets go
+    base = wound_coverage(wound, [m for h in placed for m in h])
     hands = list(placed)
     if resting:
         share = max(target - base, 0.0) / len(resting)
@@ -404,7 +406,7 @@ def gloved_hands(wound, grips, up, clearance, rng, *, n_hands, cover_range, hold
             a, b = -120.0, 90.0
             for _ in range(max_iter):
                 mid = 0.5 * (a + b)
-                if wound_coverage(wound, [build(mid)[0]]) <= share:
+                if wound_coverage(wound, list(build(mid))) <= share:
                     a = mid
                 else:
                     b = mid
@@ -590,12 +592,13 @@ def menisci(knee, bones, rng):
             s = np.concatenate([np.stack([a[:-1], a[1:], b[:-1]], 1), np.stack([a[1:], b[1:], b[:-1]], 1)])
             sides.append(s if row else s[:, ::-1])
         m = _mesh(V, np.concatenate([t_top, t_bot] + sides), f"meniscus_{nm}")
-        if clearance_ok(fem, m.vertices):
+        if _clear_of(fem, m.vertices):
             parts.append(SceneMesh(m, LABELS["soft_tissue"], "cartilage", m.name))
     return parts
 
 
-def clearance_ok(scene, points, clearance_mm=0.3):
+def _clear_of(scene, points, clearance_mm=0.3):
+    """True when no point lies inside the scene's (closed) mesh or within clearance_mm of it."""
     import open3d as o3d
 
     q = o3d.core.Tensor(np.asarray(points, np.float32))

@@ -8,6 +8,9 @@ whose size is set by ``exposure`` with skin/fat/muscle wound walls running down
 to the bone, tissue remnants on the bone near the wound rim, retractors hooking
 the wound edges, drapes, the table and the rig (hip ball-joint fixture and a shin
 holder). Every part is built procedurally from parametric surfaces on grids.
+With ``clutter`` (the ``scene`` config block) on, ``mreg.sim.props`` adds the clutter of a
+real arthroplasty: retractors of several shapes, gloved hands, the femur marker, sponges,
+suction, menisci, fat pad, drapes of several colours and the operating room.
 The caller poses the whole scene with one ``T_world_femur``.
 
 The scene's geometry is described in data_specs/scene.md.

@@ -63,12 +63,12 @@ def sample_target_px(rng, image_size, fraction):
 
 
 def view_kwargs(cfg, bench):
-    """``motion.static_protocol``'s view arguments for a session: ``cfg.scene.view`` and
-    ``view_fraction``, the bench's colour camera, and the offset view's pixels drawn from the
+    """``motion.static_protocol``'s view arguments for a session: ``cfg.scene.view``,
+    ``view_fraction`` and ``view_distance_power``, the bench's colour camera, and the offset view's pixels drawn from the
     session's own stream ``np.random.default_rng([cfg.seed, session, 184, 1])``."""
     cam = bench.cam
     return dict(view=str(cfg.scene.view), K=cam.K_colour, image_size=(cam.colour.width, cam.colour.height),
-                view_fraction=float(cfg.scene.view_fraction),
+                view_fraction=float(cfg.scene.view_fraction), view_distance_power=float(cfg.scene.view_distance_power),
                 view_rng=np.random.default_rng([int(cfg.seed), int(bench.session), 184, 1]))
 
 
