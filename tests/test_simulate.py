@@ -195,7 +195,8 @@ def test_adaptive_cast_matches_casting_every_pixel(bench):
             np.testing.assert_array_equal(ex["label"][same], ad["label"][same])
             h = same & ex["hit"]
             # filled pixels: the hit triangle's plane at the pixel's ray (1/z interpolated), to float32 rounding
-            np.testing.assert_allclose(ad["depth_mm"][h], ex["depth_mm"][h], rtol=0, atol=2e-3)  # mm
+            # (which grows with the depth: up to 4.7e-6 of it on grazing triangles at 0.5-1.1 m)
+            np.testing.assert_allclose(ad["depth_mm"][h], ex["depth_mm"][h], rtol=6e-6, atol=1e-3)  # mm
             # normals from the scene's triangle table (float64 cross products) against Embree's float32 ones
             np.testing.assert_allclose(ad["normal_cam"][h], ex["normal_cam"][h], atol=1e-4)
             np.testing.assert_allclose(ad["normal_scene"][h], ex["normal_scene"][h], atol=1e-4)
