@@ -192,3 +192,24 @@ def test_bad_clutter_settings_raise(knee):
         cluttered(knee, 0, drape_materials=("pink",))
     with pytest.raises(SceneError, match="clutter=cfg.scene"):
         build_scene(knee, n_retractors=-1)
+
+
+def test_the_everted_patellas_cartilage_and_the_plateau_show_in_the_wound():
+    from mreg.geometry.camera import intrinsics_matrix
+    from mreg.sim.render import SceneRaycaster, look_at, render_view
+    from mreg.sim.scene import MATERIAL_IDS, leg_axes
+
+    knee = assemble_knee(flexion_deg=60.0, side="right")
+    K = intrinsics_matrix(600.0, 600.0, 320.0, 180.0)
+    busy = build_scene(knee, exposure=0.9, n_retractors=-1, seed=4, clutter_key=(0, 4),
+                       clutter=scene_cfg(n_hands_max=0, n_sponges_max=0, suction_prob=0.0, retractor_count_range=(0, 0)))
+    tidy = build_scene(knee, exposure=0.9, n_retractors=0, seed=4)
+    w = props.wound_from_parts(busy)
+    T = look_at(w.centre + 380.0 * w.normal, w.centre, leg_axes(knee).thigh_up)
+    counts = {}
+    for name, parts in (("busy", busy), ("tidy", tidy)):
+        r = render_view(SceneRaycaster(parts), K, T, 640, 360, fields=("label", "material"))
+        counts[name] = (int(((r["label"] == LABELS["patella"]) & (r["material"] == MATERIAL_IDS["cartilage"])).sum()),
+                        int((r["label"] == LABELS["tibia"]).sum()))
+    assert counts["busy"][0] > 300 and counts["tidy"][0] == 0, counts
+    assert counts["busy"][1] > counts["tidy"][1], counts

@@ -40,6 +40,7 @@ def sim_config():
     c.scene.sponge_blood_prob = 0.5  # a sponge is blood-soaked
     c.scene.suction_prob = 0.6  # a Yankauer suction tip and tube are in the wound
     c.scene.wound_contents = True  # menisci on the plateau and the infrapatellar fat pad
+    c.scene.expose_patella = True  # the incision widens laterally over the everted patella (its cartilage in the wound)
     c.scene.incision_distal_mm = (0.0, 40.0)  # the arthrotomy runs on distally by this much (mm, uniform): the plateau shows
     c.scene.drape_materials = ("drape", "drape_blue", "drape_green")  # drape colours drawn per session (teal, blue, green)
     c.scene.room = True  # floor, walls, ceiling and OR equipment instead of a void

@@ -444,6 +444,32 @@ def make_incision(knee, env, exposure):
                     half_width_mm=12.0 + 33.0 * e)
 
 
+def _widen_to(inc, env, point, margin_mm=20.0):
+    """The incision widened (and re-centred in theta) so that ``point`` lies inside it with a margin.
+
+    The ellipse keeps its medial edge and its length (lengthened where ``point`` lies beyond an
+    end), so an everted patella beside the lateral condyle lies open in the wound.
+    """
+    s_p = float((point - env.centre[np.argmin(np.abs(env.s))]) @ env.tangent[np.argmin(np.abs(env.s))])
+    c, n, b = env.frame_at(np.array([s_p]))
+    d = point - c[0]
+    th_p = float(np.arctan2(d @ b[0], d @ n[0]))
+    sc = (inc.s_hi + inc.s_lo) / 2
+    r = float(env.radius_at(np.array([sc]), np.array([inc.theta_c]))[0])
+    lo, hi = inc.theta_c - inc.half_width_mm / r, inc.theta_c + inc.half_width_mm / r
+    dth = np.angle(np.exp(1j * (th_p - inc.theta_c)))
+    if dth > 0:
+        hi = max(hi, inc.theta_c + dth + margin_mm / r)
+    else:
+        lo = min(lo, inc.theta_c + dth - margin_mm / r)
+    s_lo, s_hi = min(inc.s_lo, s_p - 2 * margin_mm), max(inc.s_hi, s_p + 2 * margin_mm)
+    # at the point's s the ellipse is narrower than at its middle: widen by that factor
+    q = min(((s_p - (s_lo + s_hi) / 2) / ((s_hi - s_lo) / 2)) ** 2, 0.75)
+    half = (hi - lo) / 2 / np.sqrt(1 - q) if dth > 0 or dth < 0 else (hi - lo) / 2
+    centre = hi - half if dth > 0 else lo + half
+    return Incision(s_lo=s_lo, s_hi=s_hi, theta_c=float(centre), half_width_mm=float(half * r))
+
+
 def _wound(env, inc, bone_scene, rng, n=160, exposure=0.7):
     """Wound wall bands (skin, fat, muscle meshes) and the rim/bottom loops.
 
@@ -759,6 +785,8 @@ def build_scene(knee, *, exposure=0.7, n_retractors=2, remnants=True, seed=0, dr
     inc = make_incision(knee, env, float(exposure))
     if on:  # the arthrotomy runs on to the tibial tuberosity
         inc = dataclasses.replace(inc, s_lo=inc.s_lo - float(prng.uniform(*clutter.incision_distal_mm)))
+        if bool(clutter.expose_patella) and "patella" in bones and getattr(knee, "patella", "") == "everted":
+            inc = _widen_to(inc, env, np.asarray(knee.landmarks["patella_centre"], float), margin_mm=22.0)
     ss, tt = np.meshgrid(env.s, env.theta, indexing="ij")
     cut = inc.inside(ss, tt, env.radius)
     parts.append(SceneMesh(_envelope_mesh(env, cut, "skin"), LABELS["soft_tissue"], "skin", "skin"))
