@@ -40,6 +40,7 @@ def main():
         cfg.scene.clutter, cfg.scene.n_retractors, cfg.scene.view = False, 2, "centred"
         cfg.distance_mm = (300.0, 700.0)
     shares, offsets, covers, build_s, tris, frame_s = [], [], [], [], [], []
+    tibia_px, patella_px = [], []
     for s in range(a.sessions):
         flexion, exposure = session_plan(cfg, s)
         knee = anatomy.assemble_knee(flexion_deg=flexion, side=cfg.knee.side, patella=cfg.knee.patella)
@@ -66,6 +67,8 @@ def main():
         for i, p in enumerate(poses):
             r = render_view(rc, cam.K_colour, p["T_world_cam"], W, H, fields=("label", "normal_cam", "normal_scene", "material"))
             m = r["label"] == LABELS["femur"]
+            tibia_px.append(int((r["label"] == LABELS["tibia"]).sum()))
+            patella_px.append(int((r["label"] == LABELS["patella"]).sum()))
             if m.any():
                 rr, cc = np.nonzero(m)
                 c = np.array([rr.mean(), cc.mean()])
@@ -95,6 +98,10 @@ def main():
         "femur_centre_p90_abs_px": np.percentile(np.abs(offsets), 90, axis=0).tolist(),
         "hand_wound_cover_mean": float(np.mean(covers)) if covers else None,
         "hand_wound_cover_max": float(np.max(covers)) if covers else None,
+        "hand_wound_cover_mean_with_hands": float(np.mean([c for c in covers if c > 0])) if any(covers) else None,
+        "sessions_with_hands": int(sum(c > 0 for c in covers)),
+        "tibia_px_mean": float(np.mean(tibia_px)), "patella_px_mean": float(np.mean(patella_px)),
+        "views_with_patella": float(np.mean(np.array(patella_px) > 50)),
         "build_scene_s_mean": float(np.mean(build_s)), "triangles_mean": float(np.mean(tris)),
         "triangles_max": int(np.max(tris)), "frame_s": frame_s,
     }

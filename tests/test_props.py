@@ -201,15 +201,21 @@ def test_the_everted_patellas_cartilage_and_the_plateau_show_in_the_wound():
 
     knee = assemble_knee(flexion_deg=60.0, side="right")
     K = intrinsics_matrix(600.0, 600.0, 320.0, 180.0)
-    busy = build_scene(knee, exposure=0.9, n_retractors=-1, seed=4, clutter_key=(0, 4),
-                       clutter=scene_cfg(n_hands_max=0, n_sponges_max=0, suction_prob=0.0, retractor_count_range=(0, 0)))
-    tidy = build_scene(knee, exposure=0.9, n_retractors=0, seed=4)
-    w = props.wound_from_parts(busy)
-    T = look_at(w.centre + 380.0 * w.normal, w.centre, leg_axes(knee).thigh_up)
-    counts = {}
-    for name, parts in (("busy", busy), ("tidy", tidy)):
-        r = render_view(SceneRaycaster(parts), K, T, 640, 360, fields=("label", "material"))
-        counts[name] = (int(((r["label"] == LABELS["patella"]) & (r["material"] == MATERIAL_IDS["cartilage"])).sum()),
-                        int((r["label"] == LABELS["tibia"]).sum()))
-    assert counts["busy"][0] > 300 and counts["tidy"][0] == 0, counts
-    assert counts["busy"][1] > counts["tidy"][1], counts
+    counts = []
+    for session in (4, 5, 6):
+        busy = build_scene(knee, exposure=0.9, n_retractors=-1, seed=session, clutter_key=(0, session),
+                           clutter=scene_cfg(n_hands_max=0, n_sponges_max=0, suction_prob=0.0,
+                                             retractor_count_range=(0, 0), patella_margin_mm=(20.0, 20.0)))
+        tidy = build_scene(knee, exposure=0.9, n_retractors=0, seed=session)
+        w = props.wound_from_parts(busy)
+        T = look_at(w.centre + 380.0 * w.normal, w.centre, leg_axes(knee).thigh_up)
+        row = []
+        for parts in (busy, tidy):
+            r = render_view(SceneRaycaster(parts), K, T, 640, 360, fields=("label", "material"))
+            row += [int(((r["label"] == LABELS["patella"]) & (r["material"] == MATERIAL_IDS["cartilage"])).sum()),
+                    int((r["label"] == LABELS["patella"]).sum()), int((r["label"] == LABELS["tibia"]).sum())]
+        counts.append(row)
+    counts = np.array(counts)  # busy: cartilage, patella, tibia; tidy: cartilage (none: one material), patella, tibia
+    assert counts[:, 0].max() > 300 and counts[:, 0].min() > 50, counts
+    assert np.all(counts[:, 1] > counts[:, 4]) and np.all(counts[:, 3] == 0), counts
+    assert counts[:, 2].sum() > counts[:, 5].sum(), counts

@@ -41,6 +41,7 @@ def sim_config():
     c.scene.suction_prob = 0.6  # a Yankauer suction tip and tube are in the wound
     c.scene.wound_contents = True  # menisci on the plateau and the infrapatellar fat pad
     c.scene.expose_patella = True  # the incision widens laterally over the everted patella (its cartilage in the wound)
+    c.scene.patella_margin_mm = (0.0, 20.0)  # how far past the everted patella's centre the widened incision reaches (mm, uniform)
     c.scene.incision_distal_mm = (0.0, 40.0)  # the arthrotomy runs on distally by this much (mm, uniform): the plateau shows
     c.scene.drape_materials = ("drape", "drape_blue", "drape_green")  # drape colours drawn per session (teal, blue, green)
     c.scene.room = True  # floor, walls, ceiling and OR equipment instead of a void
@@ -50,8 +51,8 @@ def sim_config():
     c.scene.view = "offset"  # capture poses: "offset" puts the distal femur centre at a random pixel of the central
     #                          view_fraction of the image; "centred" aims at it (the views of before)
     c.scene.view_fraction = 0.6  # the central share of the image width and height the distal centre lands in ("offset")
-    c.scene.view_distance_power = 2.0  # "offset": camera distance density ~ d**power on distance_mm (2: uniform over the
-    #                                    shell's volume, which gives the paper's femur share of the crop, ~0.075)
+    c.scene.view_distance_power = 4.0  # "offset": camera distance density ~ d**power on distance_mm (0 uniform, 2 uniform
+    #                                    over the shell's volume); 4 gives the paper's femur share of the 128 crop (~0.075)
 
     c.tracker = ml_collections.ConfigDict()
     c.tracker.fiducial_noise_mm = 0.1  # marker-origin RMS of the optical tracker

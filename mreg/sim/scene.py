@@ -786,7 +786,7 @@ def build_scene(knee, *, exposure=0.7, n_retractors=2, remnants=True, seed=0, dr
     if on:  # the arthrotomy runs on to the tibial tuberosity
         inc = dataclasses.replace(inc, s_lo=inc.s_lo - float(prng.uniform(*clutter.incision_distal_mm)))
         if bool(clutter.expose_patella) and "patella" in bones and getattr(knee, "patella", "") == "everted":
-            inc = _widen_to(inc, env, np.asarray(knee.landmarks["patella_centre"], float), margin_mm=22.0)
+            inc = _widen_to(inc, env, np.asarray(knee.landmarks["patella_centre"], float), margin_mm=float(prng.uniform(*clutter.patella_margin_mm)))
     ss, tt = np.meshgrid(env.s, env.theta, indexing="ij")
     cut = inc.inside(ss, tt, env.radius)
     parts.append(SceneMesh(_envelope_mesh(env, cut, "skin"), LABELS["soft_tissue"], "skin", "skin"))
