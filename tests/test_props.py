@@ -165,6 +165,7 @@ def test_the_room_leaves_no_void_around_the_table(knee):
         assert (~before["hit"]).any()
         far = after["depth_mm"][~before["hit"]]
         assert far.min() > 700.0
+    assert {p.name for p in room if p.name in props.ROOM_PART_NAMES} == set(props.ROOM_PART_NAMES)
 
 
 def test_drapes_take_several_colours_and_every_material_is_shaded():

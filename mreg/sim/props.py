@@ -39,6 +39,9 @@ from mreg.sim.scene import SceneError, SceneMesh, _box, _concat, _cylinder, _gri
 CLEARANCE_MM = 1.0  # least distance of a lifted prop's vertices from the bones
 SPHERE_RADIUS_MM = 5.75  # passive reflective marker sphere (11.5 mm)
 RETRACTOR_SHAPES = ("hohmann", "rake", "rod")
+# the parts of operating_room: fixed in the world, not to the leg (a moving-leg protocol poses them apart)
+ROOM_PART_NAMES = ("floor", "walls", "anaesthesia_machine", "anaesthesia_monitor", "back_table", "back_table_drape",
+                   "mayo_tray", "mayo_pole", "iv_pole", "iv_bag", "monitor_cart", "surgical_lamp", "lamp_arm")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -695,6 +698,5 @@ def operating_room(ax, table_top, rng, *, wall_distance_mm, equipment_distance_m
     items.append((_cylinder(lamp, lamp + 120 * up, 320, 16, "surgical_lamp"), "equipment"))
     items.append((_cylinder(lamp + 120 * up, knee_foot + ceiling * up, 30, 8, "lamp_arm"), "equipment"))
     for m, mat in items:
-        lab = LABELS["instrument"] if mat == "metal" else LABELS["background"]
-        parts.append(SceneMesh(m, LABELS["background"] if mat != "metal" else lab, mat, m.name))
+        parts.append(SceneMesh(m, LABELS["instrument"] if mat == "metal" else LABELS["background"], mat, m.name))
     return parts
