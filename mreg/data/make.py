@@ -32,6 +32,7 @@ def session_plan(cfg, session):
 def session_views(cfg, session):
     """(bench, camera poses) of a dataset session: its set-up and its static-protocol views (femur frame = world)."""
     from mreg.sim import capture, motion, scene
+    from mreg.sim.view import view_kwargs
 
     flexion, exposure = session_plan(cfg, session)
     bench = capture.make_bench(cfg, session, flexion_deg=flexion, exposure=exposure)
@@ -40,7 +41,7 @@ def session_views(cfg, session):
     rng = np.random.default_rng([int(cfg.seed), session, 11])
     poses = motion.static_protocol(int(cfg.poses_per_session), 1, fr.distal_centre, rng=rng,
                                    distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
-                                   up_world=axes.up, image_up_world=axes.thigh_up)
+                                   up_world=axes.up, image_up_world=axes.thigh_up, **view_kwargs(cfg, bench))
     return bench, poses
 
 
