@@ -29,4 +29,8 @@ def get_config():
     c.hand_held.max_speed_mm_s = 200.0  # the distal centre's peak speed is capped (the motion slowed) here
     c.hand_held.tracker_time_offset_s = 0.0
     c.hand_held.camera_distance_mm = 500.0
+    c.hand_held.flexion_amplitude_deg = 15.0  # the knee flexes and extends slowly within knee.flexion_deg +- this
+    c.hand_held.flexion_frequency_range_hz = (0.05, 0.3)  # band of the flexion's random sinusoids
+    c.hand_held.lift_deg = 15.0  # the leg starts lifted about the hip by this (the knee ~12 cm off the table)
+    c.hand_held.leg_only = True  # table, drape sheet and rig stay put in the world (False: they move with the femur)
     return c

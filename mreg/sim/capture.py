@@ -14,6 +14,7 @@ from __future__ import annotations
 import atexit
 import concurrent.futures
 import dataclasses
+import functools
 import weakref
 
 import cv2
@@ -21,7 +22,7 @@ import numpy as np
 
 from mreg.geometry.camera import deproject_depth
 from mreg.io.frames import LABELS
-from mreg.sim import anatomy, camera as d415cam, scene as scenelib, tracker as trk
+from mreg.sim import anatomy, camera as d415cam, motion_effects, scene as scenelib, tracker as trk
 from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
 from mreg.sim.shading import shade_rgb
@@ -53,6 +54,8 @@ class Bench:
     align: str  # "resample" | "rs_align"
     adaptive_cast: bool = True  # render.render_view(adaptive=...): fill pixels between samples on one triangle
     colour_worker: str = "thread"  # "thread" | "process": where the colour camera is rendered and shaded
+    motion_effects: object = None  # motion_effects.MotionEffects (cfg.camera.motion), for frames of a FrameMotion
+    knee_at: object = None  # knee_at(flexion_deg=...) -> anatomy.Knee of this bench's bones at another flexion
 
 
 def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
@@ -94,7 +97,10 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  camera_marker=trk.default_camera_marker(), femur_marker=trk.default_femur_marker(),
                  align=str(cfg.camera.get("align", "resample")),
                  adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")),
-                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")))
+                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")),
+                 motion_effects=motion_effects.motion_effects_config(cfg.camera.motion, seed, session),
+                 knee_at=functools.partial(anatomy.assemble_knee, side=cfg.knee.side, patella=cfg.knee.patella,
+                                           directory=cfg.anatomy_dir or None, parametric=bool(cfg.parametric_femur)))
 
 
 def _colour_worker_mode(mode):
@@ -245,14 +251,14 @@ def _worker():
     return _WORKER[0]
 
 
-def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed, adaptive):
+def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed, adaptive, view=None):
     """(render_view dict of the colour camera with COLOUR_FIELDS, a future of its shaded RGB (H, W, 3) uint8).
 
     The shading is queued on the worker threads, so that the re-sampling can use the colour view
-    while it runs.
+    while it runs. ``view``: the colour view already rendered (then ``rc`` is not used).
     """
-    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS,
-                     adaptive=adaptive)
+    cv = view if view is not None else render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height,
+                                                   fields=COLOUR_FIELDS, adaptive=adaptive)
     return cv, _worker().submit(shade_rgb, cv, T_world_cam, seed=shade_seed)
 
 
@@ -285,17 +291,18 @@ def _close_colour_processes():
     _COLOUR_PROCESSES.clear()
 
 
-def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusion_thread=True):
+def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusion_thread=True, view=None):
     """The depth imager's view, its D415 measurement and validity (stereo occlusion included).
 
     The occlusion queries (ray casts for ``occlusion_candidates`` only) run on a worker thread
     while this thread applies the D415 model (``occlusion_thread=False``: here, first);
-    ``nthreads`` Embree threads per cast (0: all cores). Returns (depth view, depth_meas, valid_d).
+    ``nthreads`` Embree threads per cast (0: all cores); ``view``: the depth view already rendered.
+    Returns (depth view, depth_meas, valid_d).
     """
     cam = bench.cam
     T_world_depth = T_world_cam @ cam.T_colour_depth
-    dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
-                     adaptive=bench.adaptive_cast, nthreads=nthreads)
+    dv = view if view is not None else render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height,
+                                                   fields=DEPTH_FIELDS, adaptive=bench.adaptive_cast, nthreads=nthreads)
     if occlusion_thread:
         job = _worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
     else:
@@ -326,15 +333,23 @@ def _colour_point_map(bench, cv, dv, depth_meas, valid_d):
 
 
 def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, raycaster=None,
-                  T_world_femur_tracker=None, shade_seed=0):
+                  T_world_femur_tracker=None, shade_seed=0, motion=None):
     """Render one frame record (dict, data_specs/frame_record.md) of the bench.
 
     ``T_world_cam`` pose of the colour camera (the frame's camera); ``T_world_femur`` the
     femur's true pose; ``T_world_femur_tracker`` the femur pose at the tracker's sampling
     time (defaults to T_world_femur: synchronised clocks). ``raycaster``: the bench's scene
     posed (``raycaster_for``; a "process" bench's colour child renders ``bench.parts`` with
-    the raycaster's pose).
+    the raycaster's pose). ``motion``: a ``motion_effects.FrameMotion``; the frame is then
+    captured during it (rolling shutter, exposure blur, depth-colour offset, the leg posed by
+    groups, as ``bench.motion_effects`` sets), its poses are ``motion.pose_at(timestamp_s)``
+    (pass None for T_world_cam and T_world_femur) and ``raycaster`` is not used.
     """
+    if motion is not None:
+        if T_world_cam is not None or T_world_femur is not None:
+            raise ValueError("capture_frame: with motion, the poses come from motion.pose_at (pass None, None)")
+        return motion_effects.capture_moving_frame(bench, motion, timestamp_s=timestamp_s, rng=rng,
+                                                   T_world_femur_tracker=T_world_femur_tracker, shade_seed=shade_seed)
     cam = bench.cam
     T_world_cam = np.asarray(T_world_cam, np.float64)
     T_world_femur = np.asarray(T_world_femur, np.float64)

@@ -19,6 +19,20 @@ def sim_config():
     c.camera.colour_worker = "thread"  # "process": colour camera rendered + shaded in a child process (lower latency
     #                                     for many frames of one bench; colour_process.py)
     c.camera.cast = "adaptive"  # "adaptive" (rays for a quarter to a third of the pixels, the rest filled on one triangle) | "exact"
+    # Motion effects of a frame captured while the scene moves (a FrameMotion: the hand-held protocol).
+    # Both D415 imagers are rolling shutter (colour and depth sensors are OV2740s; the global-shutter
+    # depth imagers are the D435's). Off (enabled = False): frames rendered at one instant.
+    c.camera.motion = ml_collections.ConfigDict()
+    c.camera.motion.enabled = True
+    c.camera.motion.colour_readout_ms = 25.0  # top-to-bottom row readout of the colour image (< the 33 ms frame period)
+    c.camera.motion.depth_readout_ms = 25.0  # the same for the depth imagers (read out in step)
+    c.camera.motion.colour_exposure_ms = 10.0  # colour exposure (motion blur along the image-space smear)
+    c.camera.motion.depth_exposure_ms = 8.0  # depth imagers' exposure (depth invalid where the smear crosses a depth edge)
+    c.camera.motion.depth_colour_offset_ms = (-8.0, 8.0)  # depth frame time - colour frame time, drawn per session (the
+    #                                                        streams are matched by timestamps: up to half a frame at 60 Hz)
+    c.camera.motion.bands = 8  # row bands a rolling-shutter image is rendered in (1..H/4)
+    c.camera.motion.blur_samples_max = 9  # most samples along a smear (2 .. ; one per pixel of smear below it)
+    c.camera.motion.depth_smear_edge_mm = 10.0  # a depth pixel is invalid where the depth along its smear spans more
 
     c.knee = ml_collections.ConfigDict()
     c.knee.side = "right"

@@ -240,7 +240,8 @@ def hand_held_motion(
     Returns dict: timestamps_s (T,), T_world_femur (T, 4, 4), flexion_deg (T,), rotvec_world
     (T, 3), distal_centre_world (T, 3), hip_centre_world (3,), tracker_timestamps_s (T,),
     T_world_femur_tracker (T, 4, 4) (poses at t + offset, exact), tracker_time_offset_s, fps,
-    time_scale, angular_accel_bound_rad_s2 and signal_params.
+    time_scale, angular_accel_bound_rad_s2, signal_params and leg_motion (the analytic motion:
+    ``poses(t)`` and ``flexion_deg(t)`` at any time, e.g. a row's exposure time).
     """
     hip = _vec3(hip_centre_world, "hip_centre_world")
     T0 = np.asarray(T_world_femur0, dtype=np.float64)
@@ -320,7 +321,32 @@ def hand_held_motion(
         "amplitude_scale": float(scale),
         "angular_accel_bound_rad_s2": accel_bound,
         "signal_params": {"rotation": params, "flexion": flex_params, "axes_world": axes},
+        "leg_motion": motion,
     }
+
+
+class StillCameraLegPoses:
+    """``pose_at(t) -> (T_world_cam, T_world_femur, flexion_deg)`` of the hand-held protocol: a still camera, the moving leg.
+
+    ``leg_motion`` is ``hand_held_motion(...)["leg_motion"]``; any time t (s) is valid.
+    """
+
+    def __init__(self, leg_motion, T_world_cam):
+        self.leg_motion = leg_motion
+        self.T_world_cam = np.array(T_world_cam, np.float64)
+
+    def __call__(self, t):
+        t = np.float64(t)
+        return self.T_world_cam, self.leg_motion.poses(t), float(self.leg_motion.flexion_deg(t))
+
+
+def lift_about_hip(hip_centre, axis, angle_deg):
+    """(4, 4) rotation by ``angle_deg`` about the line through ``hip_centre`` along ``axis`` (the leg lifted off the table)."""
+    hip = _vec3(hip_centre, "hip_centre")
+    R = rotvec_to_matrix(_unit(axis, "axis") * np.radians(float(angle_deg)))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, hip - R @ hip
+    return T
 
 
 @contextlib.contextmanager

@@ -139,6 +139,14 @@ class SceneRaycaster:
     def open3d_scene(self):
         return self._scene
 
+    def _test_occlusions(self, rays_scene, tnear, tfar, nthreads=0):
+        """(N,) bool any-hit test of (N, 6) float32 rays given in the scene frame (Open3D ``test_occlusions``)."""
+        import open3d as o3d
+
+        rays_scene = np.ascontiguousarray(rays_scene, np.float32)
+        return self._scene.test_occlusions(o3d.core.Tensor.from_numpy(rays_scene), tnear=tnear, tfar=tfar,
+                                           nthreads=int(nthreads)).numpy().astype(bool, copy=False)
+
     def _cast_raw(self, rays_scene, nthreads=0):
         """Cast (N, 6) float32 rays given in the scene frame; Open3D's result as NumPy views (no copies).
 
@@ -209,6 +217,130 @@ class SceneRaycaster:
                 self._ray_cache.clear()
             self._ray_cache[key] = g
         return g
+
+
+def _transform_rays(rays, T):
+    """(N, 6) float32 rays (origin, direction) mapped by the rigid T (4, 4): (R o + t, R d)."""
+    out = np.empty(rays.shape, np.float32)
+    _rotate_rows(rays[:, :3], T[:3, :3], out=out[:, :3])
+    out[:, :3] += np.asarray(T[:3, 3], np.float32)
+    _rotate_rows(rays[:, 3:], T[:3, :3], out=out[:, 3:])
+    return out
+
+
+class GroupedRaycaster(SceneRaycaster):
+    """Groups of scene parts, each a ``SceneRaycaster`` with its own pose (e.g. the world-fixed table and the leg).
+
+    ``members`` are posed SceneRaycasters; the scene frame is the first member's frame
+    (``T_world_scene`` is its pose), so ``render_view`` and the shader see one scene: rays are
+    cast into every member (mapped into its frame; not mapped where it shares the scene frame)
+    and the nearest hit wins (a tie goes to the earlier member). Geometry ids number the members'
+    geometries in order; the per-triangle tables hold the members' triangles in the scene frame.
+    ``posed_groups`` re-poses the members (no rebuild).
+    """
+
+    def __init__(self, members):
+        members = tuple(members)
+        if not members or not all(isinstance(m, SceneRaycaster) and not isinstance(m, GroupedRaycaster)
+                                  for m in members):
+            raise RenderError("GroupedRaycaster needs one or more (ungrouped) SceneRaycasters")
+        n_geo = [len(m.parts) for m in members]
+        n_tri = [int(m._tri_offset[-1]) for m in members]
+        self._geo_base = np.concatenate([[0], np.cumsum(n_geo)]).astype(np.int64)
+        tri_base = np.concatenate([[0], np.cumsum(n_tri)]).astype(np.int64)
+        self._tri_offset = np.concatenate([m._tri_offset[:-1] + b for m, b in zip(members, tri_base)] + [tri_base[-1:]])
+        self.geometry_label = np.concatenate([m.geometry_label[:-1] for m in members] + [np.zeros(1, np.uint8)])
+        self.geometry_material = np.concatenate([m.geometry_material[:-1] for m in members] + [np.full(1, -1, np.int16)])
+        self.geometry_name = sum((m.geometry_name for m in members), ())
+        self.parts = sum((m.parts for m in members), ())
+        self.miss_row = np.uint32(tri_base[-1])
+        self._tri_geometry = np.concatenate([m._tri_geometry[:-1] + np.uint32(b) for m, b in zip(members, self._geo_base)]
+                                            + [np.array([INVALID_ID], np.uint32)])
+        self._tri_primitive = np.concatenate([m._tri_primitive[:-1] for m in members] + [np.array([INVALID_ID], np.uint32)])
+        self._tri_label = np.take(self.geometry_label, self._tri_geometry, mode="clip")
+        self._tri_material = np.take(self.geometry_material, self._tri_geometry, mode="clip")
+        self._ray_cache = {}
+        self._set_members(members)
+
+    def _set_members(self, members):
+        self.members = tuple(members)
+        self.T_world_scene = members[0].T_world_scene
+        self.T_scene_world = members[0].T_scene_world
+        # T_member_scene per member (None: the member's frame is the scene frame, rays pass unchanged)
+        self._T_member_scene = [None if np.array_equal(m.T_world_scene, self.T_world_scene) else
+                                m.T_scene_world @ self.T_world_scene for m in members]
+        self._tables = None
+
+    def _pose_tables(self):
+        """(normals (T + 1, 3) float32, plane offsets (T + 1,)) of every member's triangles in the scene frame."""
+        if self._tables is None:
+            normals, planes = [], []
+            for m, T in zip(self.members, self._T_member_scene):
+                n, pl = m._tri_normals[:-1], m._tri_plane[:-1]
+                if T is not None:  # n_s = R_scene_member n; n_s . v0_s = n . v0 + n_s . t_scene_member
+                    T_sm = _inv(T)
+                    n = _rotate_rows(n, T_sm[:3, :3])
+                    pl = pl + n.astype(np.float64) @ T_sm[:3, 3]
+                normals.append(n)
+                planes.append(pl)
+            self._tables = (np.concatenate(normals + [np.zeros((1, 3), np.float32)]), np.concatenate(planes + [np.zeros(1)]))
+        return self._tables
+
+    @property
+    def _tri_normals(self):
+        return self._pose_tables()[0]
+
+    @property
+    def _tri_plane(self):
+        return self._pose_tables()[1]
+
+    def posed_groups(self, T_world_groups):
+        """The same groups under new poses (one (4, 4) per member, in order; no rebuild)."""
+        T_world_groups = list(T_world_groups)
+        if len(T_world_groups) != len(self.members):
+            raise RenderError(f"posed_groups: got {len(T_world_groups)} poses for {len(self.members)} groups")
+        other = copy.copy(self)
+        other._ray_cache = self._ray_cache
+        other._set_members([m.posed(T) for m, T in zip(self.members, T_world_groups)])
+        return other
+
+    def posed(self, T_world_scene):
+        """Every group moved rigidly so that the scene frame lands at ``T_world_scene`` (relative poses kept)."""
+        move = _check_T(T_world_scene, "T_world_scene") @ self.T_scene_world
+        return self.posed_groups([move @ m.T_world_scene for m in self.members])
+
+    @property
+    def open3d_scene(self):
+        raise RenderError("a GroupedRaycaster has one Open3D scene per group (see .members)")
+
+    def _cast_raw(self, rays_scene, nthreads=0):
+        rays_scene = np.ascontiguousarray(rays_scene, np.float32)
+        out = None
+        for m, T, g0 in zip(self.members, self._T_member_scene, self._geo_base):
+            raw = m._cast_raw(rays_scene if T is None else _transform_rays(rays_scene, T), nthreads)
+            gid = raw["geometry_ids"]
+            gid = np.where(gid != INVALID_ID, gid + np.uint32(g0), gid)
+            normals = raw["primitive_normals"]
+            if T is not None:
+                normals = _rotate_rows(normals, _inv(T)[:3, :3])
+            if out is None:
+                out = {"t_hit": raw["t_hit"].copy(), "geometry_ids": gid, "primitive_ids": raw["primitive_ids"].copy(),
+                       "primitive_normals": np.array(normals, np.float32), "primitive_uvs": raw["primitive_uvs"].copy()}
+                continue
+            nearer = raw["t_hit"] < out["t_hit"]
+            np.copyto(out["t_hit"], raw["t_hit"], where=nearer)
+            np.copyto(out["geometry_ids"], gid, where=nearer)
+            np.copyto(out["primitive_ids"], raw["primitive_ids"], where=nearer)
+            np.copyto(out["primitive_normals"], normals, where=nearer[:, None])
+            np.copyto(out["primitive_uvs"], raw["primitive_uvs"], where=nearer[:, None])
+        return out
+
+    def _test_occlusions(self, rays_scene, tnear, tfar, nthreads=0):
+        rays_scene = np.ascontiguousarray(rays_scene, np.float32)
+        hit = np.zeros(len(rays_scene), bool)
+        for m, T in zip(self.members, self._T_member_scene):
+            hit |= m._test_occlusions(rays_scene if T is None else _transform_rays(rays_scene, T), tnear, tfar, nthreads)
+        return hit
 
 
 def camera_grid(K, width, height):
@@ -543,8 +675,6 @@ def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5, nthre
     and ``tfar = 1``. Points within ``tol_mm`` of the origin are never blocked. ``nthreads``:
     Embree threads (0: all cores).
     """
-    import open3d as o3d
-
     o = np.asarray(origin, np.float64).reshape(-1)
     cols = tuple(points) if isinstance(points, tuple) else None
     if cols is None:
@@ -581,10 +711,9 @@ def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5, nthre
         col += d[2] * R[i, 2]
         col *= k
         rays[:, 3 + i] = col
-    hit = raycaster.open3d_scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=1.0,
-                                                 nthreads=int(nthreads)).numpy()
+    hit = raycaster._test_occlusions(rays, 0.0, 1.0, nthreads)
     if idx is None:
-        return hit.astype(bool, copy=False)
+        return hit
     out[idx] = hit
     return out
 

@@ -24,8 +24,12 @@ _SPAWN = multiprocessing.get_context("spawn")
 
 
 def protocol_frames(bench, cfg):
-    """List of per-frame specs: dict(T_world_cam, T_world_femur, T_world_femur_tracker, timestamp_s, ids)."""
-    from mreg.sim import motion, scene
+    """List of per-frame specs: dict(T_world_cam, T_world_femur, T_world_femur_tracker, timestamp_s, ids, motion).
+
+    ``motion``: None (static protocol) or the hand-held protocol's ``motion_effects.FrameMotion``
+    (the frame is captured during it).
+    """
+    from mreg.sim import anatomy, motion, motion_effects, scene
 
     knee = bench.knee
     fr = knee.femur_frame
@@ -37,20 +41,36 @@ def protocol_frames(bench, cfg):
                                        distance_range_mm=tuple(s.distance_mm), cone_deg=float(s.cone_deg),
                                        up_world=axes.up, image_up_world=axes.thigh_up)
         return [dict(T_world_cam=p["T_world_cam"], T_world_femur=np.eye(4), T_world_femur_tracker=None,
-                     timestamp_s=p["timestamp_s"], camera_pose_id=p["camera_pose_id"], frame_in_pose=p["frame_in_pose"])
+                     timestamp_s=p["timestamp_s"], camera_pose_id=p["camera_pose_id"], frame_in_pose=p["frame_in_pose"],
+                     motion=None)
                 for p in poses]
     if cfg.protocol == "hand_held":
         h = cfg.hand_held
-        traj = motion.hand_held_motion(fr.head_centre, np.eye(4), distal_centre_femur=fr.distal_centre,
+        # The world frame is the femur's on the table (where the scene was built); the leg starts
+        # lifted about the hip by lift_deg (the knee away from the table) and moves from there.
+        T0 = np.eye(4)
+        if float(h.lift_deg) != 0.0:
+            sign = 1.0 if np.cross(axes.lateral, fr.distal_centre - fr.head_centre) @ axes.up > 0 else -1.0
+            T0 = motion.lift_about_hip(fr.head_centre, sign * axes.lateral, float(h.lift_deg))
+        lo, hi = anatomy.FLEXION_RANGE_DEG
+        amp = float(h.flexion_amplitude_deg)
+        if amp < 0:
+            raise ValueError(f"hand_held.flexion_amplitude_deg must be >= 0, got {amp}")
+        flex_range = (max(lo, knee.flexion_deg - amp), min(hi, knee.flexion_deg + amp))
+        traj = motion.hand_held_motion(fr.head_centre, T0, distal_centre_femur=fr.distal_centre,
                                        duration_s=float(h.duration_s), fps=float(h.fps), amplitude_deg=tuple(h.amplitude_deg),
                                        frequency_range_hz=tuple(h.frequency_range_hz), max_speed_mm_s=float(h.max_speed_mm_s),
-                                       flexion_range_deg=(knee.flexion_deg, knee.flexion_deg),
+                                       flexion_range_deg=flex_range,
+                                       flexion_frequency_range_hz=tuple(h.flexion_frequency_range_hz),
                                        tracker_time_offset_s=float(h.tracker_time_offset_s), seed=int(cfg.seed))
-        eye = fr.distal_centre + float(h.camera_distance_mm) * axes.up
-        T_world_cam = motion.look_at(eye, fr.distal_centre, axes.thigh_up)
+        distal0 = T0[:3, :3] @ fr.distal_centre + T0[:3, 3]
+        eye = distal0 + float(h.camera_distance_mm) * (T0[:3, :3] @ axes.up)
+        T_world_cam = motion.look_at(eye, distal0, T0[:3, :3] @ axes.thigh_up)
+        frame_motion = motion_effects.FrameMotion(motion.StillCameraLegPoses(traj["leg_motion"], T_world_cam),
+                                                  leg_only=bool(h.leg_only))
         return [dict(T_world_cam=T_world_cam, T_world_femur=traj["T_world_femur"][i],
                      T_world_femur_tracker=traj["T_world_femur_tracker"][i], timestamp_s=float(traj["timestamps_s"][i]),
-                     camera_pose_id=0, frame_in_pose=i) for i in range(len(traj["timestamps_s"]))]
+                     camera_pose_id=0, frame_in_pose=i, motion=frame_motion) for i in range(len(traj["timestamps_s"]))]
     raise ValueError(f"protocol must be 'static' or 'hand_held', got {cfg.protocol!r}")
 
 
@@ -79,6 +99,13 @@ def render_spec(cfg_json, session, i, spec, rc_cache):
 
     cfg = ml_collections.ConfigDict(json.loads(cfg_json))
     bench = _bench(cfg_json, session)
+    rng = np.random.default_rng([int(cfg.seed), session, i])
+    if spec.get("motion") is not None:
+        frame = capture_frame(bench, None, None, timestamp_s=spec["timestamp_s"], rng=rng, motion=spec["motion"],
+                              T_world_femur_tracker=spec["T_world_femur_tracker"], shade_seed=i)
+        frame["camera_pose_id"] = np.int64(spec["camera_pose_id"])
+        frame["frame_in_pose"] = np.int64(spec["frame_in_pose"])
+        return frame
     T_wf = np.asarray(spec["T_world_femur"])
     rc, rc_pose = rc_cache.get("rc", (None, None))
     if rc is None:
@@ -86,7 +113,6 @@ def render_spec(cfg_json, session, i, spec, rc_cache):
     elif not np.array_equal(rc_pose, T_wf):  # the leg moved: re-pose, no rebuild
         rc = rc.posed(T_wf)
     rc_cache["rc"] = (rc, T_wf)
-    rng = np.random.default_rng([int(cfg.seed), session, i])
     frame = capture_frame(bench, spec["T_world_cam"], T_wf, timestamp_s=spec["timestamp_s"], rng=rng,
                           raycaster=rc, T_world_femur_tracker=spec["T_world_femur_tracker"], shade_seed=i)
     frame["camera_pose_id"] = np.int64(spec["camera_pose_id"])
