@@ -226,3 +226,54 @@ def test_hand_held_rejects_bad_input(leg):
         mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], frequency_range_hz=(0.1, 20.0))
     with pytest.raises(mo.MotionError, match="from the hip"):
         mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["head"])
+
+
+def test_still_camera_leg_poses_evaluate_the_motion_at_any_time(leg):
+    tr = mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=3.0, seed=6,
+                             flexion_range_deg=(20.0, 40.0))
+    T_wc = mo.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 900.0], [1.0, 0.0, 0.0])
+    pose_at = mo.StillCameraLegPoses(tr["leg_motion"], T_wc)
+    for i in (0, 17, 89):
+        T_c, T_f, flex = pose_at(tr["timestamps_s"][i])
+        np.testing.assert_array_equal(T_c, T_wc)
+        np.testing.assert_allclose(T_f, tr["T_world_femur"][i], atol=1e-12)
+        assert flex == pytest.approx(tr["flexion_deg"][i])
+    # between frames (a row's exposure time), and before the first frame: on the smooth motion, hip fixed
+    _, T_f, flex = pose_at(-0.0123)
+    assert np.abs(T_f[:3, :3] @ leg["head"] + T_f[:3, 3] - leg["hip"]).max() < 1e-6
+    assert 20.0 <= flex <= 40.0
+
+
+def test_lift_about_hip_raises_the_knee_and_keeps_the_hip():
+    hip, knee = np.array([0.0, 0.0, 0.0]), np.array([400.0, 0.0, 0.0])
+    T = mo.lift_about_hip(hip, [0.0, -1.0, 0.0], 15.0)  # about -y: +x turns towards +z
+    np.testing.assert_allclose(T[:3, :3] @ hip + T[:3, 3], hip, atol=1e-12)
+    lifted = T[:3, :3] @ knee + T[:3, 3]
+    assert lifted[2] == pytest.approx(400.0 * np.sin(np.radians(15.0)))
+
+
+def test_hand_held_protocol_flexion_varies_within_the_configured_range():
+    from mreg.config import load_config
+    from mreg.sim import capture
+    from mreg.sim.run import protocol_frames
+
+    cfg = load_config("experiments/configs/simulate.py", ["protocol=hand_held", "hand_held.duration_s=45.0",
+                                                         "tracker.probe_points=300", "hand_held.flexion_amplitude_deg=12.0"])
+    b = capture.make_bench(cfg, 0)
+    specs = protocol_frames(b, cfg)
+    flex = np.array([s["motion"].pose_at(s["timestamp_s"])[2] for s in specs])
+    f0 = b.knee.flexion_deg
+    assert f0 - 12.0 <= flex.min() and flex.max() <= f0 + 12.0
+    assert flex.max() - flex.min() > 8.0  # a slow flexion-extension over the run
+    assert np.abs(np.diff(flex)).max() * 30.0 < 30.0  # deg/s: slow
+    # the leg starts lifted off the table, the camera looks at the lifted knee
+    fr = b.knee.femur_frame
+    T_wf0 = specs[0]["T_world_femur"]
+    from mreg.sim.scene import leg_axes
+
+    up = leg_axes(b.knee).up
+    lift = (T_wf0[:3, :3] @ fr.distal_centre + T_wf0[:3, 3] - fr.distal_centre) @ up
+    assert lift > 50.0
+    cfg.hand_held.flexion_amplitude_deg = -1.0
+    with pytest.raises(ValueError, match="flexion_amplitude_deg"):
+        protocol_frames(b, cfg)

@@ -40,6 +40,7 @@ the femur and camera poses at their own times. Unknown part names move with the 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import weakref
 
@@ -488,14 +489,19 @@ def capture_moving_frame(bench, motion, *, timestamp_s, rng, T_world_femur_track
     colour_row_in_depth = lambda rows: dep_times(cam.K_depth[1, 1] * np.interp(rows, np.arange(Hc), yn_c) + cam.K_depth[1, 2])
     eye = np.eye(4)
     colour_fields = tuple(capture.COLOUR_FIELDS) + ("geometry_id",)
-    cv = render_rolling(rig, grc, motion, col_times, cam.K_colour, eye, Wc, Hc, colour_fields, bands, bench.adaptive_cast)
-    cv_job, shade_job = None, None
-    dv = render_rolling(rig, grc, motion, dep_times, cam.K_depth, cam.T_colour_depth, Wd, Hd,
-                        tuple(capture.DEPTH_FIELDS) + ("geometry_id",), bands, bench.adaptive_cast)
-    # the colour camera's geometry at the depth rows' times: where the point map's surface lies
-    cvd = {"hit": cv["hit"], "depth_mm": depth_along_rays_at(rig, grc, motion, cv, colour_row_in_depth)}
-    _, shade_job = capture._colour_view_then_shade(None, cam, T_wc, int(shade_seed), bench.adaptive_cast, view=cv)
+
+    def colour_branch():
+        """The colour view, its geometry at the depth rows' times (where the point map's surface lies), the shading job, the smear."""
+        cv = render_rolling(rig, grc, motion, col_times, cam.K_colour, eye, Wc, Hc, colour_fields, bands, bench.adaptive_cast)
+        _, shade_job = capture._colour_view_then_shade(None, cam, T_wc, int(shade_seed), bench.adaptive_cast, view=cv)
+        cvd = {"hit": cv["hit"], "depth_mm": depth_along_rays_at(rig, grc, motion, cv, colour_row_in_depth)}
+        return cv, cvd, shade_job, smear_px(rig, grc, motion, cv, eye, me.colour_exposure_s)
+
+    # the colour branch on a worker thread beside the depth branch, as capture_frame's
+    jobs = [capture._worker().submit(colour_branch)]
     try:
+        dv = render_rolling(rig, grc, motion, dep_times, cam.K_depth, cam.T_colour_depth, Wd, Hd,
+                            tuple(capture.DEPTH_FIELDS) + ("geometry_id",), bands, bench.adaptive_cast)
         T_wc_depth, T_wf_depth, _ = motion.pose_at(t_depth)
         dv_m, depth_meas, valid_d = capture._depth_branch(bench, rig.posed(grc, T_wf_depth, motion), T_wc_depth, t_depth,
                                                           rng, view=dv)
@@ -503,10 +509,13 @@ def capture_moving_frame(bench, motion, *, timestamp_s, rng, T_world_femur_track
             su_d, sv_d = smear_px(rig, grc, motion, dv, cam.T_colour_depth, me.depth_exposure_s)
             valid_d = valid_d & ~smear_edge_mask(dv["depth_mm"], su_d, sv_d, me.blur_samples_max, me.depth_smear_edge_mm)
             depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
+        cv, cvd, shade_job, (su, sv) = jobs[0].result()
         xyz, valid = capture._colour_point_map(bench, cvd, dv_m, depth_meas, valid_d)
-        su, sv = smear_px(rig, grc, motion, cv, eye, me.colour_exposure_s)
-    finally:
-        rgb = shade_job.result()
+    finally:  # never leave a worker running past this frame (the colour branch, then its shading)
+        concurrent.futures.wait(jobs)
+        if jobs[0].exception() is None:
+            concurrent.futures.wait([jobs[0].result()[2]])
+    rgb = shade_job.result()
     rgb = blur_along(rgb, su, sv, me.blur_samples_max)
     T_tc, T_tf = capture._measure_markers(bench, T_wc, T_wf if T_world_femur_tracker is None else T_world_femur_tracker, rng)
     rec = capture._frame_record(bench, T_wc, T_wf, t, rgb, xyz, valid, cv["label"], T_tc, T_tf)

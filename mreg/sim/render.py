@@ -318,21 +318,25 @@ class GroupedRaycaster(SceneRaycaster):
         out = None
         for m, T, g0 in zip(self.members, self._T_member_scene, self._geo_base):
             raw = m._cast_raw(rays_scene if T is None else _transform_rays(rays_scene, T), nthreads)
-            gid = raw["geometry_ids"]
-            gid = np.where(gid != INVALID_ID, gid + np.uint32(g0), gid)
-            normals = raw["primitive_normals"]
+            if out is None:  # the first member's arrays (Open3D's buffers) receive the nearer hits of the others
+                out = dict(raw)
+                sel = slice(None)
+            else:
+                sel = np.flatnonzero(raw["t_hit"] < out["t_hit"])
+                if not len(sel):
+                    continue
+            gid = raw["geometry_ids"][sel]
+            if g0:
+                gid = np.where(gid != INVALID_ID, gid + np.uint32(g0), gid)
+            normals = raw["primitive_normals"][sel]
             if T is not None:
                 normals = _rotate_rows(normals, _inv(T)[:3, :3])
-            if out is None:
-                out = {"t_hit": raw["t_hit"].copy(), "geometry_ids": gid, "primitive_ids": raw["primitive_ids"].copy(),
-                       "primitive_normals": np.array(normals, np.float32), "primitive_uvs": raw["primitive_uvs"].copy()}
+            if isinstance(sel, slice):
+                out["geometry_ids"], out["primitive_normals"] = gid, normals
                 continue
-            nearer = raw["t_hit"] < out["t_hit"]
-            np.copyto(out["t_hit"], raw["t_hit"], where=nearer)
-            np.copyto(out["geometry_ids"], gid, where=nearer)
-            np.copyto(out["primitive_ids"], raw["primitive_ids"], where=nearer)
-            np.copyto(out["primitive_normals"], normals, where=nearer[:, None])
-            np.copyto(out["primitive_uvs"], raw["primitive_uvs"], where=nearer[:, None])
+            for k, v in (("t_hit", raw["t_hit"][sel]), ("geometry_ids", gid), ("primitive_ids", raw["primitive_ids"][sel]),
+                         ("primitive_normals", normals), ("primitive_uvs", raw["primitive_uvs"][sel])):
+                out[k][sel] = v
         return out
 
     def _test_occlusions(self, rays_scene, tnear, tfar, nthreads=0):

@@ -1,0 +1,121 @@
+"""Benchmark: the hand-held protocol's motion effects (rolling shutter, exposure blur, depth-colour offset).
+
+    python experiments/bench_motion_effects.py --out runs/bench_motion_effects [--frames 10]
+
+Writes DIR/results.json:
+
+- ``speed_mm_s``: median / peak speed of the distal femur centre over the default 45 s hand-held
+  motion, ``as_before`` (leg not lifted: the motion of the twin before the leg was lifted off the
+  table) and ``now`` (``hand_held.lift_deg``);
+- ``seconds_per_frame``: median time of a 640x360 frame, ``today`` (one instant, the whole scene
+  posed by the femur), ``motion_off`` (one instant, the leg posed apart from the world-fixed
+  parts and flexed: ``camera.motion.enabled = False``) and ``motion_on`` (the defaults), the three
+  interleaved on the same frames;
+- ``colour_smear_px``: median over frames of the median exposure smear of the femur's pixels,
+  and ``colour_smear_px_per_mm_s`` (that smear over the frame's distal speed), with
+  ``colour_smear_px_at_median_speed``;
+- ``flexion_grid_setup_s``: the knee assemblies on the flexion grid (once per bench, before the timings);
+- ``depth_colour_offset_ms`` (this session's draw) and ``depth_colour_misalignment_mm_at_47_mm_s``
+  (47 mm/s times the offset; the offset range's bound too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _speed(traj):
+    d = traj["distal_centre_world"]
+    v = np.linalg.norm(np.diff(d, axis=0), axis=1) * traj["fps"]
+    return {"median": float(np.median(v)), "peak": float(v.max()), "mean": float(v.mean())}
+
+
+def main(argv=None):
+    from mreg.config import load_config
+    from mreg.sim import capture, motion, motion_effects as mfx, scene
+    from mreg.sim.run import protocol_frames
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--frames", type=int, default=10)
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(ROOT / "experiments" / "configs" / "simulate.py", ["protocol=hand_held"])
+    b = capture.make_bench(cfg, 0)
+    fr = b.knee.femur_frame
+    h = cfg.hand_held
+    specs = protocol_frames(b, cfg)
+    traj_now = specs[0]["motion"].pose_at.leg_motion
+    ts = np.arange(len(specs)) / float(h.fps)
+    distal = lambda T: T[:, :3, :3] @ fr.distal_centre + T[:, :3, 3]
+    now = {"distal_centre_world": distal(traj_now.poses(ts)), "fps": float(h.fps)}
+    before = motion.hand_held_motion(fr.head_centre, np.eye(4), distal_centre_femur=fr.distal_centre,
+                                     duration_s=float(h.duration_s), fps=float(h.fps), amplitude_deg=tuple(h.amplitude_deg),
+                                     frequency_range_hz=tuple(h.frequency_range_hz), max_speed_mm_s=float(h.max_speed_mm_s),
+                                     flexion_range_deg=(b.knee.flexion_deg, b.knee.flexion_deg), seed=int(cfg.seed))
+    res = {"speed_mm_s": {"as_before": _speed(before), "now": _speed(now)}}
+    speeds = np.linalg.norm(np.gradient(now["distal_centre_world"], axis=0), axis=1) * float(h.fps)
+
+    b_off = dataclasses.replace(b, motion_effects=dataclasses.replace(b.motion_effects, enabled=False))
+    rc = capture.raycaster_for(b, np.eye(4))
+    picks = np.linspace(30, len(specs) - 30, args.frames).astype(int)
+    t0 = time.perf_counter()
+    rig = mfx.leg_rig(b)
+    for s in specs[::10]:  # the knee assemblies on the flexion grid: once per bench
+        rig.T_femur_bone(s["motion"].pose_at(s["timestamp_s"])[2])
+    res["flexion_grid_setup_s"] = time.perf_counter() - t0
+    times = {"today": [], "motion_off": [], "motion_on": []}
+    smear, per_speed = [], []
+    eye = np.eye(4)
+    for k in picks:
+        s = specs[k]
+        rng = lambda: np.random.default_rng(int(k))
+        t0 = time.perf_counter()
+        capture.capture_frame(b, s["T_world_cam"], s["T_world_femur"], timestamp_s=s["timestamp_s"], rng=rng(),
+                              raycaster=rc.posed(s["T_world_femur"]))
+        times["today"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        capture.capture_frame(b_off, None, None, timestamp_s=s["timestamp_s"], rng=rng(), motion=s["motion"])
+        times["motion_off"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        capture.capture_frame(b, None, None, timestamp_s=s["timestamp_s"], rng=rng(), motion=s["motion"])
+        times["motion_on"].append(time.perf_counter() - t0)
+        # the colour exposure smear of the femur's pixels in this frame
+        me = b.motion_effects
+        flex = s["motion"].pose_at(s["timestamp_s"])[2]
+        grc = rig.raycaster(flex)
+        col_times = lambda rows: mfx.row_times(s["timestamp_s"], me.colour_readout_s, b.cam.colour.height, rows)
+        cv = mfx.render_rolling(rig, grc, s["motion"], col_times, b.cam.K_colour, eye, b.cam.colour.width,
+                                b.cam.colour.height, ("label", "geometry_id"), me.bands, True)
+        su, sv = mfx.smear_px(rig, grc, s["motion"], cv, eye, me.colour_exposure_s)
+        fem = cv["label"] == 1
+        if fem.any():
+            m = float(np.median(np.hypot(su, sv)[fem]))
+            smear.append(m)
+            per_speed.append(m / max(speeds[k], 1e-6))
+    med_speed = res["speed_mm_s"]["now"]["median"]
+    res["seconds_per_frame"] = {k: float(np.median(v)) for k, v in times.items()}
+    res["seconds_per_frame"]["image_size"] = [int(b.cam.colour.width), int(b.cam.colour.height)]
+    res["colour_smear_px"] = float(np.median(smear))
+    res["colour_smear_px_per_mm_s"] = float(np.median(per_speed))
+    res["colour_smear_px_at_median_speed"] = float(np.median(per_speed) * med_speed)
+    off_ms = b.motion_effects.depth_colour_offset_s * 1e3
+    res["depth_colour_offset_ms"] = off_ms
+    res["depth_colour_misalignment_mm_at_47_mm_s"] = abs(off_ms) * 47.0 / 1e3
+    res["depth_colour_misalignment_mm_at_47_mm_s_range_bound"] = max(abs(x) for x in cfg.camera.motion.depth_colour_offset_ms) * 47.0 / 1e3
+    res["frames"] = int(len(picks))
+    (out / "results.json").write_text(json.dumps(res, indent=2))
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
