@@ -1,6 +1,6 @@
 """Benchmark: the hand-held protocol's motion effects (rolling shutter, exposure blur, depth-colour offset).
 
-    python experiments/bench_motion_effects.py --out runs/bench_motion_effects [--frames 10]
+    python experiments/bench_motion_effects.py --out runs/bench_motion_effects [--frames 10] [--track_s 4]
 
 Writes DIR/results.json:
 
@@ -16,7 +16,11 @@ Writes DIR/results.json:
   ``colour_smear_px_at_median_speed``;
 - ``flexion_grid_setup_s``: the knee assemblies on the flexion grid (once per bench, before the timings);
 - ``depth_colour_offset_ms`` (this session's draw) and ``depth_colour_misalignment_mm_at_47_mm_s``
-  (47 mm/s times the offset; the offset range's bound too).
+  (47 mm/s times the offset; the offset range's bound too);
+- with ``--track_s S``: ``tracking``: the pipeline (as bench_tracking runs it, real-time pacing,
+  the shipped models) on an S-second hand-held sequence of bench_tracking's dynamic seed,
+  rendered ``before`` (motion effects off, the whole scene moving with the femur, no lift or
+  flexion: the twin before) and ``now`` (the defaults): delivered errors and accepted frames.
 """
 
 from __future__ import annotations
@@ -38,6 +42,37 @@ def _speed(traj):
     return {"median": float(np.median(v)), "peak": float(v.max()), "mean": float(v.mean())}
 
 
+def tracking(seconds, out):
+    """bench_tracking's pipeline on a short hand-held sequence rendered before / now (see the module docstring)."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import bench_tracking as bt
+
+    from mreg.config import load_config
+    from mreg.sim.run import run as simulate
+    from mreg.tracking import pipeline as PL
+    from mreg.tracking.setup import load_model_for
+
+    bcfg = load_config(ROOT / "experiments" / "configs" / "bench_tracking.py")
+    before = ["camera.motion.enabled=False", "hand_held.leg_only=False", "hand_held.lift_deg=0.0",
+              "hand_held.flexion_amplitude_deg=0.0"]
+    pipeline = PL.Pipeline.build(bcfg.track, load_model_for(bcfg.track))
+    res = {}
+    for name, over in (("before", before), ("now", [])):
+        s = load_config(ROOT / "experiments" / "configs" / "simulate.py",
+                        ["protocol=hand_held", f"seed={int(bcfg.dynamic.seed)}", f"hand_held.duration_s={seconds}",
+                         "previews=False", "workers=2"] + over)
+        frames = out / f"frames_{name}"
+        simulate(s, frames)
+        r = bt._run_with(bcfg.track.copy_and_resolve_references(), pipeline, frames / "frames", out / f"track_{name}",
+                         "real_time")
+        res[name] = {"translation_mm_mean": bt._mean(r, "translation_mm"), "rotation_deg_mean": bt._mean(r, "rotation_deg"),
+                     "accepted": int(r["accepted"]), "n_frames": int(r["n_frames"]),
+                     "speed_mm_s": dict(zip(("mean", "peak"), bt.motion_speed(frames / "frames", pipeline.model)))}
+    return res
+
+
 def main(argv=None):
     from mreg.config import load_config
     from mreg.sim import capture, motion, motion_effects as mfx, scene
@@ -46,6 +81,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
     ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--track_s", type=float, default=0.0)
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,6 +149,8 @@ def main(argv=None):
     res["depth_colour_misalignment_mm_at_47_mm_s"] = abs(off_ms) * 47.0 / 1e3
     res["depth_colour_misalignment_mm_at_47_mm_s_range_bound"] = max(abs(x) for x in cfg.camera.motion.depth_colour_offset_ms) * 47.0 / 1e3
     res["frames"] = int(len(picks))
+    if args.track_s > 0:
+        res["tracking"] = tracking(float(args.track_s), out)
     (out / "results.json").write_text(json.dumps(res, indent=2))
     print(json.dumps(res, indent=2))
 

@@ -3,6 +3,8 @@
 ``SceneRaycaster`` holds the scene meshes in their own frame (the femur frame for
 ``build_scene``) and a pose ``T_world_scene``; rays given in the world frame are
 mapped into the scene frame, so re-posing the scene (``posed``) costs nothing.
+``GroupedRaycaster`` holds groups of parts with a pose each (the world-fixed table and the
+moving leg): rays are cast into every group and the nearest hit wins.
 ``render_view`` builds one ray per pixel with pixel centres at integer coordinates
 (``x = (u - cx) / fx * z``, not Open3D's +0.5) and returns z-depth, normals, labels,
 materials and barycentric coordinates. ``blocked_segments`` / ``visible_from`` test segments
