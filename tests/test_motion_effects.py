@@ -191,3 +191,25 @@ def test_motion_config_is_checked():
     block.colour_readout_ms = -1.0
     with pytest.raises(mfx.MotionEffectsError, match="readout"):
         mfx.motion_effects_config(block, 0, 0)
+
+
+def test_groups_at_one_pose_render_as_the_whole_scene(bench):
+    cfg, b = bench
+    spec = protocol_frames(b, cfg)[0]
+    rig = mfx.leg_rig(b)
+    grc = rig.raycaster(b.knee.flexion_deg)
+    assert grc.group_names == ("leg", "world")
+    assert sorted(p.name for p in grc.parts) == sorted(p.name for p in b.parts)
+    T = spec["motion"].pose_at(0.0)[1]
+    cam = b.cam
+    for adaptive in (False, True):
+        one = render_view(capture.raycaster_for(b, T), cam.K_colour, spec["T_world_cam"], cam.colour.width,
+                          cam.colour.height, fields=("label", "material", "normal_cam"), adaptive=adaptive)
+        two = render_view(grc.posed_groups([T, T]), cam.K_colour, spec["T_world_cam"], cam.colour.width,
+                          cam.colour.height, fields=("label", "material", "normal_cam"), adaptive=adaptive)
+        same = one["label"] == two["label"]
+        assert same.mean() > 0.9999
+        np.testing.assert_allclose(two["depth_mm"][same], one["depth_mm"][same], atol=1e-3)
+        np.testing.assert_allclose(two["normal_cam"][same], one["normal_cam"][same], atol=1e-5)
+    with pytest.raises(mfx.MotionEffectsError, match="outside"):
+        rig.T_femur_bone(-5.0)

@@ -6,7 +6,9 @@
 measured by the D415's depth imager (with its noise and invalid pixels) and
 re-sampled onto the colour pixels, as ``rs.align(rs.stream.color)`` gives it.
 ``capture_burst`` gives the frames of a camera and knee held still (one render, a D415
-measurement per frame).
+measurement per frame). ``capture_frame(bench, None, None, motion=...)`` captures a frame
+during a motion (rolling shutter, exposure blur, depth-colour time offset, the leg posed apart
+from the world-fixed parts: mreg/sim/motion_effects.py).
 """
 
 from __future__ import annotations

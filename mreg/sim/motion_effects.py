@@ -186,13 +186,19 @@ class LegRig:
         theta = float(flexion_deg)
         if theta == self.flexion0_deg:
             return self.bench.knee.T_femur_bone
-        k = (theta - self.flexion0_deg) / FLEXION_GRID_DEG
-        k0 = np.floor(k)
-        a = self._assembly(self.flexion0_deg + k0 * FLEXION_GRID_DEG)
-        alpha = float(k - k0)
+        from mreg.sim.anatomy import FLEXION_RANGE_DEG
+
+        lo, hi = FLEXION_RANGE_DEG
+        if not lo <= theta <= hi:
+            raise MotionEffectsError(f"flexion {theta} deg is outside the knee's range {lo:g}-{hi:g} deg")
+        k0 = np.floor((theta - self.flexion0_deg) / FLEXION_GRID_DEG)
+        th_a = float(np.clip(self.flexion0_deg + k0 * FLEXION_GRID_DEG, lo, hi))
+        th_b = float(np.clip(self.flexion0_deg + (k0 + 1) * FLEXION_GRID_DEG, lo, hi))
+        a = self._assembly(th_a)
+        alpha = 0.0 if th_b == th_a else (theta - th_a) / (th_b - th_a)
         if alpha == 0.0:
             return a
-        b = self._assembly(self.flexion0_deg + (k0 + 1) * FLEXION_GRID_DEG)
+        b = self._assembly(th_b)
         return {n: a[n] @ se3_np.exp(alpha * se3_np.log(se3_np.inverse(a[n]) @ b[n])) for n in a}
 
     def deltas(self, flexion_deg):
