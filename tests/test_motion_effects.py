@@ -213,3 +213,24 @@ def test_groups_at_one_pose_render_as_the_whole_scene(bench):
         np.testing.assert_allclose(two["normal_cam"][same], one["normal_cam"][same], atol=1e-5)
     with pytest.raises(mfx.MotionEffectsError, match="outside"):
         rig.T_femur_bone(-5.0)
+
+
+def test_hand_held_with_every_new_effect_off_is_todays_twin():
+    import json
+
+    from mreg.config import to_dict
+    from mreg.sim.run import render_spec
+
+    cfg = load_config(CFG, ["protocol=hand_held", "hand_held.duration_s=1.0", "tracker.probe_points=300",
+                            "camera.width=424", "camera.height=240", "camera.motion.enabled=False",
+                            "hand_held.leg_only=False", "hand_held.lift_deg=0.0", "hand_held.flexion_amplitude_deg=0.0"])
+    b = capture.make_bench(cfg, 0)
+    spec = protocol_frames(b, cfg)[7]
+    np.testing.assert_array_equal(spec["motion"].pose_at(spec["timestamp_s"])[1], spec["T_world_femur"])
+    new = render_spec(json.dumps(to_dict(cfg), sort_keys=True), 0, 7, spec, {})
+    old = capture.capture_frame(b, spec["T_world_cam"], spec["T_world_femur"], timestamp_s=spec["timestamp_s"],
+                                rng=np.random.default_rng([int(cfg.seed), 0, 7]),
+                                raycaster=capture.raycaster_for(b, spec["T_world_femur"]),
+                                T_world_femur_tracker=spec["T_world_femur_tracker"], shade_seed=7)
+    old["camera_pose_id"], old["frame_in_pose"] = np.int64(0), np.int64(7)
+    _equal_records(old, new)

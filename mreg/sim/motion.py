@@ -328,15 +328,25 @@ def hand_held_motion(
 class StillCameraLegPoses:
     """``pose_at(t) -> (T_world_cam, T_world_femur, flexion_deg)`` of the hand-held protocol: a still camera, the moving leg.
 
-    ``leg_motion`` is ``hand_held_motion(...)["leg_motion"]``; any time t (s) is valid.
+    ``leg_motion`` is ``hand_held_motion(...)["leg_motion"]``; any time t (s) is valid. With
+    ``trajectory`` (that call's dict) a frame time returns the trajectory's own samples (the same
+    floats as its arrays; between them the analytic motion agrees to rounding).
     """
 
-    def __init__(self, leg_motion, T_world_cam):
+    def __init__(self, leg_motion, T_world_cam, trajectory=None):
         self.leg_motion = leg_motion
         self.T_world_cam = np.array(T_world_cam, np.float64)
+        self._samples = None if trajectory is None else (np.asarray(trajectory["timestamps_s"], np.float64),
+                                                         np.asarray(trajectory["T_world_femur"], np.float64),
+                                                         np.asarray(trajectory["flexion_deg"], np.float64))
 
     def __call__(self, t):
         t = np.float64(t)
+        if self._samples is not None:
+            ts, T, flex = self._samples
+            i = int(np.searchsorted(ts, t))
+            if i < len(ts) and ts[i] == t:
+                return self.T_world_cam, T[i], float(flex[i])
         return self.T_world_cam, self.leg_motion.poses(t), float(self.leg_motion.flexion_deg(t))
 
 

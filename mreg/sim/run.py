@@ -66,7 +66,7 @@ def protocol_frames(bench, cfg):
         distal0 = T0[:3, :3] @ fr.distal_centre + T0[:3, 3]
         eye = distal0 + float(h.camera_distance_mm) * (T0[:3, :3] @ axes.up)
         T_world_cam = motion.look_at(eye, distal0, T0[:3, :3] @ axes.thigh_up)
-        frame_motion = motion_effects.FrameMotion(motion.StillCameraLegPoses(traj["leg_motion"], T_world_cam),
+        frame_motion = motion_effects.FrameMotion(motion.StillCameraLegPoses(traj["leg_motion"], T_world_cam, traj),
                                                   leg_only=bool(h.leg_only))
         return [dict(T_world_cam=T_world_cam, T_world_femur=traj["T_world_femur"][i],
                      T_world_femur_tracker=traj["T_world_femur_tracker"][i], timestamp_s=float(traj["timestamps_s"][i]),
