@@ -234,3 +234,24 @@ def test_hand_held_with_every_new_effect_off_is_todays_twin():
                                 T_world_femur_tracker=spec["T_world_femur_tracker"], shade_seed=7)
     old["camera_pose_id"], old["frame_in_pose"] = np.int64(0), np.int64(7)
     _equal_records(old, new)
+
+
+def test_world_fixed_parts_keep_their_texture_while_the_leg_moves(bench):
+    cfg, b = bench
+    motion = protocol_frames(b, cfg)[0]["motion"]
+    frames = [capture.capture_frame(b, None, None, timestamp_s=t, rng=np.random.default_rng(1), motion=motion,
+                                    shade_seed=3) for t in (0.3, 0.9)]
+    rig = mfx.leg_rig(b)
+    names = []
+    for t in (0.3, 0.9):
+        rc = mfx.raycaster_at(b, motion, t)
+        v = render_view(rc, b.cam.K_colour, motion.pose_at(t)[0], b.cam.colour.width, b.cam.colour.height,
+                        fields=("geometry_id",), adaptive=True)
+        names.append(np.array(rc.geometry_name + ("",))[v["geometry_id"]])
+    sheet = (names[0] == "drape_sheet") & (names[1] == "drape_sheet")
+    import cv2
+
+    sheet = cv2.erode(sheet.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # away from the leg's edges
+    assert sheet.sum() > 1000 and rig is mfx.leg_rig(b)
+    same = np.all(frames[0]["rgb"] == frames[1]["rgb"], -1)[sheet]
+    assert same.mean() > 0.99  # same shading draws (shade_seed), the sheet's texture in the world frame

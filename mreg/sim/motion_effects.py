@@ -433,6 +433,24 @@ def smear_edge_mask(depth_mm, su, sv, max_samples, edge_mm, min_px=0.5):
     return moving & (hi - lo > np.float32(edge_mm))
 
 
+def world_texture_view(rig, grc, motion, view):
+    """``view`` as the shader must see the world-fixed parts (texture and blood in their own frame), or None.
+
+    The shader places textures in the scene frame (the femur's); the world-fixed parts take
+    ``T_world_rest`` instead, with normals in that frame (from ``normal_cam``: the shader uses
+    their axis only). None when no world part is posed apart from the femur.
+    """
+    if "world" not in grc.group_names or not motion.leg_only:
+        return None
+    T_rest = np.asarray(motion.T_world_rest, np.float64)
+    if np.array_equal(T_rest, np.asarray(view["T_world_scene"], np.float64)):
+        return None
+    R = (se3_np.inverse(T_rest) @ np.asarray(view["T_world_cam"], np.float64))[:3, :3].astype(np.float32)
+    n = view["normal_cam"]
+    normal_rest = np.stack([n[..., 0] * R[i, 0] + n[..., 1] * R[i, 1] + n[..., 2] * R[i, 2] for i in range(3)], -1)
+    return dict(view, T_world_scene=T_rest, normal_scene=normal_rest)
+
+
 # ----------------------------------------------------------------------------- the frame
 
 
@@ -499,9 +517,10 @@ def capture_moving_frame(bench, motion, *, timestamp_s, rng, T_world_femur_track
     def colour_branch():
         """The colour view, its geometry at the depth rows' times (where the point map's surface lies), the shading job, the smear."""
         cv = render_rolling(rig, grc, motion, col_times, cam.K_colour, eye, Wc, Hc, colour_fields, bands, bench.adaptive_cast)
-        _, shade_job = capture._colour_view_then_shade(None, cam, T_wc, int(shade_seed), bench.adaptive_cast, view=cv)
+        jobs = [capture._colour_view_then_shade(None, cam, T_wc, int(shade_seed), bench.adaptive_cast, view=v)[1]
+                for v in [cv] + [w for w in [world_texture_view(rig, grc, motion, cv)] if w is not None]]
         cvd = {"hit": cv["hit"], "depth_mm": depth_along_rays_at(rig, grc, motion, cv, colour_row_in_depth)}
-        return cv, cvd, shade_job, smear_px(rig, grc, motion, cv, eye, me.colour_exposure_s)
+        return cv, cvd, jobs, smear_px(rig, grc, motion, cv, eye, me.colour_exposure_s)
 
     # the colour branch on a worker thread beside the depth branch, as capture_frame's
     jobs = [capture._worker().submit(colour_branch)]
@@ -515,13 +534,16 @@ def capture_moving_frame(bench, motion, *, timestamp_s, rng, T_world_femur_track
             su_d, sv_d = smear_px(rig, grc, motion, dv, cam.T_colour_depth, me.depth_exposure_s)
             valid_d = valid_d & ~smear_edge_mask(dv["depth_mm"], su_d, sv_d, me.blur_samples_max, me.depth_smear_edge_mm)
             depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
-        cv, cvd, shade_job, (su, sv) = jobs[0].result()
+        cv, cvd, shade_jobs, (su, sv) = jobs[0].result()
         xyz, valid = capture._colour_point_map(bench, cvd, dv_m, depth_meas, valid_d)
     finally:  # never leave a worker running past this frame (the colour branch, then its shading)
         concurrent.futures.wait(jobs)
         if jobs[0].exception() is None:
-            concurrent.futures.wait([jobs[0].result()[2]])
-    rgb = shade_job.result()
+            concurrent.futures.wait(jobs[0].result()[2])
+    rgb = shade_jobs[0].result()
+    if len(shade_jobs) > 1:  # the world-fixed parts shaded in their own frame (their texture stays put)
+        world = (np.take(grc.geometry_group, cv["geometry_id"], mode="clip") == grc.group_names.index("world")) & cv["hit"]
+        rgb = np.where(world[..., None], shade_jobs[1].result(), rgb)
     rgb = blur_along(rgb, su, sv, me.blur_samples_max)
     T_tc, T_tf = capture._measure_markers(bench, T_wc, T_wf if T_world_femur_tracker is None else T_world_femur_tracker, rng)
     rec = capture._frame_record(bench, T_wc, T_wf, t, rgb, xyz, valid, cv["label"], T_tc, T_tf)
