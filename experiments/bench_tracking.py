@@ -28,6 +28,7 @@ Writes DIR/results.json with the keys below and DIR/dynamic_error.png (error ove
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -224,25 +225,37 @@ def report(res, cfg):
     return "\n".join(lines)
 
 
+def sequence_model(cfg, name):
+    """The BoneModel of a sequence's femur: the knee its frames show (session 0 of its simulate config)."""
+    from mreg.sim.femur_shape import session_knee
+    from mreg.tracking.setup import load_model_for
+
+    return load_model_for(cfg.track, session_knee(_sequence_config(cfg, name), 0))
+
+
 def bench(cfg, out_dir):
     from mreg.tracking import pipeline as PL
-    from mreg.tracking.setup import load_model_for
 
     t_start = time.perf_counter()
     frames = {name: rendered(cfg, name) for name in ("static", "dynamic", "fast")}
-    pipeline = PL.Pipeline.build(cfg.track, load_model_for(cfg.track))
+    base = PL.Pipeline.build(cfg.track, sequence_model(cfg, "static"))
+    # each sequence registered to its own twin's femur (the sequences' seeds draw different femurs)
+    pipes = {name: dataclasses.replace(base, model=sequence_model(cfg, name)) if name != "static" else base
+             for name in ("static", "dynamic", "fast")}
+    pipeline = pipes["dynamic"]
     runs = {}
     for name in ("static", "dynamic", "fast"):
-        runs[name] = _run(cfg, pipeline, frames[name], out_dir / name, "real_time")
+        runs[name] = _run(cfg, pipes[name], frames[name], out_dir / name, "real_time")
     speed = _run(cfg, pipeline, frames["dynamic"], out_dir / "throughput", "fast")
     # the output filters side by side on the two motions (same frames, same pacing)
     filters = {"kalman": {n: runs[n] for n in ("dynamic", "fast")}}
     for name in cfg.compare_filters:
         fcfg = cfg.track.copy_and_resolve_references()
         fcfg.tracking.filter = name
-        fpipe = PL.Pipeline(cfg=fcfg, model=pipeline.model, localise=pipeline.localise, segment=pipeline.segment)
-        filters[name] = {n: _run_with(fcfg, fpipe, frames[n], out_dir / f"{n}_{name}", "real_time") for n in ("dynamic", "fast")}
-    rate, init_false, init_s, n_init = init_success(pipeline, frames["static"], int(cfg.init_frames))
+        filters[name] = {n: _run_with(fcfg, PL.Pipeline(cfg=fcfg, model=pipes[n].model, localise=base.localise,
+                                                        segment=base.segment),
+                                      frames[n], out_dir / f"{n}_{name}", "real_time") for n in ("dynamic", "fast")}
+    rate, init_false, init_s, n_init = init_success(pipes["static"], frames["static"], int(cfg.init_frames))
     lat = np.concatenate([[r["latency_ms"] for r in map(json.loads, Path(runs[n]["poses"]).read_text().splitlines())]
                           for n in runs])
     stage = {k: (v["median"] if v else None) for k, v in speed["stage_ms"].items()}
@@ -261,7 +274,7 @@ def bench(cfg, out_dir):
         "lost_frames": int(sum(runs[n]["n_frames"] - runs[n]["accepted"] for n in ("dynamic", "fast"))),
         "lost_events": int(sum(runs[n]["lost_events"] for n in ("dynamic", "fast"))),
         "reacquire_s_max": max(r["reacquire_s_max"] for r in runs.values()),
-        "speed_mm_s": {n: dict(zip(("mean", "peak"), motion_speed(frames[n], pipeline.model))) for n in ("dynamic", "fast")},
+        "speed_mm_s": {n: dict(zip(("mean", "peak"), motion_speed(frames[n], pipes[n].model))) for n in ("dynamic", "fast")},
         "filters": {f: {n: {"translation_mm_mean": _mean(r, "translation_mm"), "rotation_deg_mean": _mean(r, "rotation_deg"),
                             "translation_mm_p95": (r["errors_delivered"]["translation_mm"] or {}).get("p95")}
                         for n, r in by.items()} for f, by in filters.items()},

@@ -34,10 +34,11 @@ FITNESSES = np.round(np.arange(0.5, 1.001, 0.01), 3)
 
 
 def twin_frames(cfg):
-    """Frame dicts (points (N, 3) float32, T_model_points (4, 4), protocol, flexion) of the twin.
+    """Frame dicts (points (N, 3) float32, T_model_points (4, 4), protocol, flexion, knee) of the twin.
 
     The twin as ``mreg simulate`` configures it (experiments/configs/simulate.py), with this
-    config's protocol sizes.
+    config's protocol sizes, anatomy folder and ``model`` as its only population femur (deformed per
+    session); ``knee`` is the session's knee (its femur mesh is the frames' true model).
     """
     from mreg.config import load_config
     from mreg.sim import run as RUN
@@ -45,6 +46,7 @@ def twin_frames(cfg):
 
     sim = load_config(Path(__file__).parent / "configs" / "simulate.py")
     sim.seed = int(cfg.seed)
+    sim.anatomy.dir, sim.anatomy.population = str(cfg.anatomy.dir), (str(cfg.model),)
     sim.static.n_poses, sim.static.frames_per_pose = int(cfg.static_poses), 1
     sim.static.distance_mm, sim.static.cone_deg = tuple(cfg.static_distance_mm), float(cfg.static_cone_deg)
     sim.hand_held.duration_s = float(cfg.hand_held_s)
@@ -63,7 +65,7 @@ def twin_frames(cfg):
                                shade_seed=i)
             mask = (fr["label"] == 1) & fr["valid"]
             yield dict(points=fr["xyz"][mask].astype(np.float32), T_model_points=np.linalg.inv(fr["T_cam_femur"]),
-                       protocol=protocol, flexion=flex)
+                       protocol=protocol, flexion=flex, knee=bench.knee)
 
 
 def synthetic_frames(cfg, model, rng, n):
@@ -118,7 +120,7 @@ def simulate(cfg, gcfg):
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(int(cfg.seed))
-    adir = anatomy_dir(cfg.anatomy_dir or None)
+    adir = anatomy_dir(cfg.anatomy.dir or None)
     cache = cfg.field_cache_dir or None
     model = B.load_bone_model(adir / cfg.model, cache_dir=cache)
     wrong = B.load_bone_model(adir / cfg.wrong_model, cache_dir=cache)
@@ -143,7 +145,13 @@ def simulate(cfg, gcfg):
             seconds=g.seconds, **extra)
         return g
 
+    session_models = {}
     for k, fr in enumerate(twin_frames(cfg)):
+        # the twin's frames registered to the session's own (deformed) femur
+        key = fr["knee"].femur_source.instance
+        if key not in session_models:
+            session_models = {key: B.load_bone_model(fr["knee"].meshes["femur"], side=fr["knee"].side, cache_dir=cache)}
+        model = session_models[key]
         g = from_scratch("global", model, fr)
         T_p = S.perturb(fr["T_model_points"], np.radians(rng.uniform(*cfg.perturb_deg)), rng.uniform(*cfg.perturb_mm),
                         model.distal_centre, rng)

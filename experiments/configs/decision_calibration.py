@@ -16,7 +16,8 @@ from mreg.registration.global_init import GlobalConfig
 
 def get_config():
     c = ml_collections.ConfigDict()
-    c.anatomy_dir = ""                # "" -> $MREG_ANATOMY_DIR or ../shared/data/anatomy
+    c.anatomy = ml_collections.ConfigDict()
+    c.anatomy.dir = ""                # "" -> $MREG_ANATOMY_DIR or ../shared/data/anatomy (also the twin's)
     c.sessions = 4
     c.flexions_deg = (30.0, 55.0, 75.0, 90.0)  # session i: flexions_deg[i % len], exposures[i % len]
     c.exposures = (0.7,)              # scene.exposure: 0 small window .. 1 maximum
@@ -25,7 +26,8 @@ def get_config():
     c.static_cone_deg = 35.0
     c.hand_held_s = 20.0
     c.hand_held_stride = 60           # every 60th frame at 30 fps: one frame per 2 s
-    c.model = "FemurR.stl"            # in the anatomy folder: the twin's femur
+    c.model = "FemurR.stl"            # in the anatomy folder: the twin's femur (its only population entry; each
+    #                                   session deforms it, and its twin frames are registered to that session's femur)
     c.wrong_model = "femurs/bp3d_taro_femur_r.stl"  # another person's femur: every registration to it is wrong
     c.wrong_model_every = 4           # register every 4th twin frame to it
     c.synthetic_models = ("FemurR.stl", "femurs/bp3d_taro_femur_r.stl")

@@ -122,7 +122,9 @@ def run(cfg, out_dir, args=None):
     from tqdm import tqdm
 
     from mreg.config import to_dict
+    from mreg.sim.anatomy import resolve_anatomy_config
 
+    resolve_anatomy_config(cfg.anatomy)  # the config the run writes names the folder and femur it used
     out_dir = Path(out_dir)
     (out_dir / "shards").mkdir(parents=True, exist_ok=True)
     cfg_json = json.dumps(to_dict(cfg), sort_keys=True)

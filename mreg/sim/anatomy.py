@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 # The repository's sibling ``shared/data/anatomy``; override with MREG_ANATOMY_DIR
-# or the ``anatomy_dir`` config key.
+# or the ``anatomy.dir`` config key.
 DEFAULT_ANATOMY_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "anatomy"
 
 BONE_FILES = {"femur": "FemurR.stl", "tibia": "TibiaR.stl", "patella": "PatellaR.stl", "fibula": "FibulaR.stl"}
@@ -85,7 +85,7 @@ def load_mesh(path, bone=None, units="auto"):
 
     path = Path(path)
     if not path.is_file():
-        raise MeshError(f"mesh file not found: {path} (set MREG_ANATOMY_DIR or the config's anatomy_dir)")
+        raise MeshError(f"mesh file not found: {path} (set MREG_ANATOMY_DIR or the config's anatomy.dir)")
     if path.suffix.lower() not in (".stl", ".ply", ".obj", ".off", ".gltf", ".glb"):
         raise MeshError(f"unsupported mesh format {path.suffix!r}: use STL, PLY or OBJ")
     m = o3d.io.read_triangle_mesh(str(path))
@@ -449,11 +449,13 @@ def _epicondyles(v, up, anterior, s):
     return int(idx[np.argmax(ml)]), int(idx[np.argmin(ml)])
 
 
-def femur_anatomical_frame(mesh, side="right"):
+def femur_anatomical_frame(mesh, side="right", axes=None):
     """The femur's anatomical frame and landmarks from the mesh alone. Returns a FemurFrame.
 
     mesh: femur Mesh in mm, in any orientation and position (the file's own frame). Rough axes come
-    from the shape (``femur_axes_guess``: shaft axis, head end, medial side); the side then fixes
+    from the shape (``femur_axes_guess``: shaft axis, head end, medial side), or from ``axes`` =
+    (superior, anterior) rough unit vectors in file coords (``parse_femur_axes``: the override for
+    a mesh whose shape leaves them ambiguous); the side then fixes
     anterior (right: medial x up), and a femur whose condyles project anteriorly of the shaft is
     the other side's (MeshError). The femoral head is fitted, the anterior seed of the epicondyle
     search is the normal of the posterior condylar line, and the landmark code runs in two passes
@@ -464,7 +466,11 @@ def femur_anatomical_frame(mesh, side="right"):
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if len(v) < 100:
         raise MeshError(f"femur mesh has only {len(v)} vertices")
-    up, medial = femur_axes_guess(v)
+    if axes is None:
+        up, medial = femur_axes_guess(v)
+    else:
+        up, anterior_hint = _unit(axes[0]), _unit(axes[1])
+        medial = s * _unit(np.cross(up, anterior_hint))
     anterior = s * _unit(np.cross(medial, up))
     try:
         head_c, head_r, _ = _fit_head(v, up, medial)
@@ -910,6 +916,146 @@ class _Contact:
         raise MeshError(f"could not clear the {b} from the other bones")
 
 
+# ---------------------------------------------------------------------------
+# Femurs in any file frame: side, the twin's femur frame, provenance
+# ---------------------------------------------------------------------------
+
+_FILE_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def parse_femur_axes(spec):
+    """The ``anatomy.femur_axes`` override: (superior, anterior) unit vectors in file coords, or None.
+
+    spec: "" (found from the shape, ``femur_axes_guess``) or "SUPERIOR,ANTERIOR" as signed file
+    axes, e.g. "+z,+x" (FemurR.stl), "+z,-y" (BodyParts3D), "+y,+z" (a CT export with +y superior,
+    +z anterior). The frame is then refined from the geometry as usual.
+    """
+    if not spec:
+        return None
+    parts = [q.strip().lower() for q in str(spec).split(",")]
+    vecs = []
+    for q in parts:
+        if len(q) != 2 or q[0] not in "+-" or q[1] not in _FILE_AXES:
+            break
+        e = np.zeros(3)
+        e[_FILE_AXES[q[1]]] = 1.0 if q[0] == "+" else -1.0
+        vecs.append(e)
+    if len(parts) != 2 or len(vecs) != 2 or abs(vecs[0] @ vecs[1]) > 0.5:
+        raise AnatomyError(f"femur_axes must be '' (found from the shape) or 'SUPERIOR,ANTERIOR' as two different "
+                           f"signed file axes, e.g. '+z,+x' or '+y,+z'; got {spec!r}")
+    return vecs[0], vecs[1]
+
+
+def femur_side(mesh, axes=None):
+    """(side, FemurFrame): the side ('right' | 'left') whose anatomical frame the femur's shape fits.
+
+    Exactly one side fits a femur (the head must lie medially and the condyles posteriorly);
+    MeshError naming both reasons when neither does.
+    """
+    errors = {}
+    for side in SIDES:
+        try:
+            return side, femur_anatomical_frame(mesh, side, axes)
+        except MeshError as e:
+            errors[side] = e
+    raise MeshError(f"{mesh.source or mesh.name}: does not look like a femur of either side (right: {errors['right']}; "
+                    f"left: {errors['left']}); if the shape is ambiguous, set anatomy.femur_axes (e.g. '+z,+x')")
+
+
+@functools.lru_cache(maxsize=64)
+def _file_sha256(path, size, mtime_ns):
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_sha256(path):
+    """sha256 (hex) of a file's bytes (cached per path, size and modification time)."""
+    st = os.stat(path)
+    return _file_sha256(str(path), st.st_size, st.st_mtime_ns)
+
+
+def mesh_sha256(mesh):
+    """sha256 (hex) of a mesh's vertex (float64) and triangle (int32) arrays: the id of a mesh without a file."""
+    import hashlib
+
+    h = hashlib.sha256(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.triangles, np.int32).tobytes())
+    return h.hexdigest()
+
+
+def resolve_femur_path(femur, directory=None):
+    """Absolute path of a femur mesh: as given (absolute or relative to the working directory), else
+    relative to the anatomy folder. MeshError when neither exists."""
+    p = Path(femur).expanduser()
+    if not p.is_file() and not p.is_absolute():
+        p = anatomy_dir(directory) / p
+    if not p.is_file():
+        raise MeshError(f"femur mesh not found: {femur} (neither as given nor in the anatomy folder {anatomy_dir(directory)})")
+    return str(p.resolve())
+
+
+def resolve_anatomy_config(anatomy_cfg):
+    """Write the resolved anatomy folder (absolute; $MREG_ANATOMY_DIR or the default when "") and the
+    resolved ``femur`` path into an ``anatomy`` config block, in place, so a run's config names what it used."""
+    anatomy_cfg.dir = str(anatomy_dir(anatomy_cfg.dir or None).resolve())
+    if anatomy_cfg.femur:
+        anatomy_cfg.femur = resolve_femur_path(anatomy_cfg.femur, anatomy_cfg.dir)
+    return anatomy_cfg
+
+
+@functools.lru_cache(maxsize=4)
+def _reference_frame(dir_key):
+    """The anatomical frame of the anatomy folder's FemurR.stl: the twin's femur frame is that file's."""
+    return femur_anatomical_frame(_readonly(load_bone("femur", dir_key)), "right")
+
+
+@functools.lru_cache(maxsize=16)
+def _twin_femur(path_key, dir_key, axes_spec):
+    """(right femur Mesh in twin femur coords, file side, T_twin_file 4x4) of a femur file.
+
+    The twin's femur coords are FemurR.stl's: a femur is moved rigidly so that its anatomical
+    frame (from its geometry, ``axes_spec`` the override) coincides with FemurR.stl's; FemurR.stl
+    itself is used as read (T = identity). A left femur is mirrored (y -> -y) first: T_twin_file
+    then includes the reflection (det -1).
+    """
+    mesh = load_mesh(path_key, bone="femur")
+    axes = parse_femur_axes(axes_spec)
+    side, ff = femur_side(mesh, axes)
+    M = np.eye(4)
+    if side == "left":
+        mesh, M = mirror_mesh(mesh), MIRROR_Y.copy()
+        ff = femur_anatomical_frame(mesh, "right", None if axes is None else tuple(a * np.array([1.0, -1.0, 1.0]) for a in axes))
+    if path_key == str((Path(dir_key) / BONE_FILES["femur"]).resolve()) and side == "right":
+        return _readonly(mesh), side, np.eye(4)
+    T = _reference_frame(dir_key).T_femur_anat @ _inv(ff.T_femur_anat)
+    return _readonly(mesh.transformed(T)), side, T @ M
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FemurSource:
+    """Where a knee's femur came from and what was done to it (provenance of every frame record).
+
+    T_femur_file maps the file's coordinates (mm after unit detection) into the knee's femur
+    coords: the rigid move into the twin's femur frame, with a reflection (det -1) when the bone
+    was mirrored; for a deformed femur it holds for the undeformed bone.
+    """
+
+    name: str  # file stem, or "parametric_femur"
+    path: str  # resolved absolute path, or "parametric"
+    sha256: str  # of the file's bytes (parametric: mesh_sha256 of its arrays)
+    file_side: str  # side of the bone in its file
+    mirrored: bool  # the knee's femur is the file's mirror image (a femur of the other side)
+    T_femur_file: np.ndarray  # (4, 4)
+    shape: dict  # femur_shape.FemurShape parameters ({} = the bone as in its file)
+    instance: str  # short id of the femur and its deformation, e.g. "FemurR-2f1c09ab" or "FemurR-2f1c09ab-s5d0e77c1"
+    bone_scale: float  # the tibia, fibula and patella are scaled by this (femur epicondylar width / their own femur's)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class _RightKnee:
     meshes: dict
@@ -919,20 +1065,54 @@ class _RightKnee:
     T_tibia_fibula: np.ndarray
     contact: _Contact
     parametric: bool
+    file_side: str
+    T_twin_file: np.ndarray
+    sha256: str
+    bone_scale: float
 
 
 def _dir_key(directory):
     return str(anatomy_dir(directory).resolve())
 
 
-@functools.lru_cache(maxsize=8)
-def _right_knee(dir_key, parametric):
+@functools.lru_cache(maxsize=4)
+def _companion_bones(dir_key, parametric):
+    """The tibia, fibula and patella (read-only) and the epicondylar width of the femur they came with."""
     if parametric:
-        meshes = {"femur": parametric_femur(), "tibia": parametric_tibia(), "fibula": parametric_fibula(),
-                  "patella": parametric_patella()}
+        bones = {"tibia": parametric_tibia(), "fibula": parametric_fibula(), "patella": parametric_patella()}
+        return bones, femur_anatomical_frame(parametric_femur(), "right").epicondylar_width_mm
+    bones = {b: _readonly(load_bone(b, dir_key)) for b in ("tibia", "fibula", "patella")}
+    return bones, _reference_frame(dir_key).epicondylar_width_mm
+
+
+def _scaled(mesh, k):
+    return _readonly(dataclasses.replace(mesh, vertices=np.asarray(mesh.vertices) * k))
+
+
+@functools.lru_cache(maxsize=16)
+def _right_knee(dir_key, parametric, femur_key=None, shape=None):
+    """The right knee's bones, landmarks and contact structures.
+
+    femur_key: (resolved femur path, femur_axes spec), None = the folder's FemurR.stl (or the
+    parametric femur); shape: a femur_shape.FemurShape (None = none).
+    """
+    from mreg.sim import femur_shape
+
+    others, ref_width = _companion_bones(dir_key, parametric)
+    if parametric:
+        femur, file_side, T_twin_file = parametric_femur(), "right", np.eye(4)
+        sha = mesh_sha256(femur)
     else:
-        meshes = {b: _readonly(load_bone(b, dir_key)) for b in ("femur", "tibia", "fibula", "patella")}
-    ff = femur_anatomical_frame(meshes["femur"], "right")
+        path_key, axes_spec = femur_key or (str((Path(dir_key) / BONE_FILES["femur"]).resolve()), "")
+        femur, file_side, T_twin_file = _twin_femur(path_key, dir_key, axes_spec)
+        sha = file_sha256(path_key)
+    if shape is not None and not shape.is_identity():
+        femur = _readonly(femur_shape.deform_femur(femur, femur_anatomical_frame(femur, "right"), shape))
+    ff = femur_anatomical_frame(femur, "right")
+    bone_scale = float(ff.epicondylar_width_mm / ref_width)
+    if bone_scale != 1.0:
+        others = {b: _scaled(m, bone_scale) for b, m in others.items()}
+    meshes = {"femur": femur, **others}
     tib = _tibia_landmarks(meshes["tibia"])
     pat = _patella_landmarks(meshes["patella"])
     hf = (meshes["femur"].vertices - ff.distal_centre) @ ff.mechanical_axis
@@ -968,15 +1148,16 @@ def _right_knee(dir_key, parametric):
     T_start = _rt(R_tf, head_t + 30.0 * x_t - R_tf @ head)
     T_tf = contact.approach([("tibia", np.eye(4))], "fibula", T_start, -x_t, FIBULA_CLEARANCE_MM)
     return _RightKnee(meshes=meshes, femur_frame=ff, tibia=tib, patella=pat, T_tibia_fibula=T_tf,
-                      contact=contact, parametric=parametric)
+                      contact=contact, parametric=parametric, file_side=file_side, T_twin_file=T_twin_file,
+                      sha256=sha, bone_scale=bone_scale)
 
 
 PATELLA_HEIGHT_MM = 20.0  # patellar articular centre above the distal centre in extension
 
 
 @functools.lru_cache(maxsize=1024)
-def _right_knee_poses(dir_key, parametric, flexion_deg, patella, gap):
-    k = _right_knee(dir_key, parametric)
+def _right_knee_poses(dir_key, parametric, femur_key, shape, flexion_deg, patella, gap):
+    k = _right_knee(dir_key, parametric, femur_key, shape)
     ff, tib, pat, c = k.femur_frame, k.tibia, k.patella, k.contact
     R_F, d = ff.T_femur_anat[:3, :3], ff.distal_centre
     axis = ff.flexion_axis
@@ -1022,9 +1203,9 @@ def _right_knee_poses(dir_key, parametric, flexion_deg, patella, gap):
     return poses, lm
 
 
-@functools.lru_cache(maxsize=8)
-def _left_meshes(dir_key, parametric):
-    k = _right_knee(dir_key, parametric)
+@functools.lru_cache(maxsize=16)
+def _left_meshes(dir_key, parametric, femur_key=None, shape=None):
+    k = _right_knee(dir_key, parametric, femur_key, shape)
     meshes = {b: _readonly(mirror_mesh(m)) for b, m in k.meshes.items()}
     return meshes, femur_anatomical_frame(meshes["femur"], "left")
 
@@ -1041,7 +1222,7 @@ class Knee:
     -> 4x4 pose in femur coords (femur = identity); landmarks in femur coords (KNEE_LANDMARKS);
     parametric: True when the built-in parametric bones were used. The hip is a ball joint at
     ``femur_frame.head_centre``; the knee flexes about ``femur_frame.flexion_axis`` through
-    ``femur_frame.distal_centre``.
+    ``femur_frame.distal_centre``. femur_source: where the femur came from (FemurSource).
     """
 
     side: str
@@ -1053,6 +1234,7 @@ class Knee:
     femur_frame: FemurFrame
     landmarks: dict
     parametric: bool
+    femur_source: FemurSource = None
 
     def bone_in_femur(self, bone):
         """The bone's Mesh with vertices in femur coords."""
@@ -1067,7 +1249,8 @@ def _bones_present(directory):
 
 
 def assemble_knee(flexion_deg=30.0, side="right", patella="everted", joint_gap_mm=DEFAULT_JOINT_GAP_MM,
-                  directory=None, parametric=False, allow_parametric=False):
+                  directory=None, parametric=False, allow_parametric=False, femur=None, femur_axes="", shape=None,
+                  allow_mirror=True):
     """Femur, tibia, fibula and patella placed relative to the femur. Returns a Knee.
 
     flexion_deg: knee flexion in [0, 120] (the ankle moves posteriorly); side: 'right' or 'left'
@@ -1076,7 +1259,14 @@ def assemble_knee(flexion_deg=30.0, side="right", patella="everted", joint_gap_m
     (turned PATELLA_EVERSION_DEG about its long axis, medial border forward, lying lateral to the
     lateral condyle); joint_gap_mm: least bone-to-bone distance femur-tibia (cartilage space);
     directory: the anatomy folder (see anatomy_dir); parametric: use the built-in bones;
-    allow_parametric: fall back to them when the folder lacks the meshes. Results are cached.
+    allow_parametric: fall back to them when the folder lacks the meshes.
+
+    femur: a femur mesh file (STL/PLY/OBJ, m or mm, any file frame; relative paths also tried in
+    the folder), None or "" = the folder's FemurR.stl; it is moved into the twin's femur frame
+    (``_twin_femur``; ``femur_axes`` = ``parse_femur_axes`` override). A femur of the other side
+    than ``side`` is mirrored when ``allow_mirror``, else refused (MeshError). shape: a
+    femur_shape.FemurShape deforming the femur (None = none). The tibia, fibula and patella are
+    scaled by the femur's epicondylar width over that of the femur they came with. Results are cached.
     """
     _side_sign(side)
     try:
@@ -1091,24 +1281,44 @@ def assemble_knee(flexion_deg=30.0, side="right", patella="everted", joint_gap_m
     gap = float(joint_gap_mm)
     if not JOINT_GAP_RANGE_MM[0] <= gap <= JOINT_GAP_RANGE_MM[1]:
         raise AnatomyError(f"joint_gap_mm must be within {JOINT_GAP_RANGE_MM[0]:g}-{JOINT_GAP_RANGE_MM[1]:g} mm, got {joint_gap_mm}")
+    if parametric and femur:
+        raise AnatomyError("parametric=True uses the built-in femur: leave femur empty (or set parametric=False)")
+    parse_femur_axes(femur_axes)
     if not parametric and not _bones_present(directory):
-        if not allow_parametric:
+        if not allow_parametric or femur:
             missing = [BONE_FILES[b] for b in KNEE_BONES if not (anatomy_dir(directory) / BONE_FILES[b]).is_file()]
             raise MeshError(f"anatomy folder {anatomy_dir(directory)} lacks {missing}: set MREG_ANATOMY_DIR, "
-                            f"pass directory=, or use parametric=True / allow_parametric=True")
+                            f"pass directory= (config anatomy.dir), or use parametric=True / allow_parametric=True")
         parametric = True
+    parametric = bool(parametric)
     key = "" if parametric else _dir_key(directory)
-    poses, lm = _right_knee_poses(key, bool(parametric), round(flexion, 6), patella, round(gap, 6))
+    femur_key = None
+    if not parametric:
+        path = resolve_femur_path(femur, directory) if femur else str((Path(key) / BONE_FILES["femur"]).resolve())
+        femur_key = (path, str(femur_axes or ""))
+    k = _right_knee(key, parametric, femur_key, shape)
+    mirrored = k.file_side != side
+    if mirrored and not allow_mirror:
+        raise MeshError(f"{femur_key[0] if femur_key else 'the femur'} is a {k.file_side} femur but the knee is {side!r}: "
+                        f"set knee.side={k.file_side!r} (or pass a {side} femur)")
+    poses, lm = _right_knee_poses(key, parametric, femur_key, shape, round(flexion, 6), patella, round(gap, 6))
     if side == "right":
-        k = _right_knee(key, bool(parametric))
         meshes, frame = dict(k.meshes), k.femur_frame
         T = {b: p.copy() for b, p in poses.items()}
         lm = {n: p.copy() for n, p in lm.items()}
+        T_femur_file = k.T_twin_file.copy()
     else:
-        meshes, frame = _left_meshes(key, bool(parametric))
+        meshes, frame = _left_meshes(key, parametric, femur_key, shape)
         meshes = dict(meshes)
         T = {b: MIRROR_Y @ p @ MIRROR_Y for b, p in poses.items()}
         lm = {n: p * np.array([1.0, -1.0, 1.0]) for n, p in lm.items()}
         lm.update({n: frame.landmarks[n].copy() for n in FEMUR_LANDMARKS})
+        T_femur_file = MIRROR_Y @ k.T_twin_file
+    name = "parametric_femur" if parametric else Path(femur_key[0]).stem
+    shape_params = {} if shape is None or shape.is_identity() else shape.as_dict()
+    instance = f"{name}-{k.sha256[:8]}" + (f"-s{shape.short_id()}" if shape_params else "") + ("-mirrored" if mirrored else "")
+    source = FemurSource(name=name, path="parametric" if parametric else femur_key[0], sha256=k.sha256,
+                         file_side=k.file_side, mirrored=mirrored, T_femur_file=T_femur_file, shape=shape_params,
+                         instance=instance, bone_scale=k.bone_scale)
     return Knee(side=side, flexion_deg=flexion, patella=patella, joint_gap_mm=gap, meshes=meshes,
-                T_femur_bone=T, femur_frame=frame, landmarks=lm, parametric=bool(parametric))
+                T_femur_bone=T, femur_frame=frame, landmarks=lm, parametric=parametric, femur_source=source)

@@ -23,6 +23,7 @@ from mreg.geometry.camera import deproject_depth
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, camera as d415cam, scene as scenelib, tracker as trk
 from mreg.sim.blocks import block_rows, hit_column_span
+from mreg.sim.femur_shape import session_knee
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
 from mreg.sim.shading import shade_rgb
 
@@ -59,11 +60,7 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     """Build the fixed set-up of a capture session from a simulate/dataset config."""
     seed = int(cfg.seed if seed is None else seed)
     rng = np.random.default_rng([seed, session, 7])
-    knee = anatomy.assemble_knee(
-        flexion_deg=float(cfg.knee.flexion_deg if flexion_deg is None else flexion_deg),
-        side=cfg.knee.side, patella=cfg.knee.patella, directory=cfg.anatomy_dir or None,
-        parametric=bool(cfg.parametric_femur),
-    )
+    knee = session_knee(cfg, session, flexion_deg=flexion_deg, seed=seed)
     exposure = float(cfg.scene.exposure if exposure is None else exposure)
     parts = scenelib.build_scene(knee, exposure=exposure, n_retractors=int(cfg.scene.n_retractors), seed=seed * 1000 + session)
     cam = d415cam.d415(int(cfg.camera.width), int(cfg.camera.height))
@@ -390,6 +387,9 @@ def _frame_record(bench, T_world_cam, T_world_femur, timestamp_s, rgb, xyz, vali
         "flexion_deg": np.float64(knee.flexion_deg),
         "exposure": np.float64(bench.exposure),
         "side": np.array(knee.side),
+        "femur_mesh": np.array(knee.femur_source.path),
+        "femur_sha256": np.array(knee.femur_source.sha256),
+        "femur_instance": np.array(knee.femur_source.instance),
     }
 
 

@@ -130,8 +130,10 @@ def run(cfg, out_dir, args=None):
     from tqdm import tqdm
 
     from mreg.config import to_dict
+    from mreg.sim.anatomy import resolve_anatomy_config
     from mreg.sim.capture import make_bench
 
+    resolve_anatomy_config(cfg.anatomy)  # the config the run writes names the folder and femur it used
     out_dir = Path(out_dir)
     (out_dir / "frames").mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -142,7 +144,9 @@ def run(cfg, out_dir, args=None):
     np.savez(out_dir / "session.npz", probe_points_femurMarker=bench.probe_points_femurMarker,
              T_camMarker_cam_calibrated=bench.T_camMarker_cam_calibrated,
              T_camMarker_cam_true=bench.T_camMarker_cam, T_femurMarker_femur_true=bench.T_femurMarker_femur,
-             T_world_tracker=bench.T_world_tracker, parametric=np.bool_(bench.knee.parametric))
+             T_world_tracker=bench.T_world_tracker, parametric=np.bool_(bench.knee.parametric),
+             femur_mesh=np.array(bench.knee.femur_source.path), femur_sha256=np.array(bench.knee.femur_source.sha256),
+             femur_instance=np.array(bench.knee.femur_source.instance))
     specs = list(enumerate(protocol_frames(bench, cfg)))
     workers = max(1, min(int(cfg.workers), os.cpu_count() or 1, len(specs)))
     times = []
@@ -171,6 +175,7 @@ def run(cfg, out_dir, args=None):
         "image_size": [int(cfg.camera.width), int(cfg.camera.height)],
         "protocol": cfg.protocol,
         "parametric_bones": bool(bench.knee.parametric),
+        "femur_instance": bench.knee.femur_source.instance,
         "bench_setup_s": t_render - t_start,
         "total_s": time.perf_counter() - t_start,
         "frames_dir": str(out_dir / "frames"),

@@ -42,7 +42,9 @@ def open_source(cfg, spec=None):
     if spec == "sim":
         from mreg.sim.stream import SimSource
 
-        src = SimSource(cfg.sim, workers=int(cfg.sim.workers), n_frames=int(cfg.max_frames))
+        from mreg.tracking.setup import sim_config_for
+
+        src = SimSource(sim_config_for(cfg), workers=int(cfg.sim.workers), n_frames=int(cfg.max_frames))
         return src, src.bench.knee
     from mreg.io.sources import open_source as open_io
 
@@ -158,6 +160,10 @@ def track(cfg, out_dir, pipeline=None, source=None, progress=True):
     out_dir.mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter()
     sim_knee = None
+    if "sim" in cfg and "anatomy" in cfg.sim:
+        from mreg.sim.anatomy import resolve_anatomy_config
+
+        resolve_anatomy_config(cfg.sim.anatomy)  # the config the run writes names the folder and femur it used
     if source is None:
         source, sim_knee = open_source(cfg)
     if pipeline is None:

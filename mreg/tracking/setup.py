@@ -4,15 +4,33 @@ from __future__ import annotations
 
 
 def femur_mesh_for(cfg, sim_knee=None):
-    """The pre-operative femur mesh: ``cfg.anatomy.femur`` if set, else the twin's own femur (the
-    knee of a sim source, parametric or not), else FemurR of the anatomy folder."""
+    """(mesh, side) of the pre-operative femur.
+
+    With the twin as source (``cfg.source == "sim"``): the twin's own femur, the mesh of the
+    knee the frames show (``sim_knee``, else session 0's knee of ``cfg.sim``), in the femur frame
+    of the frames' truth: the drawn (possibly deformed) population femur, or ``cfg.anatomy.femur``
+    moved into the twin's femur frame (``tracking.run.open_source`` hands it to the twin). Else
+    ``cfg.anatomy.femur``, else FemurR.stl of the sim config's anatomy folder.
+    """
     from mreg.sim import anatomy
 
-    if cfg.anatomy.femur:
-        return anatomy.load_mesh(cfg.anatomy.femur, bone="femur")
+    if sim_knee is None and str(cfg.source) == "sim":
+        from mreg.sim.femur_shape import session_knee
+
+        sim_knee = session_knee(sim_config_for(cfg), 0)
     if sim_knee is not None:
-        return sim_knee.meshes["femur"]
-    return anatomy.load_bone("femur", cfg.sim.anatomy_dir or None)
+        return sim_knee.meshes["femur"], sim_knee.side
+    if cfg.anatomy.femur:
+        return anatomy.load_mesh(cfg.anatomy.femur, bone="femur"), cfg.anatomy.side
+    return anatomy.load_bone("femur", cfg.sim.anatomy.dir or None), cfg.anatomy.side
+
+
+def sim_config_for(cfg):
+    """The track config's ``sim`` block, showing ``cfg.anatomy.femur`` when that is set and the twin's
+    ``anatomy.femur`` is not (the twin then shows the patient's femur)."""
+    if cfg.anatomy.femur and not cfg.sim.anatomy.femur:
+        cfg.sim.anatomy.femur = str(cfg.anatomy.femur)
+    return cfg.sim
 
 
 def load_model_for(cfg, sim_knee=None):
@@ -20,5 +38,6 @@ def load_model_for(cfg, sim_knee=None):
     from mreg.registration.bone_model import load_bone_model
 
     f = cfg.field
-    return load_bone_model(femur_mesh_for(cfg, sim_knee), side=cfg.anatomy.side, voxel_mm=f.voxel_mm,
+    mesh, side = femur_mesh_for(cfg, sim_knee)
+    return load_bone_model(mesh, side=side, voxel_mm=f.voxel_mm,
                            length_mm=f.length_mm, margin_mm=f.margin_mm, cache_dir=f.cache_dir or None)
