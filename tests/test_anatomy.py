@@ -391,3 +391,116 @@ def test_parametric_knee(tmp_path):
     assert k.joint_gap_mm <= _vertex_gap(k, "femur", "patella") <= k.joint_gap_mm + 2.5
     k2 = assemble_knee(60.0, patella="native", parametric=True)
     assert np.allclose(k2.T_femur_bone["tibia"], k.T_femur_bone["tibia"])
+
+
+# --- femurs in any file frame -----------------------------------------------------------------
+
+def _random_move(rng):
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+    T[:3, 3] = rng.uniform(-400.0, 400.0, 3)
+    return T
+
+
+def _write_stl(mesh, path, T=np.eye(4), scale=1.0):
+    import open3d as o3d
+
+    m = A.to_open3d(mesh.transformed(T))
+    m.vertices = o3d.utility.Vector3dVector(np.asarray(m.vertices) * scale)
+    assert o3d.io.write_triangle_mesh(str(path), m)
+    return path
+
+
+def _landmark_spread(k1, k2):
+    return max(np.linalg.norm(k1.landmarks[n] - k2.landmarks[n]) for n in A.KNEE_LANDMARKS)
+
+
+@needs_bones
+@pytest.mark.slow
+def test_femur_r_in_a_random_file_frame_assembles_the_same_knee(tmp_path):
+    rng = np.random.default_rng(5)
+    k0 = assemble_knee(30.0)
+    T = _random_move(rng)
+    path = _write_stl(load_bone("femur"), tmp_path / "moved_femur_m.stl", T, scale=1e-3)  # in metres
+    k = assemble_knee(30.0, femur=str(path))
+    src = k.femur_source
+    assert src.file_side == "right" and not src.mirrored and src.path == str(path.resolve())
+    assert _landmark_spread(k, k0) < 0.05  # mm
+    # the knee's femur is the file's bone moved back into FemurR.stl's frame
+    np.testing.assert_allclose(src.T_femur_file @ T, np.eye(4), atol=2e-5)
+    np.testing.assert_allclose(k.meshes["femur"].vertices, k0.meshes["femur"].vertices, atol=0.01)
+    assert src.bone_scale == pytest.approx(1.0, abs=1e-4)
+    # a CT-like file frame (+y superior, +z anterior) with the override gives the same knee
+    R = np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]])  # FemurR (+z sup, +x ant) -> +y sup, +z ant
+    ct = _write_stl(load_bone("femur"), tmp_path / "ct.stl", A._rt(R, [10.0, 20.0, 30.0]))
+    k_ct = assemble_knee(30.0, femur=str(ct), femur_axes="+y,+z")
+    assert _landmark_spread(k_ct, k0) < 0.05
+    assert _landmark_spread(assemble_knee(30.0, femur=str(ct)), k0) < 0.05  # found without the override too
+    for wrong in ("+y,-z", "+z,+y", "+x,+y"):  # overrides that contradict the bone
+        with pytest.raises(MeshError):
+            assemble_knee(30.0, femur=str(ct), femur_axes=wrong)
+    with pytest.raises(AnatomyError, match="femur_axes"):
+        assemble_knee(30.0, femur=str(ct), femur_axes="up,front")
+
+
+@needs_bones
+@pytest.mark.slow
+def test_bodyparts3d_femur_assembles_in_the_twin_frame_from_any_file_frame(tmp_path):
+    if not BP3D.is_file():
+        pytest.skip("BodyParts3D femur not found")
+    k = assemble_knee(30.0, femur=str(BP3D))
+    ref = A._reference_frame(A._dir_key(None))
+    # its anatomical frame is FemurR.stl's: the twin's femur coords
+    np.testing.assert_allclose(k.femur_frame.T_femur_anat, ref.T_femur_anat, atol=1e-6)
+    assert k.femur_source.name == "bp3d_taro_femur_r" and k.femur_source.bone_scale == pytest.approx(
+        k.femur_frame.epicondylar_width_mm / ref.epicondylar_width_mm)
+    assert k.joint_gap_mm <= _vertex_gap(k, "femur", "tibia") <= k.joint_gap_mm + 2.5
+    assert _inside_count(k, "femur", "tibia") == 0 and _inside_count(k, "femur", "patella") == 0
+    # the same bone under a random rigid move: the same knee
+    moved = _write_stl(load_mesh(BP3D, bone="femur"), tmp_path / "bp3d_moved.stl", _random_move(np.random.default_rng(9)))
+    k2 = assemble_knee(30.0, femur=str(moved))
+    assert _landmark_spread(k, k2) < 0.05
+    np.testing.assert_allclose(k2.meshes["femur"].vertices, k.meshes["femur"].vertices, atol=0.01)
+
+
+@needs_bones
+@pytest.mark.slow
+def test_a_left_femur_is_refused_for_a_right_knee_and_used_for_a_left_one(tmp_path):
+    rng = np.random.default_rng(2)
+    T = _random_move(rng)
+    left = mirror_mesh(load_bone("femur"))
+    path = _write_stl(left, tmp_path / "left.stl", T)
+    with pytest.raises(MeshError, match="left femur but the knee is 'right'"):
+        assemble_knee(30.0, side="right", femur=str(path), allow_mirror=False)
+    k = assemble_knee(30.0, side="left", femur=str(path), allow_mirror=False)
+    src = k.femur_source
+    assert src.file_side == "left" and not src.mirrored and np.linalg.det(src.T_femur_file[:3, :3]) == pytest.approx(1.0)
+    file_v = load_mesh(path, bone="femur").vertices
+    np.testing.assert_allclose(A._apply(src.T_femur_file, file_v), k.meshes["femur"].vertices, atol=1e-6)
+    k_left = assemble_knee(30.0, side="left")  # the mirrored FemurR.stl knee
+    assert _landmark_spread(k, k_left) < 0.05
+    # mirrored on request (a population femur of the other side)
+    k_m = assemble_knee(30.0, side="right", femur=str(path))
+    assert k_m.femur_source.mirrored and k_m.femur_source.instance.endswith("-mirrored")
+    assert _landmark_spread(k_m, assemble_knee(30.0)) < 0.05
+
+
+def test_resolved_anatomy_config_names_the_folder(monkeypatch, tmp_path):
+    from mreg.sim.defaults import sim_config
+
+    monkeypatch.setenv("MREG_ANATOMY_DIR", str(tmp_path))
+    (tmp_path / "mine.stl").write_text("solid x\nendsolid x\n")
+    a = sim_config().anatomy
+    a.femur = "mine.stl"
+    A.resolve_anatomy_config(a)
+    assert a.dir == str(tmp_path.resolve()) and a.femur == str((tmp_path / "mine.stl").resolve())
+    a.femur = "missing.stl"
+    with pytest.raises(MeshError, match="not found"):
+        A.resolve_anatomy_config(a)
+
+
+def test_parametric_with_a_femur_is_refused():
+    with pytest.raises(AnatomyError, match="parametric"):
+        assemble_knee(30.0, parametric=True, femur="x.stl")

@@ -235,6 +235,8 @@ def mirror_mesh(mesh):
 # The femur's anatomical frame
 # ---------------------------------------------------------------------------
 
+AXES_AGREEMENT_COS = float(np.cos(np.deg2rad(45.0)))  # a femur_axes override must agree this well with the bone
+
 FEMUR_LANDMARKS = ("hip_centre", "distal_centre", "medial_epicondyle", "lateral_epicondyle", "trochlea",
                    "posterior_medial_condyle", "posterior_lateral_condyle")
 
@@ -500,6 +502,10 @@ def femur_anatomical_frame(mesh, side="right", axes=None):
     if len(pm) == 0 or len(pl) == 0:
         raise MeshError("femoral condyles not found on both sides of the distal centre")
     post_med, post_lat = v[pm[np.argmin(apr[pm])]], v[pl[np.argmin(apr[pl])]]
+    if axes is not None and (z @ _unit(axes[0]) < AXES_AGREEMENT_COS or y @ _unit(axes[1]) < AXES_AGREEMENT_COS):
+        raise MeshError(f"the femur_axes override (superior {np.round(axes[0], 3)}, anterior {np.round(axes[1], 3)}) "
+                        f"disagrees with the frame found on the bone (superior {np.round(z, 2)}, anterior "
+                        f"{np.round(y, 2)}): more than 45 deg apart")
     trochlea = _trochlea(mesh, z, anterior, lateral, centre, h_bot, L)
     dist35 = h < h_bot + 35.0
     ap_depth = float(np.ptp(v[dist35] @ anterior))
