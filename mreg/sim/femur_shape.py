@@ -69,7 +69,7 @@ N_WARP_TERMS = 8
 MAX_LIPSCHITZ = 0.8  # largest displacement gradient bound accepted per step
 VARUS_PIVOT_MM = 50.0  # pivot height above the distal centre
 VARUS_BLEND_MM = (20.0, 80.0)  # full angulation below, none above
-OSTEOPHYTE_HEIGHT_MM = (3.0, 35.0)  # where osteophytes sit, above the distal end
+OSTEOPHYTE_HEIGHT_MM = (3.0, 20.0)  # where osteophytes sit, above the distal end (the articular margins, below the epicondyles)
 OSTEOPHYTE_EXCLUDED_SECTOR_DEG = 45.0  # half-width of the posterior sector kept free (articular, not margin)
 
 
