@@ -109,6 +109,8 @@ def make_session(cfg_json, session, out_dir):
         ds.write_shard(shard, records)
     stats = {"session": session, "n_captures": len(records), "skipped": dict(skipped), "flexion_deg": flexion,
              "exposure": exposure, "shard": shard.name if records else None,
+             "femur_mesh": bench.knee.femur_source.path, "femur_sha256": bench.knee.femur_source.sha256,
+             "femur_instance": bench.knee.femur_source.instance,
              "auto_label_iou": [float(r["auto_label_iou"]) for r in records]}
     tmp = out_dir / "shards" / f"session_{session:05d}.json.tmp"
     tmp.parent.mkdir(parents=True, exist_ok=True)

@@ -57,7 +57,8 @@ class SimSource:
         self.info = {"kind": "sim", "device_id": self.device_id, "protocol": cfg.protocol,
                      "width": int(cfg.camera.width), "height": int(cfg.camera.height),
                      "n_frames": len(self.specs), "depth_unit_mm": float(bench.cam.depth_unit_mm),
-                     "parametric_bones": bool(bench.knee.parametric)}
+                     "parametric_bones": bool(bench.knee.parametric),
+                     "femur_instance": bench.knee.femur_source.instance}
         self._pool = None
 
     def _records(self):
