@@ -13,7 +13,7 @@ def sim_config():
     c.anatomy.femur = ""  # "" = each capture session draws its femur from `population`; a path (STL/PLY/OBJ, m or mm,
     #                       any file frame; absolute, or relative to the working directory or to `dir`) = that femur,
     #                       undeformed, in every session (refused when its side differs from knee.side)
-    c.anatomy.femur_axes = ""  # "" = the femur's axes found from its shape; "SUPERIOR,ANTERIOR" signed file axes
+    c.anatomy.femur_axes = ""  # for `femur`: "" = its axes found from its shape; "SUPERIOR,ANTERIOR" signed file axes
     #                            (e.g. "+z,+x" FemurR.stl, "+z,-y" BodyParts3D, "+y,+z") for an ambiguous mesh
     c.anatomy.population = ("FemurR.stl", "femurs/bp3d_taro_femur_r.stl")  # femur meshes relative to `dir`: the
     #                       Visible Human Female femur and a BodyParts3D femur (another person, CC BY-SA, never copied)

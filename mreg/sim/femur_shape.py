@@ -52,8 +52,8 @@ class FemurShape:
     varus_deg: float = 0.0
 
     def is_identity(self):
-        return self == FemurShape(warp_length_mm=self.warp_length_mm, warp_seed=self.warp_seed) and \
-            self.warp_amplitude_mm == 0.0
+        """True when no step moves a vertex (the warp's length and seed do nothing at zero amplitude)."""
+        return dataclasses.replace(self, warp_length_mm=FemurShape.warp_length_mm, warp_seed=0) == FemurShape()
 
     def as_dict(self):
         d = dataclasses.asdict(self)
@@ -259,11 +259,13 @@ def session_femur(anatomy_cfg, seed, session):
 
 def session_knee(cfg, session, *, flexion_deg=None, seed=None):
     """The assembled knee (anatomy.Knee) of a capture session of a simulate/dataset config: its femur
-    from ``session_femur``, the ``knee`` block's side, flexion (unless given) and patella."""
+    from ``session_femur``, the ``knee`` block's side, flexion (unless given) and patella.
+    ``anatomy.femur_axes`` applies to ``anatomy.femur``; population femurs are read by their shape."""
     seed = int(cfg.seed if seed is None else seed)
     femur, shape = session_femur(cfg.anatomy, seed, session)
     return anatomy.assemble_knee(
         flexion_deg=float(cfg.knee.flexion_deg if flexion_deg is None else flexion_deg),
         side=cfg.knee.side, patella=cfg.knee.patella, directory=cfg.anatomy.dir or None,
-        parametric=bool(cfg.anatomy.parametric), femur=femur, femur_axes=cfg.anatomy.femur_axes, shape=shape,
+        parametric=bool(cfg.anatomy.parametric), femur=femur,
+        femur_axes=cfg.anatomy.femur_axes if cfg.anatomy.femur else "", shape=shape,
         allow_mirror=not cfg.anatomy.femur)
