@@ -217,3 +217,20 @@ def test_a_drawn_knee_carries_its_provenance_into_frame_records(tmp_path):
     back = load_frame(tmp_path / "f.npz")
     assert str(back["femur_mesh"]) == src.path and str(back["femur_sha256"]) == src.sha256
     assert str(back["femur_instance"]) == src.instance
+
+
+@needs_bones
+@pytest.mark.slow
+def test_the_femur_draw_leaves_the_other_session_draws_alone():
+    from mreg.sim import capture
+
+    on = sim_config()
+    on.tracker.probe_points = 100
+    off = sim_config()
+    off.tracker.probe_points = 100
+    off.anatomy.shape.enabled, off.anatomy.population = False, ("FemurR.stl",)
+    b_on, b_off = capture.make_bench(on, 1), capture.make_bench(off, 1)
+    assert b_on.knee.femur_source.instance != b_off.knee.femur_source.instance
+    # the hand-eye calibration error comes from the bench's own stream, untouched by the femur's
+    np.testing.assert_array_equal(b_on.T_camMarker_cam_calibrated, b_off.T_camMarker_cam_calibrated)
+    np.testing.assert_array_equal(b_on.T_camMarker_cam, b_off.T_camMarker_cam)
