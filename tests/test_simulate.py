@@ -172,11 +172,20 @@ def test_noise_off_point_map_is_the_colour_cameras_own_hits(bench):
     assert not f["xyz"][~v].any()
 
 
-def test_adaptive_cast_matches_casting_every_pixel(bench):
+@pytest.fixture(scope="module")
+def femur_r_bench():
+    """The bench on FemurR.stl as in its file: the figures below were measured on its triangles (on a drawn,
+    deformed femur a few more pixels miss, 2.2e-4, and float32 depths and normals differ a little more)."""
+    cfg = load_config(CFG, ["camera.noise=False", "static.n_poses=2", "static.frames_per_pose=1", "tracker.probe_points=300",
+                            "anatomy.population=('FemurR.stl',)", "anatomy.shape.enabled=False"])
+    return cfg, capture.make_bench(cfg, 0)
+
+
+def test_adaptive_cast_matches_casting_every_pixel(femur_r_bench):
     """The simulator's adaptive cast against one ray per pixel, both views of the D415 at 640x360."""
     from mreg.sim.render import render_view
 
-    cfg, b = bench
+    cfg, b = femur_r_bench
     cam = b.cam
     rc = capture.raycaster_for(b, np.eye(4))
     fields = ("label", "normal_cam", "normal_scene", "geometry_id", "primitive_id")
@@ -190,13 +199,12 @@ def test_adaptive_cast_matches_casting_every_pixel(bench):
             ad = render_view(rc, K, T, cam.colour.width, cam.colour.height, fields=fields, adaptive=True)
             assert sum(n_cast) < 0.6 * ex["hit"].size  # far fewer rays (32-38 % at 640x360, 22-26 % at 1280x720)
             same = (ex["geometry_id"] == ad["geometry_id"]) & (ex["primitive_id"] == ad["primitive_id"])
-            # what it misses: geometry narrower than two pixels between samples (a few pixels in 10^5; 2.2e-4
-            # on the default drawn femur of session 0)
-            assert (~same).mean() < 3e-4, (~same).sum()
+            # what it misses: geometry narrower than two pixels between samples (a few pixels in 10^5)
+            assert (~same).mean() < 2e-4, (~same).sum()
             np.testing.assert_array_equal(ex["label"][same], ad["label"][same])
             h = same & ex["hit"]
             # filled pixels: the hit triangle's plane at the pixel's ray (1/z interpolated), to float32 rounding
-            np.testing.assert_allclose(ad["depth_mm"][h], ex["depth_mm"][h], rtol=0, atol=3e-3)  # mm (2.5e-3 in one pixel on the default drawn femur)
+            np.testing.assert_allclose(ad["depth_mm"][h], ex["depth_mm"][h], rtol=0, atol=2e-3)  # mm
             # normals from the scene's triangle table (float64 cross products) against Embree's float32 ones
             np.testing.assert_allclose(ad["normal_cam"][h], ex["normal_cam"][h], atol=1e-4)
             np.testing.assert_allclose(ad["normal_scene"][h], ex["normal_scene"][h], atol=1e-4)
