@@ -108,8 +108,10 @@ def simulate_session(cfg_json, session):
             skipped[why] += 1
         else:
             records.append(rec)
+    src = bench.knee.femur_source
     stats = {"session": session, "n_captures": len(records), "skipped": dict(skipped), "flexion_deg": flexion,
-             "exposure": exposure, "auto_label_iou": [float(r["auto_label_iou"]) for r in records]}
+             "exposure": exposure, "femur_mesh": src.path, "femur_sha256": src.sha256, "femur_instance": src.instance,
+             "auto_label_iou": [float(r["auto_label_iou"]) for r in records]}
     return records, stats
 
 
@@ -133,7 +135,9 @@ def run(cfg, out_dir, args=None):
     from tqdm import tqdm
 
     from mreg.config import to_dict
+    from mreg.sim.anatomy import resolve_anatomy_config
 
+    resolve_anatomy_config(cfg.anatomy)  # the config the run writes names the folder and femur it used
     out_dir = Path(out_dir)
     (out_dir / "shards").mkdir(parents=True, exist_ok=True)
     cfg_json = json.dumps(to_dict(cfg), sort_keys=True)
