@@ -84,8 +84,7 @@ def device_of(bench):
 
 def femur_of(bench):
     """A name for the femur instance of a bench (mesh and deformation)."""
-    knee = bench.knee
-    return str(getattr(knee, "femur_instance", "")) or "default"
+    return bench.knee.femur_source.instance
 
 
 def measure(cfg, out_dir):

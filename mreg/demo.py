@@ -95,7 +95,7 @@ def run(cfg, out_dir, args=None):
         "run": {"static_frames": runs["static"]["n_frames"], "static_poses": int(cfg.static.n_poses),
                 "dynamic_frames": runs["dynamic"]["n_frames"] + runs["dynamic"]["frames_dropped_by_pacing"],
                 "dynamic_frames_processed": runs["dynamic"]["n_frames"], "dynamic_s": float(cfg.dynamic.duration_s),
-                "femur": knee.meshes["femur"].source or knee.meshes["femur"].name,
+                "femur": knee.femur_source.instance, "femur_mesh": knee.femur_source.path,
                 "device": f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, "
                           f"{platform.processor() or platform.machine()}"},
     }
