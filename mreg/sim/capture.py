@@ -24,7 +24,7 @@ from mreg.io.frames import LABELS
 from mreg.sim import anatomy, camera as d415cam, scene as scenelib, tracker as trk
 from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
-from mreg.sim.shading import shade_rgb
+from mreg.sim.shading import draw_session_colour, render_fields, shade_rgb, shade_session
 
 
 DEPTH_FIELDS = ("normal_cam", "material")  # what the D415 model needs from the depth imager's view
@@ -53,6 +53,7 @@ class Bench:
     align: str  # "resample" | "rs_align"
     adaptive_cast: bool = True  # render.render_view(adaptive=...): fill pixels between samples on one triangle
     colour_worker: str = "thread"  # "thread" | "process": where the colour camera is rendered and shaded
+    colour: object = None  # shading.SessionColour (c.colour); None: today's fixed-colour shader
 
 
 def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
@@ -94,7 +95,8 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  camera_marker=trk.default_camera_marker(), femur_marker=trk.default_femur_marker(),
                  align=str(cfg.camera.get("align", "resample")),
                  adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")),
-                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")))
+                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")),
+                 colour=draw_session_colour(cfg.colour, seed, session, fr.distal_centre, axes.up))
 
 
 def _colour_worker_mode(mode):
@@ -245,15 +247,27 @@ def _worker():
     return _WORKER[0]
 
 
-def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed, adaptive):
-    """(render_view dict of the colour camera with COLOUR_FIELDS, a future of its shaded RGB (H, W, 3) uint8).
+def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed, adaptive, colour=None, nthreads=0):
+    """(render_view dict of the colour camera, a future of its shaded RGB (H, W, 3) uint8).
 
-    The shading is queued on the worker threads, so that the re-sampling can use the colour view
+    ``colour``: the bench's SessionColour (None: today's ``shade_rgb``, COLOUR_FIELDS). The
+    shading is queued on the worker threads, so that the re-sampling can use the colour view
     while it runs.
     """
-    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=COLOUR_FIELDS,
-                     adaptive=adaptive)
-    return cv, _worker().submit(shade_rgb, cv, T_world_cam, seed=shade_seed)
+    cv = render_view(rc, cam.K_colour, T_world_cam, cam.colour.width, cam.colour.height, fields=render_fields(colour),
+                     adaptive=adaptive, nthreads=nthreads)
+    if colour is None:
+        return cv, _worker().submit(shade_rgb, cv, T_world_cam, seed=shade_seed)
+    return cv, _worker().submit(shade_session, cv, T_world_cam, colour, raycaster=rc, frame_seed=shade_seed)
+
+
+def colour_image(rc, K, T_world_cam, width, height, shade_seed, adaptive, colour=None, nthreads=0):
+    """(colour view dict, RGB (H, W, 3) uint8) of the colour camera ``K``, in this thread (the colour process's path)."""
+    cv = render_view(rc, K, T_world_cam, width, height, fields=render_fields(colour), adaptive=adaptive,
+                     nthreads=nthreads)
+    if colour is None:
+        return cv, shade_rgb(cv, T_world_cam, seed=shade_seed)
+    return cv, shade_session(cv, T_world_cam, colour, raycaster=rc, frame_seed=shade_seed)
 
 
 def _wait_all(jobs):
@@ -349,7 +363,8 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
         # the 2-core machine, same runs: 0.25-0.28 s per 1280x720 frame, against 0.29-0.30 s with
         # all cores per cast)
         cp = _colour_process(bench)
-        cp.submit(rc.T_world_scene, cam.K_colour, T_world_cam, int(shade_seed), bench.adaptive_cast, nthreads=1)
+        cp.submit(rc.T_world_scene, cam.K_colour, T_world_cam, int(shade_seed), bench.adaptive_cast, nthreads=1,
+                  colour=bench.colour)
         try:
             dv, depth_meas, valid_d = _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=1,
                                                     occlusion_thread=False)
@@ -358,7 +373,8 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
         rgb = cv["rgb"]
         xyz, valid = _colour_point_map(bench, cv, dv, depth_meas, valid_d)
     else:
-        jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast)]
+        jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast,
+                                 bench.colour)]
         try:
             dv, depth_meas, valid_d = _depth_branch(bench, rc, T_world_cam, timestamp_s, rng)
             cv, shade_job = jobs[0].result()
@@ -411,7 +427,8 @@ def capture_burst(bench, T_world_cam, T_world_femur, n_frames, *, timestamp_s=0.
     T_world_femur = np.asarray(T_world_femur, np.float64)
     rc = raycaster if raycaster is not None else raycaster_for(bench, T_world_femur)
     T_world_depth = T_world_cam @ cam.T_colour_depth
-    jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast)]
+    jobs = [_worker().submit(_colour_view_then_shade, rc, cam, T_world_cam, int(shade_seed), bench.adaptive_cast,
+                             bench.colour)]
     try:
         dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
                          adaptive=bench.adaptive_cast)

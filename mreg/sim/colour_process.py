@@ -44,9 +44,8 @@ def _child(conn, parts, width, height, names):
     """Child main loop: build the scene once, then render + shade one job per message."""
     shms = {}
     try:
-        from mreg.sim.render import SceneRaycaster, render_view
-        from mreg.sim.shading import shade_rgb
-        from mreg.sim.capture import COLOUR_FIELDS
+        from mreg.sim.render import SceneRaycaster
+        from mreg.sim.capture import colour_image
 
         shms = {k: shared_memory.SharedMemory(name=n) for k, n in names.items()}
         out = _arrays(shms, height, width)
@@ -56,11 +55,11 @@ def _child(conn, parts, width, height, names):
             job = conn.recv()
             if job is None:
                 break
-            T_world_scene, K, T_world_cam, shade_seed, adaptive, nthreads = job
+            T_world_scene, K, T_world_cam, shade_seed, adaptive, nthreads, colour = job
             try:
-                cv = render_view(rc.posed(T_world_scene), K, T_world_cam, width, height, fields=COLOUR_FIELDS,
-                                 adaptive=adaptive, nthreads=nthreads)
-                out["rgb"][...] = shade_rgb(cv, T_world_cam, seed=shade_seed)
+                cv, rgb = colour_image(rc.posed(T_world_scene), K, T_world_cam, width, height, shade_seed, adaptive,
+                                       colour, nthreads)
+                out["rgb"][...] = rgb
                 out["label"][...] = cv["label"]
                 out["hit"][...] = cv["hit"]
                 out["depth_mm"][...] = cv["depth_mm"]
@@ -118,17 +117,18 @@ class ColourProcess:
         if kind != what:
             raise ColourProcessError(f"the colour process failed:\n{detail}")
 
-    def submit(self, T_world_scene, K, T_world_cam, shade_seed, adaptive, nthreads=0):
+    def submit(self, T_world_scene, K, T_world_cam, shade_seed, adaptive, nthreads=0, colour=None):
         """Start rendering + shading the view ``K``, ``T_world_cam`` of the scene posed by ``T_world_scene``.
 
-        ``adaptive`` and ``nthreads`` (Embree threads, 0: all cores) as for ``render_view``.
+        ``adaptive`` and ``nthreads`` (Embree threads, 0: all cores) as for ``render_view``;
+        ``colour`` the bench's SessionColour (None: today's fixed-colour shader).
         """
         if self._pending:
             raise ColourProcessError("submit: the previous job's result() was not collected")
         if self._proc is None or not self._proc.is_alive():
             raise ColourProcessError("the colour process is not running")
         self._conn.send((np.asarray(T_world_scene, np.float64), np.asarray(K, np.float64),
-                         np.asarray(T_world_cam, np.float64), int(shade_seed), bool(adaptive), int(nthreads)))
+                         np.asarray(T_world_cam, np.float64), int(shade_seed), bool(adaptive), int(nthreads), colour))
         self._pending = True
 
     def result(self, timeout_s=600.0):

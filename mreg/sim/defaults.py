@@ -29,6 +29,29 @@ def sim_config():
     c.scene.exposure = 0.7  # 0 small window .. 1 maximum exposure
     c.scene.n_retractors = 2
 
+    # The colour camera's view of the wound (shading.py; drawn per capture session into shading.SessionColour).
+    c.colour = ml_collections.ConfigDict()
+    c.colour.enabled = True  # False: today's fixed-colour shader with the light on the camera (bit-identical frames)
+    c.colour.smooth_normals = True  # shade with vertex normals interpolated at the hit (False: faceted triangles)
+    c.colour.embalmed_range = (0.0, 1.0)  # tissue state drawn uniformly: 0 fresh-frozen .. 1 embalmed (desaturated, brownish grey)
+    c.colour.albedo_jitter = 0.08  # per-session relative std of each tissue albedo channel (person to person)
+    c.colour.cartilage_grey_range = (0.0, 1.0)  # cartilage 0 yellow-white .. 1 grey (worn, embalmed)
+    c.colour.blood_cover_range = (0.0, 0.6)  # fraction of the bone under blood films (fixed to the bone's surface)
+    c.colour.margin_mm_range = (2.0, 6.0)  # width over which bone and soft tissue colours blend where they meet (mm)
+    c.colour.n_lights_range = (1, 2)  # world-fixed operating lights per session (inclusive)
+    c.colour.light_distance_mm_range = (800.0, 1500.0)  # operating light to the knee (mm)
+    c.colour.light_tilt_deg_range = (10.0, 45.0)  # operating light's direction from the knee, from straight up (deg)
+    c.colour.camera_light_probability = 0.3  # chance that a session also has a light beside the camera (headlight)
+    c.colour.shadows = True  # cast shadows: shadow rays from the surface to each world-fixed light
+    c.colour.shadow_step_px = 2  # shadow rays on every n-th pixel in each direction, interpolated between (soft edges)
+    c.colour.exposure_target_range = (0.13, 0.22)  # auto exposure: mean linear brightness of the metered centre
+    c.colour.exposure_drift = 0.03  # per-frame relative std of the exposure gain (auto-exposure hunting)
+    c.colour.white_balance_range = 0.08  # per-session white balance error: each of R, B off by up to +-this (relative)
+    c.colour.white_balance_drift = 0.01  # per-frame relative std of R and B gains
+    c.colour.blur_px_range = (0.4, 0.9)  # optics + demosaicing: Gaussian PSF sigma at 640 px width (scaled with width)
+    c.colour.noise_dn = 2.0  # read noise std (8-bit levels), plus shot noise 0.08 sqrt(level)
+    c.colour.yuyv = True  # the D415 colour stream is YUYV 4:2:2: two horizontal neighbours share one chroma
+
     c.tracker = ml_collections.ConfigDict()
     c.tracker.fiducial_noise_mm = 0.1  # marker-origin RMS of the optical tracker
     c.tracker.calib_rot_err_deg = 0.5  # hand-eye calibration error (T_camMarker_cam)

@@ -5,8 +5,9 @@
 mapped into the scene frame, so re-posing the scene (``posed``) costs nothing.
 ``render_view`` builds one ray per pixel with pixel centres at integer coordinates
 (``x = (u - cx) / fx * z``, not Open3D's +0.5) and returns z-depth, normals, labels,
-materials and barycentric coordinates. ``blocked_segments`` / ``visible_from`` test segments
-for occlusion.
+materials and barycentric coordinates; for the colour shader also smooth normals (vertex
+normals interpolated at the hit) and the distance to the nearest surface of the other tissue
+class (``SHADING_FIELDS``). ``blocked_segments`` / ``visible_from`` test segments for occlusion.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from mreg.sim.blocks import block_rows, hit_column_span
 
 INVALID_ID = np.uint32(0xFFFFFFFF)
+_SHADING_CACHE = {}  # tuple of the scene parts' ids -> (parts, shading table): raycasters of one bench share it
 UNKNOWN_ROW = np.uint32(0xFFFFFFFF)  # the adaptive cast's pixels not yet cast or filled (never a table row)
 
 
@@ -115,6 +117,7 @@ class SceneRaycaster:
         self._tri_label = np.take(self.geometry_label, self._tri_geometry, mode="clip")
         self._tri_material = np.take(self.geometry_material, self._tri_geometry, mode="clip")
         self._ray_cache = {}
+        self._shading = {}  # the lazily built shading table (shared by ``posed`` copies)
         self.T_world_scene = _check_T(np.eye(4) if T_world_scene is None else T_world_scene, "T_world_scene")
         self.T_scene_world = _inv(self.T_world_scene)
         # Open3D commits the scene (builds the BVH) lazily on the first query; do it now, so that
@@ -134,6 +137,30 @@ class SceneRaycaster:
         row = np.take(self._tri_offset, g, mode="clip")  # a miss clips onto the miss row
         row += np.where(g != INVALID_ID, np.asarray(primitive_ids), 0)
         return row.astype(np.uint32)
+
+    def shading_table(self):
+        """(n_tri + 1, 16) float32 per-triangle affine maps of the scene-frame hit point p (last row: a miss).
+
+        Columns 0-8 (A, row-major) and 9-11 (b): the smooth normal A p + b, the triangle's vertex
+        normals (area-weighted means of the faces around each vertex of its mesh, in the faces'
+        orientation) interpolated barycentrically (a corner whose vertex normal is more than
+        ``CREASE_DEG`` off the face's keeps the face normal: boxes and blades stay sharp); not
+        unit length. Columns 12-14 (a) and 15 (b): the contact distance a . p + b (mm), the
+        distance from the vertex to the nearest surface of the other tissue class (bone and
+        cartilage against skin, fat, muscle and remnants, and back), interpolated the same way;
+        ``NO_CONTACT_MM`` on every other material. Built on first use (0.4 s for a 110k-triangle
+        scene) and shared by the raycasters of the same parts (the last four scenes are kept).
+        """
+        if "table" not in self._shading:
+            key = tuple(id(p) for p in self.parts)
+            hit = _SHADING_CACHE.get(key)
+            if hit is None:
+                hit = (self.parts, _shading_table(self.parts))  # the parts kept alive: their ids stay theirs
+                if len(_SHADING_CACHE) >= 4:
+                    _SHADING_CACHE.pop(next(iter(_SHADING_CACHE)))
+                _SHADING_CACHE[key] = hit
+            self._shading["table"] = hit[1]
+        return self._shading["table"]
 
     @property
     def open3d_scene(self):
@@ -232,7 +259,136 @@ def _check_K(K):
 
 
 FIELDS = ("depth_mm", "hit", "normal_cam", "normal_scene", "label", "material", "uv", "geometry_id", "primitive_id")
-"""Per-pixel outputs of ``render_view``; ``depth_mm`` and ``hit`` are always returned."""
+"""Per-pixel outputs of ``render_view`` (``fields=None``); ``depth_mm`` and ``hit`` are always returned."""
+SHADING_FIELDS = ("normal_smooth_cam", "contact_mm")
+"""Further outputs on request, from ``SceneRaycaster.shading_table`` (computed after the cast from the hit
+triangle and point): normal_smooth_cam (H, W, 3) float32 unit smooth normals in the camera frame, on the
+side of normal_cam (0 on a miss); contact_mm (H, W) float32 distance to the other tissue class (mm)."""
+CREASE_DEG = 40.0  # a vertex normal this far off a face's normal is not used for that face (a sharp edge)
+NO_CONTACT_MM = 1.0e4  # contact distance of materials that do not blend (instruments, drapes, ...)
+_BONE_MATERIALS = ("bone", "cartilage")
+_SOFT_MATERIALS = ("skin", "fat", "muscle", "remnant")
+
+
+def _vertex_normals(V, F, n_face, area):
+    """(V, 3) float64 unit area-weighted vertex normals of a mesh (zero for unused vertices)."""
+    acc = np.zeros((len(V), 3))
+    w = n_face * area[:, None]
+    for k in range(3):
+        np.add.at(acc, F[:, k], w)
+    ln = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.divide(acc, ln, out=np.zeros_like(acc), where=ln > 0)
+
+
+def _contact_distances(parts):
+    """Per part: (V,) float64 distance of its vertices to the nearest surface of the other tissue class (mm)."""
+    import open3d as o3d
+
+    groups = {"bone": [p for p in parts if p.material in _BONE_MATERIALS],
+              "soft": [p for p in parts if p.material in _SOFT_MATERIALS]}
+    scenes = {}
+    for name, members in groups.items():
+        if members:
+            sc = o3d.t.geometry.RaycastingScene()
+            for p in members:
+                sc.add_triangles(o3d.core.Tensor(np.asarray(p.mesh.vertices, np.float32)),
+                                 o3d.core.Tensor(np.asarray(p.mesh.triangles).astype(np.uint32)))
+            scenes[name] = sc
+    out = []
+    for p in parts:
+        n = len(p.mesh.vertices)
+        other = "soft" if p.material in _BONE_MATERIALS else "bone" if p.material in _SOFT_MATERIALS else None
+        if other is None or other not in scenes:
+            out.append(np.full(n, NO_CONTACT_MM))
+            continue
+        V = np.asarray(p.mesh.vertices, np.float32)
+        used = np.zeros(n, bool)
+        used[np.asarray(p.mesh.triangles).reshape(-1)] = True
+        d = np.full(n, NO_CONTACT_MM)
+        d[used] = scenes[other].compute_distance(o3d.core.Tensor(np.ascontiguousarray(V[used]))).numpy()
+        out.append(np.minimum(d, NO_CONTACT_MM))
+    return out
+
+
+def _shading_table(parts):
+    """``SceneRaycaster.shading_table`` of scene parts (see there)."""
+    rows = []
+    cos_crease = np.cos(np.radians(CREASE_DEG))
+    for p, dist in zip(parts, _contact_distances(parts)):
+        V = np.asarray(p.mesh.vertices, np.float32).astype(np.float64)
+        F = np.asarray(p.mesh.triangles)
+        v0, e1, e2 = V[F[:, 0]], V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+        cr = np.cross(e1, e2)
+        ln = np.linalg.norm(cr, axis=1)
+        ok = ln > 1e-12
+        n_face = np.divide(cr, ln[:, None], out=np.zeros_like(cr), where=ok[:, None])
+        vn = _vertex_normals(V, F, n_face, 0.5 * ln)
+        corner = vn[F]  # (F, 3 corners, 3)
+        sharp = np.einsum("fkj,fj->fk", corner, n_face) < cos_crease
+        corner = np.where(sharp[..., None], n_face[:, None, :], corner)
+        # barycentric (l1, l2) = rows 0, 1 of M^-1 (p - v0), M = [e1 e2 n]
+        M = np.stack([e1, e2, n_face], axis=2)
+        M[~ok] = np.eye(3)
+        Minv = np.linalg.inv(M)
+        L = Minv[:, :2, :]  # (F, 2, 3)
+        dN = np.stack([corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]], axis=2)  # (F, 3, 2)
+        A = np.where(ok[:, None, None], dN @ L, 0.0)
+        b = corner[:, 0] - np.einsum("fij,fj->fi", A, v0)
+        s = dist[F]  # (F, 3)
+        a = (s[:, 1] - s[:, 0])[:, None] * L[:, 0] + (s[:, 2] - s[:, 0])[:, None] * L[:, 1]
+        a = np.where(ok[:, None], a, 0.0)
+        bs = s[:, 0] - np.einsum("fj,fj->f", a, v0)
+        rows.append(np.concatenate([A.reshape(-1, 9), b, a, bs[:, None]], axis=1))
+    miss = np.zeros((1, 16))
+    miss[0, 15] = NO_CONTACT_MM
+    return np.concatenate(rows + [miss]).astype(np.float32)
+
+
+def _smooth_outputs(raycaster, row, T_scene_cam, xn, yn, depth, normal_cam, hit, fields):
+    """``SHADING_FIELDS`` of one view: (H, W, 3) smooth camera-frame normals and (H, W) contact distance (mm).
+
+    The hit point p = t + z R (xn, yn, 1) (scene frame) goes through the hit triangle's affine maps
+    (``SceneRaycaster.shading_table``); the normal is made unit, rotated into the camera frame
+    and turned to the side of the (camera-facing) triangle normal ``normal_cam``. Zero normal and
+    ``NO_CONTACT_MM`` on a miss. Row blocks, only the columns between the block's first and last hit.
+    """
+    H, W = depth.shape
+    table = raycaster.shading_table()
+    R = np.asarray(T_scene_cam[:3, :3], np.float32)
+    t = np.asarray(T_scene_cam[:3, 3], np.float32)
+    row = row.reshape(H, W)
+    out = {}
+    if "normal_smooth_cam" in fields:
+        out["normal_smooth_cam"] = np.zeros((H, W, 3), np.float32)
+    if "contact_mm" in fields:
+        out["contact_mm"] = np.full((H, W), np.float32(NO_CONTACT_MM), np.float32)
+    rows = block_rows(W)
+    for r0 in range(0, H, rows):
+        r1 = min(H, r0 + rows)
+        c0, c1 = hit_column_span(hit[r0:r1])
+        if c1 <= c0:
+            continue
+        px_ = np.s_[r0:r1, c0:c1]
+        z = depth[px_]
+        x, y = xn[None, c0:c1] * z, yn[r0:r1, None] * z
+        p = [x * R[i, 0] + y * R[i, 1] + z * R[i, 2] + t[i] for i in range(3)]
+        tab = np.take(table, row[px_], axis=0)  # (h, w, 16)
+        if "contact_mm" in out:
+            d = tab[..., 15] + tab[..., 12] * p[0] + tab[..., 13] * p[1] + tab[..., 14] * p[2]
+            out["contact_mm"][px_] = np.maximum(d, np.float32(0.0))
+        if "normal_smooth_cam" in out:
+            ns = [tab[..., 9 + i] + tab[..., 3 * i] * p[0] + tab[..., 3 * i + 1] * p[1] + tab[..., 3 * i + 2] * p[2]
+                  for i in range(3)]
+            nc = [ns[0] * R[0, i] + ns[1] * R[1, i] + ns[2] * R[2, i] for i in range(3)]  # R^T n
+            fc = normal_cam[px_]
+            s = nc[0] * fc[..., 0] + nc[1] * fc[..., 1] + nc[2] * fc[..., 2]
+            ln = np.sqrt(nc[0] * nc[0] + nc[1] * nc[1] + nc[2] * nc[2])
+            inv = np.where(s < 0, np.float32(-1.0), np.float32(1.0)) / np.maximum(ln, np.float32(1e-12))
+            inv *= hit[px_]
+            o = out["normal_smooth_cam"][px_]
+            for i in range(3):
+                o[..., i] = nc[i] * inv
+    return out
 
 
 def _check_fields(fields):
@@ -241,9 +397,9 @@ def _check_fields(fields):
     if isinstance(fields, str):
         fields = (fields,)
     fields = frozenset(fields)
-    bad = sorted(fields - set(FIELDS))
+    bad = sorted(fields - set(FIELDS) - set(SHADING_FIELDS))
     if bad:
-        raise RenderError(f"unknown render field(s) {bad}; choose from {list(FIELDS)}")
+        raise RenderError(f"unknown render field(s) {bad}; choose from {list(FIELDS) + list(SHADING_FIELDS)}")
     return fields | {"depth_mm", "hit"}
 
 
@@ -337,6 +493,8 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
         if "normal_scene" in fields:
             res["normal_scene"] = np.take(raycaster._tri_normals, row, axis=0).reshape(H, W, 3)
     else:
+        if fields & set(SHADING_FIELDS):
+            row = raycaster.triangle_rows(raw["geometry_ids"], raw["primitive_ids"])
         gid = raw["geometry_ids"]
         if "label" in fields or "material" in fields:
             label, material = raycaster._lookup(gid)
@@ -355,6 +513,11 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
             res["geometry_id"] = gid.view(np.int32).reshape(H, W)
         if "primitive_id" in fields:
             res["primitive_id"] = raw["primitive_ids"].view(np.int32).reshape(H, W)
+    if fields & set(SHADING_FIELDS):
+        T_scene_cam = raycaster.T_scene_world @ T_world_cam
+        n_flat = res["normal_cam"] if "normal_cam" in res else \
+            _normals_cam_from_table(raycaster, row, T_scene_cam, H, W)
+        res.update(_smooth_outputs(raycaster, row, T_scene_cam, xn, yn, res["depth_mm"], n_flat, res["hit"], fields))
     res.update(K=K, T_world_cam=T_world_cam, T_world_scene=raycaster.T_world_scene.copy())
     return res
 
@@ -507,7 +670,7 @@ def render_view(raycaster, K, T_world_cam, width, height, fields=None, nthreads=
     same normals in the scene frame, as stored (outward, not flipped); label uint8 (H, W);
     material int16 (H, W) (-1 on a miss); uv float32 (H, W, 2) barycentric coordinates within
     the hit triangle; geometry_id int32 (H, W) (-1 on a miss) and primitive_id; always K,
-    T_world_cam and T_world_scene (float64) for the shader. ``nthreads``: Embree threads (0: all cores).
+    T_world_cam and T_world_scene (float64) for the shader; on request ``SHADING_FIELDS``. ``nthreads``: Embree threads (0: all cores).
     ``adaptive``: fill the pixels between cast samples on one triangle instead of casting them
     (``_cast_view_adaptive``; not with "uv").
     """

@@ -58,13 +58,23 @@ _MAT = {
     "table": ((0.30, 0.30, 0.33), 0.05, 2.00, 0.35, 30.0),
     "rig": ((0.50, 0.51, 0.53), 0.05, 1.00, 1.00, 90.0),
 }
+
+
+def _mat(name):
+    """The shading parameters of a scene material (``_MAT``), or a ShadingError naming the missing one."""
+    if name not in _MAT:
+        raise ShadingError(f"no shading parameters for scene material {name!r}: add it to mreg.sim.shading._MAT "
+                           f"(and to _SESSION_MAT for the per-session colours); known: {sorted(_MAT)}")
+    return _MAT[name]
+
+
 # Lookup tables indexed by material id + 1 (row 0: background / miss).
 _NM = len(MATERIALS) + 1
-_ALBEDO = np.array([[0.0, 0.0, 0.0]] + [_MAT[m][0] for m in MATERIALS], np.float32)  # (NM, 3)
-_TEX_AMP = np.array([0.0] + [_MAT[m][1] for m in MATERIALS], np.float32)
-_TEX_FREQ = np.array([1.0] + [1.0 / _MAT[m][2] for m in MATERIALS], np.float32)  # texels per mm
-_KS = np.array([0.0] + [_MAT[m][3] for m in MATERIALS], np.float32)
-_SHININESS = np.array([1.0] + [_MAT[m][4] for m in MATERIALS], np.float32)
+_ALBEDO = np.array([[0.0, 0.0, 0.0]] + [_mat(m)[0] for m in MATERIALS], np.float32)  # (NM, 3)
+_TEX_AMP = np.array([0.0] + [_mat(m)[1] for m in MATERIALS], np.float32)
+_TEX_FREQ = np.array([1.0] + [1.0 / _mat(m)[2] for m in MATERIALS], np.float32)  # texels per mm
+_KS = np.array([0.0] + [_mat(m)[3] for m in MATERIALS], np.float32)
+_SHININESS = np.array([1.0] + [_mat(m)[4] for m in MATERIALS], np.float32)
 # 1: wound tissue (blood anywhere); 2: bloody only near wound tissue in the image (the rim).
 _BLOOD_CODE = np.array([0] + [1 if m in ("fat", "muscle", "remnant") else 2 if m in ("bone", "cartilage", "skin") else 0
                               for m in MATERIALS], np.uint8)
@@ -155,6 +165,16 @@ def _tile_index(a, b, freq):
     j &= TILE - 1
     i |= j
     return i
+
+
+def _phong_lobe(ndh, m, spec_table):
+    """(n.h)^shininess of table rows ``m`` (material id + 1) from ``_spec_table`` (nearest of _SPEC_Q bins); overwrites ndh."""
+    ndh *= np.float32(_SPEC_Q - 1)
+    ndh += np.float32(0.5)
+    sq = ndh.astype(np.intp)
+    np.clip(sq, 0, _SPEC_Q - 1, out=sq)
+    sq += m * _SPEC_Q
+    return np.take(spec_table, sq)
 
 
 def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0):
@@ -306,13 +326,7 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
         ndh += Ny * Ly
         ndh += Nz * Lz
         ndh /= hn
-        # (n.h)^shininess from a per-material table (nearest of 8192 bins).
-        ndh *= f32(_SPEC_Q - 1)
-        ndh += f32(0.5)
-        sq = ndh.astype(np.intp)
-        np.clip(sq, 0, _SPEC_Q - 1, out=sq)
-        sq += m * _SPEC_Q
-        spec = np.take(spec_table, sq)
+        spec = _phong_lobe(ndh, m, spec_table)
         spec *= ks
         spec *= E
         spec *= ndl > 0
@@ -361,3 +375,461 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
     for r0 in range(0, H, rows):
         shade_rows(r0, min(H, r0 + rows))
     return out
+
+
+# --------------------------------------------------------------------------- per-session colour (c.colour)
+
+# Per material, linear RGB albedo of fresh-frozen and of embalmed tissue (a session lies between, by
+# ``embalmed``); materials not listed keep their _MAT albedo. Cartilage runs from yellow-white to grey by
+# its own draw (``cartilage_grey``), skin tone by a brightness draw.
+_SESSION_MAT = {
+    "bone": ((0.80, 0.71, 0.50), (0.50, 0.45, 0.38)),
+    "cartilage": ((0.84, 0.79, 0.63), (0.58, 0.58, 0.58)),
+    "skin": ((0.74, 0.50, 0.36), (0.58, 0.49, 0.42)),
+    "fat": ((0.88, 0.72, 0.34), (0.66, 0.60, 0.46)),
+    "muscle": ((0.55, 0.11, 0.10), (0.40, 0.25, 0.21)),
+    "remnant": ((0.70, 0.30, 0.26), (0.50, 0.40, 0.34)),
+}
+_BLOOD_FRESH, _BLOOD_DARK, _BLOOD_EMBALMED = (0.42, 0.03, 0.03), (0.22, 0.03, 0.025), (0.26, 0.09, 0.05)
+_BONE_CLASS, _SOFT_CLASS = ("bone", "cartilage"), ("skin", "fat", "muscle", "remnant")
+_BLOOD_MATERIALS = ("bone", "cartilage", "fat", "muscle", "remnant")
+_BLOOD_TEXELS_PER_MM = 1.0 / 0.8  # blood films: blobs of 10-50 mm
+
+
+@dataclasses.dataclass(frozen=True)
+class SessionColour:
+    """The colour camera's view of one capture session (drawn by ``draw_session_colour``; tuples, so picklable).
+
+    ``albedo``: linear RGB per scene material (``MATERIALS`` order); ``ks_scale`` scales every
+    specular coefficient (wet fresh tissue to dry embalmed); ``tex_offset_mm`` shifts the
+    texture tiles (a pattern of its own per session); blood films cover ``blood_cover`` of the
+    bone (``blood_rgb``, ``blood_offset_mm``); bone and soft tissue blend over ``margin_mm``;
+    ``lights``: SurgicalLight (world-fixed operating lights, then the camera-side light if any);
+    ``ambient``: room light; auto exposure to ``exposure_target`` (mean linear brightness of the
+    metered centre) with per-frame drift; white balance gains ``white_balance`` (R, G, B) with
+    per-frame drift; optical blur ``blur_px`` (Gaussian sigma at 640 px width); ``noise_dn``;
+    ``chroma_subsampling``: the YUYV 4:2:2 stream (``yuyv_round_trip``).
+    """
+
+    session: int
+    embalmed: float
+    albedo: tuple
+    ks_scale: float
+    tex_offset_mm: tuple
+    blood_cover: float
+    blood_rgb: tuple
+    blood_offset_mm: tuple
+    margin_mm: float
+    lights: tuple
+    ambient: float
+    exposure_target: float
+    exposure_drift: float
+    white_balance: tuple
+    white_balance_drift: float
+    blur_px: float
+    noise_dn: float
+    chroma_subsampling: bool = True
+    smooth_normals: bool = True
+    shadows: bool = True
+    shadow_step_px: int = 2
+
+
+def _range(pair, name):
+    lo, hi = (float(v) for v in pair)
+    if not hi >= lo:
+        raise ShadingError(f"colour.{name}: range ({lo}, {hi}) must have low <= high")
+    return lo, hi
+
+
+def draw_session_colour(cfg_colour, seed, session, target_world, up_world):
+    """SessionColour of capture session ``session`` from config block ``c.colour`` (None when disabled).
+
+    Draws from its own stream ``default_rng([seed, session, 182])``. The operating lights stand
+    ``light_distance_mm_range`` from ``target_world`` (the knee, world frame, mm), tilted
+    ``light_tilt_deg_range`` from ``up_world`` (away from the table) at a random azimuth, aimed at
+    the knee within 40 mm; one main light (intensity 1) and a second of 0.4-1.
+    """
+    c = cfg_colour
+    if not bool(c.enabled):
+        return None
+    rng = np.random.default_rng([int(seed), int(session), 182])
+    u = lambda pair, name: rng.uniform(*_range(pair, name))  # noqa: E731
+    embalmed = u(c.embalmed_range, "embalmed_range")
+    grey = float(np.clip(u(c.cartilage_grey_range, "cartilage_grey_range") * 0.75 + 0.25 * embalmed, 0.0, 1.0))
+    jit = float(c.albedo_jitter)
+    albedo = []
+    for m in MATERIALS:
+        base = np.asarray(_mat(m)[0], float)
+        if m in _SESSION_MAT:
+            fresh, emb = (np.asarray(v, float) for v in _SESSION_MAT[m])
+            base = fresh + (grey if m == "cartilage" else embalmed) * (emb - fresh)
+        rgb = base * np.exp(rng.normal(0.0, jit, 3) + rng.normal(0.0, jit))  # per channel and brightness
+        if m == "skin":
+            rgb = rgb * rng.uniform(0.55, 1.1)  # skin tone
+        albedo.append(tuple(float(x) for x in np.clip(rgb, 0.02, 0.95)))
+    dark = rng.uniform(0.0, 1.0)
+    blood = np.asarray(_BLOOD_FRESH) + dark * (np.asarray(_BLOOD_DARK) - _BLOOD_FRESH)
+    blood = blood + embalmed * (np.asarray(_BLOOD_EMBALMED) - blood)
+    blood_cover = u(c.blood_cover_range, "blood_cover_range")
+    margin = u(c.margin_mm_range, "margin_mm_range")
+    n_lo, n_hi = (int(v) for v in c.n_lights_range)
+    if not 0 <= n_lo <= n_hi:
+        raise ShadingError(f"colour.n_lights_range must be 0 <= low <= high, got {tuple(c.n_lights_range)}")
+    target = np.asarray(target_world, float).reshape(3)
+    up = np.asarray(up_world, float).reshape(3)
+    up = up / np.linalg.norm(up)
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    lights = []
+    for k in range(int(rng.integers(n_lo, n_hi + 1))):
+        dist = u(c.light_distance_mm_range, "light_distance_mm_range")
+        tilt = np.radians(u(c.light_tilt_deg_range, "light_tilt_deg_range"))
+        az = rng.uniform(0.0, 2 * np.pi)
+        d = np.cos(tilt) * up + np.sin(tilt) * (np.cos(az) * e1 + np.sin(az) * e2)
+        aim = target + rng.normal(0.0, 20.0, 3)
+        inner = rng.uniform(5.0, 9.0)
+        lights.append(SurgicalLight(position_world=tuple(float(x) for x in target + dist * d),
+                                    aim_world=tuple(float(x) for x in aim), intensity=1.0 if k == 0 else rng.uniform(0.4, 1.0),
+                                    inner_deg=inner, outer_deg=inner + rng.uniform(6.0, 14.0), reference_mm=dist,
+                                    ambient=0.0))
+    if rng.uniform() < float(c.camera_light_probability):
+        lights.append(SurgicalLight(intensity=rng.uniform(0.2, 0.6), ambient=0.0))
+    wb_r = float(c.white_balance_range)
+    wb = (1.0 + rng.uniform(-wb_r, wb_r), 1.0, 1.0 + rng.uniform(-wb_r, wb_r))
+    return SessionColour(
+        session=int(session), embalmed=float(embalmed), albedo=tuple(albedo), ks_scale=float(1.0 - 0.6 * embalmed),
+        tex_offset_mm=tuple(float(x) for x in rng.uniform(0.0, 1000.0, 3)), blood_cover=float(blood_cover),
+        blood_rgb=tuple(float(x) for x in blood), blood_offset_mm=tuple(float(x) for x in rng.uniform(0.0, 1000.0, 2)),
+        margin_mm=float(margin), lights=tuple(lights), ambient=float(rng.uniform(0.05, 0.12)),
+        exposure_target=u(c.exposure_target_range, "exposure_target_range"), exposure_drift=float(c.exposure_drift),
+        white_balance=tuple(float(x) for x in wb), white_balance_drift=float(c.white_balance_drift),
+        blur_px=u(c.blur_px_range, "blur_px_range"), noise_dn=float(c.noise_dn), chroma_subsampling=bool(c.yuyv),
+        smooth_normals=bool(c.smooth_normals), shadows=bool(c.shadows), shadow_step_px=int(c.shadow_step_px))
+
+
+def render_fields(colour):
+    """The render_view fields the shader needs for a session (``colour`` a SessionColour or None)."""
+    base = ("normal_cam", "normal_scene", "material", "label")
+    if colour is None:
+        return base
+    return base + (("normal_smooth_cam",) if colour.smooth_normals else ()) + ("contact_mm",)
+
+
+@functools.lru_cache(maxsize=None)
+def _material_ids(names):
+    return np.array([m in names for m in ("",) + MATERIALS], bool)
+
+
+def _other_class_row():
+    """(NM,) intp: the table row whose colour a material blends towards at a contact (itself if none)."""
+    rows = np.arange(_NM)
+    for i, m in enumerate(MATERIALS):
+        if m in _BONE_CLASS:
+            rows[i + 1] = MATERIALS.index("remnant") + 1
+        elif m in _SOFT_CLASS:
+            rows[i + 1] = MATERIALS.index("bone") + 1
+    return rows
+
+
+def _light_cam(light, T_world_cam):
+    """(position (3,), unit spot axis (3,)) of a SurgicalLight in the camera frame."""
+    if light.position_world is not None:
+        T_cam_world = _inv(T_world_cam)
+        Lp = T_cam_world[:3, :3] @ np.asarray(light.position_world, float) + T_cam_world[:3, 3]
+        La = T_cam_world[:3, :3] @ np.asarray(light.aim_world, float) + T_cam_world[:3, 3]
+    else:
+        Lp, La = np.asarray(light.position_cam, float), np.asarray(light.aim_cam, float)
+    return Lp, (La - Lp) / np.linalg.norm(La - Lp)
+
+
+def _shadow_map(raycaster, T_world_cam, Lp, z_all, hit_all, xn, yn, step):
+    """(H, W) float32 in [0, 1]: the fraction of the light ``Lp`` (camera frame) reaching each pixel's surface.
+
+    Shadow rays (``render.blocked_segments``, light -> point, 1.5 mm short of it) on the lattice
+    of every ``2 step``-th pixel, then on the ``step`` lattice only inside cells whose four
+    corners disagree (a shadow edge or a silhouette; uniform cells are filled), bilinearly
+    interpolated between (the soft edge of a large operating light).
+    """
+    import cv2
+
+    from mreg.sim.render import blocked_segments
+
+    H, W = z_all.shape
+
+    def cast(v, u):
+        """1 - blocked (float32) at pixels (v, u); 1 at misses."""
+        out = np.ones(len(v), np.float32)
+        h = hit_all[v, u]
+        if h.any():
+            vv, uu = v[h], u[h]
+            z = z_all[vv, uu]
+            out[h] = ~blocked_segments(raycaster, T_world_cam, Lp, (xn[0, uu] * z, yn[vv, 0] * z, z), tol_mm=1.5)
+        return out
+
+    S = 2 * step
+    vc, uc = np.arange(0, H, S), np.arange(0, W, S)
+    gv, gu = np.meshgrid(vc, uc, indexing="ij")
+    coarse = cast(gv.reshape(-1), gu.reshape(-1)).reshape(gv.shape)
+    # the step lattice: (2 nv - 1, 2 nu - 1) points, even ones are the coarse samples
+    nv, nu = coarse.shape
+    fine = np.zeros((2 * nv - 1, 2 * nu - 1), np.float32)
+    fine[::2, ::2] = coarse
+    lo = np.minimum(np.minimum(coarse[:-1, :-1], coarse[1:, :-1]), np.minimum(coarse[:-1, 1:], coarse[1:, 1:]))
+    hi = np.maximum(np.maximum(coarse[:-1, :-1], coarse[1:, :-1]), np.maximum(coarse[:-1, 1:], coarse[1:, 1:]))
+    mixed = np.zeros(fine.shape, bool)  # odd points of a cell whose corners disagree
+    cell = lo != hi
+    for dv, du in ((0, 1), (1, 0), (1, 1)):
+        mixed[dv::2, du::2][:cell.shape[0] + (dv == 0), :cell.shape[1] + (du == 0)] = _cells_touching(cell, dv, du)
+    # uniform cells: interpolate the coarse samples (they agree, so any of them)
+    up = cv2.resize(coarse, (2 * nu - 1, 2 * nv - 1), interpolation=cv2.INTER_LINEAR)
+    odd = np.ones(fine.shape, bool)
+    odd[::2, ::2] = False
+    fill = odd & ~mixed
+    fine[fill] = up[fill]
+    pv, pu = np.nonzero(mixed)
+    fv, fu = pv * step, pu * step
+    inside = (fv < H) & (fu < W)
+    vals = np.ones(len(pv), np.float32)
+    vals[inside] = cast(fv[inside], fu[inside])
+    fine[pv, pu] = vals
+    # bilinear from the step lattice (pixel k * step) onto every pixel
+    ys = np.minimum(np.arange(H, dtype=np.float32) / step, fine.shape[0] - 1)
+    xs = np.minimum(np.arange(W, dtype=np.float32) / step, fine.shape[1] - 1)
+    mx, my = np.meshgrid(xs, ys)
+    return cv2.remap(fine, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _cells_touching(cell, dv, du):
+    """Which odd lattice points of kind (dv, du) lie in or on a flagged cell (cell (i, j) spans points 2i..2i+2)."""
+    nci, ncj = cell.shape
+    if (dv, du) == (1, 1):  # cell centres
+        return cell
+    if (dv, du) == (0, 1):  # on horizontal cell edges: rows 0..nci, between columns j, j+1
+        out = np.zeros((nci + 1, ncj), bool)
+        out[:-1] |= cell
+        out[1:] |= cell
+        return out
+    out = np.zeros((nci, ncj + 1), bool)  # (1, 0): on vertical cell edges
+    out[:, :-1] |= cell
+    out[:, 1:] |= cell
+    return out
+
+
+def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed=0):
+    """RGB image (H, W, 3) uint8 of a rendered view as a capture session's colour camera sees it.
+
+    ``render_out``: ``render_view``'s dict with ``render_fields(colour)``; ``colour`` a
+    SessionColour; ``raycaster`` the scene posed as rendered (for the shadow rays; needed when
+    ``colour.shadows``); ``frame_seed`` sets the frame's sensor noise and its exposure and white
+    balance drift. Lambert + Blinn-Phong under each of ``colour.lights`` (spot cone,
+    inverse-square falloff, cast shadows) plus ambient; albedo from the session's tissue colours,
+    blended over ``margin_mm`` where bone meets soft tissue (``contact_mm``), textured and under
+    surface-fixed blood films; optical blur, auto exposure (a gain that brings the metered centre
+    to the target: only highlights clip), white balance, gamma 2.2, read and shot noise, and the
+    YUYV stream's shared chroma of pixel pairs.
+    """
+    import cv2
+
+    if not isinstance(colour, SessionColour):
+        raise ShadingError(f"colour must be a SessionColour, got {type(colour).__name__}")
+    for k in ("depth_mm", "normal_cam", "normal_scene", "material", "hit", "K", "T_world_scene", "contact_mm") + \
+            (("normal_smooth_cam",) if colour.smooth_normals else ()):
+        if k not in render_out:
+            raise ShadingError(f"render_out lacks {k!r}: render with fields=shading.render_fields(colour)")
+    if colour.shadows and raycaster is None:
+        raise ShadingError("shade_session with colour.shadows needs the scene's raycaster (shadow rays)")
+    if len(colour.albedo) != len(MATERIALS):
+        raise ShadingError(f"colour.albedo has {len(colour.albedo)} materials, the scene {len(MATERIALS)}")
+    f32 = np.float32
+    T_world_cam = np.asarray(T_world_cam, np.float64)
+    z_all, hit_all = render_out["depth_mm"], render_out["hit"]
+    H, W = z_all.shape
+    K = np.asarray(render_out["K"], np.float64)
+    rng = np.random.default_rng([int(frame_seed), int(colour.session), 183])
+    gain_drift = float(np.exp(rng.normal(0.0, colour.exposure_drift)))
+    wb = np.asarray(colour.white_balance) * np.exp(rng.normal(0.0, colour.white_balance_drift, 3) * [1.0, 0.0, 1.0])
+    noise_off = int(rng.integers(0, _NOISE_SLACK))
+    noise = _noise_bank(H * W * 3)[noise_off:noise_off + H * W * 3].reshape(H, W, 3)
+    xn_all, yn_all, V_all, bg_all = _view_grid(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
+    albedo_tab = np.array([[0.0, 0.0, 0.0]] + [list(a) for a in colour.albedo], np.float32)  # (NM, 3)
+    other = _other_class_row()
+    ks_tab = (_KS * f32(colour.ks_scale)).astype(np.float32)
+    _, low = _tiles()
+    thr = f32(np.quantile(low, 1.0 - colour.blood_cover)) if colour.blood_cover > 0 else f32(2.0)
+    blood_tile = (np.clip((low - thr) * f32(10.0), 0.0, 1.0) * f32(0.9)).reshape(-1)
+    blood_ok = _material_ids(_BLOOD_MATERIALS)
+    blood_rgb = [f32(x) for x in colour.blood_rgb]
+    tex_table, spec_table = _texture_table(), _spec_table()
+    T_scene_cam = _inv(np.asarray(render_out["T_world_scene"], np.float64)) @ T_world_cam
+    R, t = T_scene_cam[:3, :3], T_scene_cam[:3, 3] + np.asarray(colour.tex_offset_mm)
+    m_all = render_out["material"].astype(np.intp)
+    m_all += 1
+    N_all = render_out["normal_smooth_cam"] if colour.smooth_normals else render_out["normal_cam"]
+    lights = []
+    for light in colour.lights:
+        Lp, sd = _light_cam(light, T_world_cam)
+        shadow = None
+        if colour.shadows and light.position_world is not None:
+            shadow = _shadow_map(raycaster, T_world_cam, Lp, z_all, hit_all, xn_all, yn_all, max(1, colour.shadow_step_px))
+        ci, co = np.cos(np.radians(light.inner_deg)), np.cos(np.radians(light.outer_deg))
+        lights.append((Lp, sd, ci, co, light, shadow))
+    margin = f32(max(colour.margin_mm, 1e-3))
+    lin_all = np.empty((H, W, 3), np.float32)
+    tints = (f32(1.0), f32(1.05), f32(1.1))
+
+    def shade_span(r0, r1, c0, c1):
+        px_ = np.s_[r0:r1, c0:c1]
+        z = z_all[px_]
+        xn, yn, V = xn_all[:, c0:c1], yn_all[r0:r1], [v[px_] for v in V_all]
+        m = m_all[px_]
+        N = N_all[px_]
+        Nx, Ny, Nz = N[..., 0], N[..., 1], N[..., 2]
+        Ns = render_out["normal_scene"][px_]
+        ax, ay, az = np.abs(Ns[..., 0]), np.abs(Ns[..., 1]), np.abs(Ns[..., 2])
+        p = []
+        for i in range(3):
+            c = np.add(xn * f32(R[i, 0]), yn * f32(R[i, 1]) + f32(R[i, 2]))
+            c *= z
+            c += f32(t[i])
+            p.append(c)
+        a = np.where(ax >= np.maximum(ay, az), p[1], p[0])
+        b = np.where(az >= np.maximum(ax, ay), p[1], p[2])
+        idx = _tile_index(a, b, np.take(_TEX_FREQ, m))
+        idx += m << 16
+        texmod = np.take(tex_table, idx)
+        # Contact blend: w = 0.5 (1 - smoothstep(d / margin)), towards the other tissue class's colour.
+        d = render_out["contact_mm"][px_] / margin
+        np.clip(d, 0.0, 1.0, out=d)
+        w = d * d * (f32(3.0) - f32(2.0) * d)
+        w = f32(0.5) - f32(0.5) * w
+        mo = np.take(other, m)
+        albedo = []
+        for ch in range(3):
+            own = np.take(albedo_tab[:, ch], m)
+            own += w * (np.take(albedo_tab[:, ch], mo) - own)
+            own *= texmod
+            albedo.append(own)
+        ks = np.take(ks_tab, m)
+        ks += w * (np.take(ks_tab, mo) - ks)
+        # Blood films, fixed to the surface.
+        a += f32(colour.blood_offset_mm[0])
+        b += f32(colour.blood_offset_mm[1])
+        blood = np.take(blood_tile, _tile_index(a, b, f32(_BLOOD_TEXELS_PER_MM)))
+        blood *= np.take(blood_ok, m)
+        for ch in range(3):
+            albedo[ch] += blood * (blood_rgb[ch] - albedo[ch])
+        ks += blood * f32(0.5 * colour.ks_scale)
+        E_all = np.full(z.shape, f32(colour.ambient), np.float32)
+        spec_all = np.zeros(z.shape, np.float32)
+        for Lp, sd, ci, co, light, shadow in lights:
+            Lx = f32(Lp[0]) - xn * z
+            Ly = f32(Lp[1]) - yn * z
+            Lz = f32(Lp[2]) - z
+            d2 = Lx * Lx + Ly * Ly + Lz * Lz + f32(1e-6)
+            inv_d = 1.0 / np.sqrt(d2)
+            Lx *= inv_d
+            Ly *= inv_d
+            Lz *= inv_d
+            s = (Lx * f32(-sd[0]) + Ly * f32(-sd[1]) + Lz * f32(-sd[2]) - f32(co)) * f32(1.0 / (ci - co))
+            np.clip(s, 0.0, 1.0, out=s)
+            E = s * s * (f32(3.0) - f32(2.0) * s)
+            q = np.divide(f32(light.reference_mm ** 2), d2, out=d2)
+            np.minimum(q, f32(4.0), out=q)
+            E *= q
+            E *= f32(light.intensity)
+            if shadow is not None:
+                E *= shadow[px_]
+            ndl = Nx * Lx + Ny * Ly + Nz * Lz
+            np.maximum(ndl, 0.0, out=ndl)
+            Lx += V[0]
+            Ly += V[1]
+            Lz += V[2]
+            hn = np.sqrt(Lx * Lx + Ly * Ly + Lz * Lz) + f32(1e-6)
+            spec = _phong_lobe((Nx * Lx + Ny * Ly + Nz * Lz) / hn, m, spec_table)
+            spec *= E
+            spec *= ndl > 0
+            spec_all += spec
+            E *= ndl
+            E_all += E
+        spec_all *= ks
+        miss = ~hit_all[px_]
+        out = lin_all[px_]
+        for ch in range(3):
+            o = out[..., ch]
+            np.multiply(albedo[ch], E_all, out=o)
+            o += spec_all
+            np.copyto(o, bg_all[r0:r1] * tints[ch], where=miss)
+
+    rows = max(8, _CHUNK_PIXELS // max(W, 1))
+    for r0 in range(0, H, rows):
+        r1 = min(H, r0 + rows)
+        c0, c1 = hit_column_span(hit_all[r0:r1])
+        for ch in range(3):
+            lin_all[r0:r1, :c0, ch] = bg_all[r0:r1] * tints[ch]
+            lin_all[r0:r1, c1:, ch] = bg_all[r0:r1] * tints[ch]
+        if c1 > c0:
+            shade_span(r0, r1, c0, c1)
+    # Optics (before the sensor clips), then auto exposure on a centre-weighted window.
+    sigma = float(colour.blur_px) * W / 640.0
+    if sigma > 0.05:
+        cv2.GaussianBlur(lin_all, (0, 0), sigma, dst=lin_all, borderType=cv2.BORDER_REPLICATE)
+    win = lin_all[H // 4:3 * H // 4:2, W // 4:3 * W // 4:2]
+    lum = float(np.mean(win @ np.array([0.2126, 0.7152, 0.0722], np.float32)))
+    gain = float(np.clip(colour.exposure_target / max(lum, 1e-6), 0.25, 16.0)) * gain_drift
+    scale = (gain * wb * (_GAMMA_Q - 1)).astype(np.float32)
+    lut = _gamma_table()
+    sigma_lut = (f32(colour.noise_dn) + f32(0.08) * np.sqrt(lut)).astype(np.float32)
+    out = np.empty((H, W, 3), np.uint8)
+    for r0 in range(0, H, rows):
+        r1 = min(H, r0 + rows)
+        lin = lin_all[r0:r1] * scale
+        lin += f32(0.5)
+        gi = lin.astype(np.intp)
+        sig = np.take(sigma_lut, gi, mode="clip")
+        sig *= noise[r0:r1]
+        sig += np.take(lut, gi, mode="clip")
+        out[r0:r1] = cv2.add(sig.reshape(r1 - r0, W * 3), 0.0, dtype=cv2.CV_8U).reshape(r1 - r0, W, 3)
+    if colour.chroma_subsampling:
+        out = yuyv_round_trip(out)
+    return out
+
+
+def yuyv_round_trip(rgb):
+    """(H, W, 3) uint8 RGB as a YUYV (4:2:2) stream delivers it once converted back to RGB8.
+
+    The D415's colour camera sends YUYV: one luma per pixel, one chroma pair (Cb, Cr, BT.601)
+    per two horizontally adjacent pixels (their mean here), which the host's conversion to RGB8
+    gives both pixels: colour edges are two pixels wide horizontally, brightness edges stay sharp.
+    """
+    import cv2
+
+    ycc = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2YCrCb)
+    W2 = ycc.shape[1] // 2 * 2
+    pair = ycc[:, :W2, 1:].reshape(ycc.shape[0], W2 // 2, 2, 2).astype(np.uint16)
+    mean = ((pair[:, :, 0] + pair[:, :, 1] + 1) >> 1).astype(np.uint8)  # (H, W/2, 2)
+    ycc[:, :W2, 1:] = np.repeat(mean, 2, axis=1)
+    return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2RGB)
+
+
+def colour_edge_ratio(rgb, label, label_id=1):
+    """Median colour jump across the edge of class ``label_id`` over the median jump inside it.
+
+    Jumps: Euclidean RGB distance (8-bit levels) between 4-neighbour pixel pairs; across the
+    edge, pairs with one pixel of the class and one not (any other label); inside, pairs with
+    both of the class. ``label_id`` 1: the femur (io.frames.LABELS). NaN when either set of pairs
+    is empty. A colour step at the label edge gives 6-20; the twin's target is <= 3 (issue 18).
+    """
+    rgb = np.asarray(rgb, np.float32)
+    f = np.asarray(label) == int(label_id)
+    if rgb.shape[:2] != f.shape or rgb.ndim != 3:
+        raise ShadingError(f"colour_edge_ratio: rgb {rgb.shape} and label {f.shape} disagree")
+    across, inside = [], []
+    for a, b, fa, fb in ((rgb[:, 1:], rgb[:, :-1], f[:, 1:], f[:, :-1]), (rgb[1:], rgb[:-1], f[1:], f[:-1])):
+        d = np.sqrt(((a - b) ** 2).sum(-1))
+        across.append(d[fa != fb])
+        inside.append(d[fa & fb])
+    across, inside = np.concatenate(across), np.concatenate(inside)
+    if not len(across) or not len(inside):
+        return float("nan")
+    return float(np.median(across) / max(float(np.median(inside)), 1e-6))
