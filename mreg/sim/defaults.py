@@ -34,7 +34,7 @@ def sim_config():
     c.colour.enabled = True  # False: today's fixed-colour shader with the light on the camera (bit-identical frames)
     c.colour.smooth_normals = True  # shade with vertex normals interpolated at the hit (False: faceted triangles)
     c.colour.embalmed_range = (0.0, 1.0)  # tissue state drawn uniformly: 0 fresh-frozen .. 1 embalmed (desaturated, brownish grey)
-    c.colour.albedo_jitter = 0.08  # per-session relative std of each tissue albedo channel (person to person)
+    c.colour.albedo_jitter = 0.08  # per-session relative std of each tissue's brightness (half of it per channel: hue), person to person
     c.colour.cartilage_grey_range = (0.0, 1.0)  # cartilage 0 yellow-white .. 1 grey (worn, embalmed)
     c.colour.blood_cover_range = (0.0, 0.6)  # fraction of the bone under blood films (fixed to the bone's surface)
     c.colour.margin_mm_range = (2.0, 6.0)  # width over which bone and soft tissue colours blend where they meet (mm)

@@ -463,7 +463,7 @@ def draw_session_colour(cfg_colour, seed, session, target_world, up_world):
         if m in _SESSION_MAT:
             fresh, emb = (np.asarray(v, float) for v in _SESSION_MAT[m])
             base = fresh + (grey if m == "cartilage" else embalmed) * (emb - fresh)
-        rgb = base * np.exp(rng.normal(0.0, jit, 3) + rng.normal(0.0, jit))  # per channel and brightness
+        rgb = base * np.exp(rng.normal(0.0, 0.5 * jit, 3) + rng.normal(0.0, jit))  # hue (half) and brightness
         if m == "skin":
             rgb = rgb * rng.uniform(0.55, 1.1)  # skin tone
         albedo.append(tuple(float(x) for x in np.clip(rgb, 0.02, 0.95)))
@@ -776,7 +776,7 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
         cv2.GaussianBlur(lin_all, (0, 0), sigma, dst=lin_all, borderType=cv2.BORDER_REPLICATE)
     win = lin_all[H // 4:3 * H // 4:2, W // 4:3 * W // 4:2]
     lum = float(np.mean(win @ np.array([0.2126, 0.7152, 0.0722], np.float32)))
-    gain = float(np.clip(colour.exposure_target / max(lum, 1e-6), 0.25, 16.0)) * gain_drift
+    gain = float(np.clip(colour.exposure_target / max(lum, 1e-6), 0.01, 100.0)) * gain_drift  # exposure time x gain
     scale = (gain * wb * (_GAMMA_Q - 1)).astype(np.float32)
     lut = _gamma_table()
     sigma_lut = (f32(colour.noise_dn) + f32(0.08) * np.sqrt(lut)).astype(np.float32)
