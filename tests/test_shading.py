@@ -180,6 +180,7 @@ def test_smooth_fields_leave_the_other_outputs_alone_and_match_the_exact_cast(be
         np.testing.assert_array_equal(base[k], full[k], err_msg=k)
     same = (full["label"] == exact["label"]) & full["hit"] & exact["hit"]
     assert np.mean(np.abs(full["contact_mm"] - exact["contact_mm"])[same] > 0.5) < 0.01
+    assert np.mean(full["contact_material"][same] != exact["contact_material"][same]) < 0.01
     assert np.mean(np.sum(full["normal_smooth_cam"] * exact["normal_smooth_cam"], -1)[same] < 0.99) < 0.01
 
 
@@ -198,6 +199,7 @@ def test_contact_distance_blends_bone_towards_the_soft_tissue_it_meets():
     d = r["contact_mm"][v, u]
     far = x_mm < -40
     np.testing.assert_allclose(d[far], -20.0 - x_mm[far], atol=1.5)  # the distance to the block's face
+    assert (r["contact_material"][v, u] == MATERIALS.index("muscle")).all()  # the material it blends towards
     albedo = [(0.8, 0.8, 0.8) if m == "bone" else (0.6, 0.1, 0.1) if m in ("muscle", "remnant") else (0.5, 0.5, 0.5)
               for m in MATERIALS]
     cam_light = SurgicalLight(position_cam=(0.0, 0.0, 0.0), aim_cam=(0.0, 0.0, 400.0), outer_deg=80.0, inner_deg=70.0)

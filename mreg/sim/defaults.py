@@ -35,6 +35,7 @@ def sim_config():
     c.colour.smooth_normals = True  # shade with vertex normals interpolated at the hit (False: faceted triangles)
     c.colour.embalmed_range = (0.0, 1.0)  # tissue state drawn uniformly: 0 fresh-frozen .. 1 embalmed (desaturated, brownish grey)
     c.colour.albedo_jitter = 0.08  # per-session relative std of each tissue's brightness (half of it per channel: hue), person to person
+    c.colour.bone_pink_range = (0.0, 0.4)  # share of the pink hue of marrow and blood in fresh bone (fading to none when embalmed)
     c.colour.cartilage_grey_range = (0.0, 1.0)  # cartilage 0 yellow-white .. 1 grey (worn, embalmed)
     c.colour.blood_cover_range = (0.0, 0.6)  # fraction of the bone under blood films (fixed to the bone's surface)
     c.colour.margin_mm_range = (2.0, 6.0)  # width over which bone and soft tissue colours blend where they meet (mm)
@@ -42,6 +43,9 @@ def sim_config():
     c.colour.light_distance_mm_range = (800.0, 1500.0)  # operating light to the knee (mm)
     c.colour.light_tilt_deg_range = (10.0, 45.0)  # operating light's direction from the knee, from straight up (deg)
     c.colour.camera_light_probability = 0.3  # chance that a session also has a light beside the camera (headlight)
+    c.colour.ambient_range = (0.08, 0.2)  # room and bounce light (drapes, bone), relative to the main operating light
+    c.colour.shadow_residual_range = (0.2, 0.6)  # share of an operating light still reaching its cast shadow (light
+    #                                              heads of 0.5-0.7 m: shadow dilution)
     c.colour.shadows = True  # cast shadows: shadow rays from the surface to each world-fixed light
     c.colour.shadow_step_px = 2  # shadow rays on every n-th pixel in each direction, interpolated between (soft edges)
     c.colour.exposure_target_range = (0.13, 0.22)  # auto exposure: mean linear brightness of the metered centre

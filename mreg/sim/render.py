@@ -139,7 +139,7 @@ class SceneRaycaster:
         return row.astype(np.uint32)
 
     def shading_table(self):
-        """(n_tri + 1, 16) float32 per-triangle affine maps of the scene-frame hit point p (last row: a miss).
+        """(n_tri + 1, 17) float32 per-triangle affine maps of the scene-frame hit point p (last row: a miss).
 
         Columns 0-8 (A, row-major) and 9-11 (b): the smooth normal A p + b, the triangle's vertex
         normals (area-weighted means of the faces around each vertex of its mesh, in the faces'
@@ -148,7 +148,8 @@ class SceneRaycaster:
         unit length. Columns 12-14 (a) and 15 (b): the contact distance a . p + b (mm), the
         distance from the vertex to the nearest surface of the other tissue class (bone and
         cartilage against skin, fat, muscle and remnants, and back), interpolated the same way;
-        ``NO_CONTACT_MM`` on every other material. Built on first use (0.4 s for a 110k-triangle
+        ``NO_CONTACT_MM`` on every other material. Column 16: the material id of that nearest
+        surface (at the triangle's corner nearest to it; -1: none). Built on first use (0.4 s for a 110k-triangle
         scene) and shared by the raycasters of the same parts (the last four scenes are kept).
         """
         if "table" not in self._shading:
@@ -260,10 +261,11 @@ def _check_K(K):
 
 FIELDS = ("depth_mm", "hit", "normal_cam", "normal_scene", "label", "material", "uv", "geometry_id", "primitive_id")
 """Per-pixel outputs of ``render_view`` (``fields=None``); ``depth_mm`` and ``hit`` are always returned."""
-SHADING_FIELDS = ("normal_smooth_cam", "contact_mm")
+SHADING_FIELDS = ("normal_smooth_cam", "contact_mm", "contact_material")
 """Further outputs on request, from ``SceneRaycaster.shading_table`` (computed after the cast from the hit
 triangle and point): normal_smooth_cam (H, W, 3) float32 unit smooth normals in the camera frame, on the
-side of normal_cam (0 on a miss); contact_mm (H, W) float32 distance to the other tissue class (mm)."""
+side of normal_cam (0 on a miss); contact_mm (H, W) float32 distance to the other tissue class (mm);
+contact_material (H, W) int16 the material id of that nearest surface (-1: none)."""
 CREASE_DEG = 40.0  # a vertex normal this far off a face's normal is not used for that face (a sharp edge)
 NO_CONTACT_MM = 1.0e4  # contact distance of materials that do not blend (instruments, drapes, ...)
 _BONE_MATERIALS = ("bone", "cartilage")
@@ -281,8 +283,11 @@ def _vertex_normals(V, F, n_face, area):
 
 
 def _contact_distances(parts):
-    """Per part: (V,) float64 distance of its vertices to the nearest surface of the other tissue class (mm)."""
+    """Per part: ((V,) float64 distance of its vertices to the nearest surface of the other tissue class (mm),
+    (V,) int16 material id of that surface, -1 where none)."""
     import open3d as o3d
+
+    from mreg.sim.scene import MATERIAL_IDS
 
     groups = {"bone": [p for p in parts if p.material in _BONE_MATERIALS],
               "soft": [p for p in parts if p.material in _SOFT_MATERIALS]}
@@ -293,20 +298,22 @@ def _contact_distances(parts):
             for p in members:
                 sc.add_triangles(o3d.core.Tensor(np.asarray(p.mesh.vertices, np.float32)),
                                  o3d.core.Tensor(np.asarray(p.mesh.triangles).astype(np.uint32)))
-            scenes[name] = sc
+            scenes[name] = (sc, np.array([MATERIAL_IDS[p.material] for p in members], np.int16))
     out = []
     for p in parts:
         n = len(p.mesh.vertices)
         other = "soft" if p.material in _BONE_MATERIALS else "bone" if p.material in _SOFT_MATERIALS else None
-        if other is None or other not in scenes:
-            out.append(np.full(n, NO_CONTACT_MM))
-            continue
-        V = np.asarray(p.mesh.vertices, np.float32)
-        used = np.zeros(n, bool)
-        used[np.asarray(p.mesh.triangles).reshape(-1)] = True
-        d = np.full(n, NO_CONTACT_MM)
-        d[used] = scenes[other].compute_distance(o3d.core.Tensor(np.ascontiguousarray(V[used]))).numpy()
-        out.append(np.minimum(d, NO_CONTACT_MM))
+        d, mat = np.full(n, NO_CONTACT_MM), np.full(n, -1, np.int16)
+        if other is not None and other in scenes:
+            sc, mats = scenes[other]
+            V = np.asarray(p.mesh.vertices, np.float32)
+            used = np.zeros(n, bool)
+            used[np.asarray(p.mesh.triangles).reshape(-1)] = True
+            q = o3d.core.Tensor(np.ascontiguousarray(V[used]))
+            cp = sc.compute_closest_points(q)
+            d[used] = np.linalg.norm(cp["points"].numpy().astype(np.float64) - V[used], axis=1)
+            mat[used] = mats[cp["geometry_ids"].numpy().astype(np.int64)]
+        out.append((np.minimum(d, NO_CONTACT_MM), mat))
     return out
 
 
@@ -314,7 +321,7 @@ def _shading_table(parts):
     """``SceneRaycaster.shading_table`` of scene parts (see there)."""
     rows = []
     cos_crease = np.cos(np.radians(CREASE_DEG))
-    for p, dist in zip(parts, _contact_distances(parts)):
+    for p, (dist, near_mat) in zip(parts, _contact_distances(parts)):
         V = np.asarray(p.mesh.vertices, np.float32).astype(np.float64)
         F = np.asarray(p.mesh.triangles)
         v0, e1, e2 = V[F[:, 0]], V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
@@ -338,14 +345,16 @@ def _shading_table(parts):
         a = (s[:, 1] - s[:, 0])[:, None] * L[:, 0] + (s[:, 2] - s[:, 0])[:, None] * L[:, 1]
         a = np.where(ok[:, None], a, 0.0)
         bs = s[:, 0] - np.einsum("fj,fj->f", a, v0)
-        rows.append(np.concatenate([A.reshape(-1, 9), b, a, bs[:, None]], axis=1))
-    miss = np.zeros((1, 16))
-    miss[0, 15] = NO_CONTACT_MM
+        corner_mat = near_mat[F]  # the material of the corner nearest to the other class
+        mat = np.take_along_axis(corner_mat, np.argmin(s, axis=1)[:, None], axis=1)
+        rows.append(np.concatenate([A.reshape(-1, 9), b, a, bs[:, None], mat.astype(np.float64)], axis=1))
+    miss = np.zeros((1, 17))
+    miss[0, 15], miss[0, 16] = NO_CONTACT_MM, -1
     return np.concatenate(rows + [miss]).astype(np.float32)
 
 
 def _smooth_outputs(raycaster, row, T_scene_cam, xn, yn, depth, normal_cam, hit, fields):
-    """``SHADING_FIELDS`` of one view: (H, W, 3) smooth camera-frame normals and (H, W) contact distance (mm).
+    """``SHADING_FIELDS`` of one view: (H, W, 3) smooth camera-frame normals, (H, W) contact distance (mm) and material.
 
     The hit point p = t + z R (xn, yn, 1) (scene frame) goes through the hit triangle's affine maps
     (``SceneRaycaster.shading_table``); the normal is made unit, rotated into the camera frame
@@ -362,6 +371,8 @@ def _smooth_outputs(raycaster, row, T_scene_cam, xn, yn, depth, normal_cam, hit,
         out["normal_smooth_cam"] = np.zeros((H, W, 3), np.float32)
     if "contact_mm" in fields:
         out["contact_mm"] = np.full((H, W), np.float32(NO_CONTACT_MM), np.float32)
+    if "contact_material" in fields:
+        out["contact_material"] = np.full((H, W), -1, np.int16)
     rows = block_rows(W)
     for r0 in range(0, H, rows):
         r1 = min(H, r0 + rows)
@@ -372,7 +383,9 @@ def _smooth_outputs(raycaster, row, T_scene_cam, xn, yn, depth, normal_cam, hit,
         z = depth[px_]
         x, y = xn[None, c0:c1] * z, yn[r0:r1, None] * z
         p = [x * R[i, 0] + y * R[i, 1] + z * R[i, 2] + t[i] for i in range(3)]
-        tab = np.take(table, row[px_], axis=0)  # (h, w, 16)
+        tab = np.take(table, row[px_], axis=0)  # (h, w, 17)
+        if "contact_material" in out:
+            out["contact_material"][px_] = tab[..., 16]
         if "contact_mm" in out:
             d = tab[..., 15] + tab[..., 12] * p[0] + tab[..., 13] * p[1] + tab[..., 14] * p[2]
             out["contact_mm"][px_] = np.maximum(d, np.float32(0.0))

@@ -43,6 +43,7 @@ class SurgicalLight:
     outer_deg: float = 40.0
     reference_mm: float = 450.0  # distance at which the inverse-square falloff is 1
     ambient: float = 0.10
+    shadow_residual: float = 0.0  # share of the light still reaching a point in its cast shadow (a large light head)
 
 
 # Per material: albedo (linear RGB), texture amplitude, texture scale (mm per texel), ks, shininess.
@@ -175,6 +176,23 @@ def _phong_lobe(ndh, m, spec_table):
     np.clip(sq, 0, _SPEC_Q - 1, out=sq)
     sq += m * _SPEC_Q
     return np.take(spec_table, sq)
+
+
+def _blinn_phong(Nx, Ny, Nz, Lx, Ly, Lz, V, m, spec_table):
+    """(n.h)^shininess with the half vector h of the unit light direction L and view direction V (L overwritten)."""
+    Lx += V[0]
+    Ly += V[1]
+    Lz += V[2]
+    hn = Lx * Lx
+    hn += Ly * Ly
+    hn += Lz * Lz
+    np.sqrt(hn, out=hn)
+    hn += np.float32(1e-6)
+    ndh = Nx * Lx
+    ndh += Ny * Ly
+    ndh += Nz * Lz
+    ndh /= hn
+    return _phong_lobe(ndh, m, spec_table)
 
 
 def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0):
@@ -313,20 +331,7 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
         ndl += Ny * Ly
         ndl += Nz * Lz
         np.maximum(ndl, 0.0, out=ndl)
-        # Blinn-Phong half vector.
-        Lx += V[0]
-        Ly += V[1]
-        Lz += V[2]
-        hn = Lx * Lx
-        hn += Ly * Ly
-        hn += Lz * Lz
-        np.sqrt(hn, out=hn)
-        hn += f32(1e-6)
-        ndh = Nx * Lx
-        ndh += Ny * Ly
-        ndh += Nz * Lz
-        ndh /= hn
-        spec = _phong_lobe(ndh, m, spec_table)
+        spec = _blinn_phong(Nx, Ny, Nz, Lx, Ly, Lz, V, m, spec_table)
         spec *= ks
         spec *= E
         spec *= ndl > 0
@@ -383,13 +388,14 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
 # ``embalmed``); materials not listed keep their _MAT albedo. Cartilage runs from yellow-white to grey by
 # its own draw (``cartilage_grey``), skin tone by a brightness draw.
 _SESSION_MAT = {
-    "bone": ((0.80, 0.71, 0.50), (0.50, 0.45, 0.38)),
+    "bone": ((0.80, 0.71, 0.50), (0.48, 0.45, 0.40)),
     "cartilage": ((0.84, 0.79, 0.63), (0.58, 0.58, 0.58)),
     "skin": ((0.74, 0.50, 0.36), (0.58, 0.49, 0.42)),
     "fat": ((0.88, 0.72, 0.34), (0.66, 0.60, 0.46)),
     "muscle": ((0.55, 0.11, 0.10), (0.40, 0.25, 0.21)),
     "remnant": ((0.70, 0.30, 0.26), (0.50, 0.40, 0.34)),
 }
+_BONE_PINK = (0.80, 0.52, 0.46)  # the hue fresh bone takes from marrow and blood (bone_pink_range mixes it in)
 _BLOOD_FRESH, _BLOOD_DARK, _BLOOD_EMBALMED = (0.42, 0.03, 0.03), (0.22, 0.03, 0.025), (0.26, 0.09, 0.05)
 _BONE_CLASS, _SOFT_CLASS = ("bone", "cartilage"), ("skin", "fat", "muscle", "remnant")
 _BLOOD_MATERIALS = ("bone", "cartilage", "fat", "muscle", "remnant")
@@ -457,6 +463,7 @@ def draw_session_colour(cfg_colour, seed, session, target_world, up_world):
     embalmed = u(c.embalmed_range, "embalmed_range")
     grey = float(np.clip(u(c.cartilage_grey_range, "cartilage_grey_range") * 0.75 + 0.25 * embalmed, 0.0, 1.0))
     jit = float(c.albedo_jitter)
+    pink = u(c.bone_pink_range, "bone_pink_range")
     albedo = []
     for m in MATERIALS:
         base = np.asarray(_mat(m)[0], float)
@@ -466,6 +473,8 @@ def draw_session_colour(cfg_colour, seed, session, target_world, up_world):
         rgb = base * np.exp(rng.normal(0.0, 0.5 * jit, 3) + rng.normal(0.0, jit))  # hue (half) and brightness
         if m == "skin":
             rgb = rgb * rng.uniform(0.55, 1.1)  # skin tone
+        if m == "bone":  # marrow and soaked-in blood tint fresh bone pink, not once embalmed
+            rgb = rgb + pink * (1.0 - embalmed) * (np.asarray(_BONE_PINK) * rgb.max() / max(_BONE_PINK) - rgb)
         albedo.append(tuple(float(x) for x in np.clip(rgb, 0.02, 0.95)))
     dark = rng.uniform(0.0, 1.0)
     blood = np.asarray(_BLOOD_FRESH) + dark * (np.asarray(_BLOOD_DARK) - _BLOOD_FRESH)
@@ -492,7 +501,7 @@ def draw_session_colour(cfg_colour, seed, session, target_world, up_world):
         lights.append(SurgicalLight(position_world=tuple(float(x) for x in target + dist * d),
                                     aim_world=tuple(float(x) for x in aim), intensity=1.0 if k == 0 else rng.uniform(0.4, 1.0),
                                     inner_deg=inner, outer_deg=inner + rng.uniform(6.0, 14.0), reference_mm=dist,
-                                    ambient=0.0))
+                                    ambient=0.0, shadow_residual=u(c.shadow_residual_range, "shadow_residual_range")))
     if rng.uniform() < float(c.camera_light_probability):
         lights.append(SurgicalLight(intensity=rng.uniform(0.2, 0.6), ambient=0.0))
     wb_r = float(c.white_balance_range)
@@ -501,7 +510,7 @@ def draw_session_colour(cfg_colour, seed, session, target_world, up_world):
         session=int(session), embalmed=float(embalmed), albedo=tuple(albedo), ks_scale=float(1.0 - 0.6 * embalmed),
         tex_offset_mm=tuple(float(x) for x in rng.uniform(0.0, 1000.0, 3)), blood_cover=float(blood_cover),
         blood_rgb=tuple(float(x) for x in blood), blood_offset_mm=tuple(float(x) for x in rng.uniform(0.0, 1000.0, 2)),
-        margin_mm=float(margin), lights=tuple(lights), ambient=float(rng.uniform(0.05, 0.12)),
+        margin_mm=float(margin), lights=tuple(lights), ambient=u(c.ambient_range, "ambient_range"),
         exposure_target=u(c.exposure_target_range, "exposure_target_range"), exposure_drift=float(c.exposure_drift),
         white_balance=tuple(float(x) for x in wb), white_balance_drift=float(c.white_balance_drift),
         blur_px=u(c.blur_px_range, "blur_px_range"), noise_dn=float(c.noise_dn), chroma_subsampling=bool(c.yuyv),
@@ -513,23 +522,12 @@ def render_fields(colour):
     base = ("normal_cam", "normal_scene", "material", "label")
     if colour is None:
         return base
-    return base + (("normal_smooth_cam",) if colour.smooth_normals else ()) + ("contact_mm",)
+    return base + (("normal_smooth_cam",) if colour.smooth_normals else ()) + ("contact_mm", "contact_material")
 
 
 @functools.lru_cache(maxsize=None)
 def _material_ids(names):
     return np.array([m in names for m in ("",) + MATERIALS], bool)
-
-
-def _other_class_row():
-    """(NM,) intp: the table row whose colour a material blends towards at a contact (itself if none)."""
-    rows = np.arange(_NM)
-    for i, m in enumerate(MATERIALS):
-        if m in _BONE_CLASS:
-            rows[i + 1] = MATERIALS.index("remnant") + 1
-        elif m in _SOFT_CLASS:
-            rows[i + 1] = MATERIALS.index("bone") + 1
-    return rows
 
 
 def _light_cam(light, T_world_cam):
@@ -624,7 +622,9 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
     ``colour.shadows``); ``frame_seed`` sets the frame's sensor noise and its exposure and white
     balance drift. Lambert + Blinn-Phong under each of ``colour.lights`` (spot cone,
     inverse-square falloff, cast shadows) plus ambient; albedo from the session's tissue colours,
-    blended over ``margin_mm`` where bone meets soft tissue (``contact_mm``), textured and under
+    blended over ``margin_mm`` towards the nearest surface of the other tissue class
+    (bone <-> soft tissue: ``contact_mm``, ``contact_material``; the shading too:
+    ``_blend_contact_zone``), textured and under
     surface-fixed blood films; optical blur, auto exposure (a gain that brings the metered centre
     to the target: only highlights clip), white balance, gamma 2.2, read and shot noise, and the
     YUYV stream's shared chroma of pixel pairs.
@@ -633,7 +633,8 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
 
     if not isinstance(colour, SessionColour):
         raise ShadingError(f"colour must be a SessionColour, got {type(colour).__name__}")
-    for k in ("depth_mm", "normal_cam", "normal_scene", "material", "hit", "K", "T_world_scene", "contact_mm") + \
+    for k in ("depth_mm", "normal_cam", "normal_scene", "material", "hit", "K", "T_world_scene", "contact_mm",
+              "contact_material") + \
             (("normal_smooth_cam",) if colour.smooth_normals else ()):
         if k not in render_out:
             raise ShadingError(f"render_out lacks {k!r}: render with fields=shading.render_fields(colour)")
@@ -653,7 +654,6 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
     noise = _noise_bank(H * W * 3)[noise_off:noise_off + H * W * 3].reshape(H, W, 3)
     xn_all, yn_all, V_all, bg_all = _view_grid(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
     albedo_tab = np.array([[0.0, 0.0, 0.0]] + [list(a) for a in colour.albedo], np.float32)  # (NM, 3)
-    other = _other_class_row()
     ks_tab = (_KS * f32(colour.ks_scale)).astype(np.float32)
     _, low = _tiles()
     thr = f32(np.quantile(low, 1.0 - colour.blood_cover)) if colour.blood_cover > 0 else f32(2.0)
@@ -672,6 +672,9 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
         shadow = None
         if colour.shadows and light.position_world is not None:
             shadow = _shadow_map(raycaster, T_world_cam, Lp, z_all, hit_all, xn_all, yn_all, max(1, colour.shadow_step_px))
+            if light.shadow_residual > 0:
+                shadow *= np.float32(1.0 - light.shadow_residual)
+                shadow += np.float32(light.shadow_residual)
         ci, co = np.cos(np.radians(light.inner_deg)), np.cos(np.radians(light.outer_deg))
         lights.append((Lp, sd, ci, co, light, shadow))
     margin = f32(max(colour.margin_mm, 1e-3))
@@ -684,7 +687,7 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
         xn, yn, V = xn_all[:, c0:c1], yn_all[r0:r1], [v[px_] for v in V_all]
         m = m_all[px_]
         N = N_all[px_]
-        Nx, Ny, Nz = N[..., 0], N[..., 1], N[..., 2]
+        Nx, Ny, Nz = (np.ascontiguousarray(N[..., i]) for i in range(3))
         Ns = render_out["normal_scene"][px_]
         ax, ay, az = np.abs(Ns[..., 0]), np.abs(Ns[..., 1]), np.abs(Ns[..., 2])
         p = []
@@ -703,7 +706,9 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
         np.clip(d, 0.0, 1.0, out=d)
         w = d * d * (f32(3.0) - f32(2.0) * d)
         w = f32(0.5) - f32(0.5) * w
-        mo = np.take(other, m)
+        mo = render_out["contact_material"][px_].astype(np.intp)
+        mo += 1
+        np.copyto(mo, m, where=mo == 0)  # no other class near: itself
         albedo = []
         for ch in range(3):
             own = np.take(albedo_tab[:, ch], m)
@@ -723,30 +728,42 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
         E_all = np.full(z.shape, f32(colour.ambient), np.float32)
         spec_all = np.zeros(z.shape, np.float32)
         for Lp, sd, ci, co, light, shadow in lights:
-            Lx = f32(Lp[0]) - xn * z
-            Ly = f32(Lp[1]) - yn * z
-            Lz = f32(Lp[2]) - z
-            d2 = Lx * Lx + Ly * Ly + Lz * Lz + f32(1e-6)
-            inv_d = 1.0 / np.sqrt(d2)
+            Lx = xn * z
+            np.subtract(f32(Lp[0]), Lx, out=Lx)
+            Ly = yn * z
+            np.subtract(f32(Lp[1]), Ly, out=Ly)
+            Lz = np.subtract(f32(Lp[2]), z)
+            d2 = Lx * Lx
+            d2 += Ly * Ly
+            d2 += Lz * Lz
+            d2 += f32(1e-6)
+            inv_d = np.sqrt(d2)
+            np.divide(f32(1.0), inv_d, out=inv_d)
             Lx *= inv_d
             Ly *= inv_d
             Lz *= inv_d
-            s = (Lx * f32(-sd[0]) + Ly * f32(-sd[1]) + Lz * f32(-sd[2]) - f32(co)) * f32(1.0 / (ci - co))
-            np.clip(s, 0.0, 1.0, out=s)
-            E = s * s * (f32(3.0) - f32(2.0) * s)
-            q = np.divide(f32(light.reference_mm ** 2), d2, out=d2)
+            # spot: smoothstep of the cosine to the spot axis between the outer and the inner cone
+            sc = f32(1.0 / (ci - co))
+            E = Lx * f32(-sd[0] * sc)
+            E += Ly * f32(-sd[1] * sc)
+            E += Lz * f32(-sd[2] * sc)
+            E -= f32(co * sc)
+            np.clip(E, 0.0, 1.0, out=E)
+            np.multiply(E, E, out=inv_d)
+            E *= f32(-2.0)
+            E += f32(3.0)
+            E *= inv_d
+            q = np.divide(f32(light.reference_mm ** 2), d2, out=d2)  # inverse square, 1 at reference_mm, capped at 4
             np.minimum(q, f32(4.0), out=q)
+            q *= f32(light.intensity)
             E *= q
-            E *= f32(light.intensity)
             if shadow is not None:
                 E *= shadow[px_]
-            ndl = Nx * Lx + Ny * Ly + Nz * Lz
+            ndl = Nx * Lx
+            ndl += Ny * Ly
+            ndl += Nz * Lz
             np.maximum(ndl, 0.0, out=ndl)
-            Lx += V[0]
-            Ly += V[1]
-            Lz += V[2]
-            hn = np.sqrt(Lx * Lx + Ly * Ly + Lz * Lz) + f32(1e-6)
-            spec = _phong_lobe((Nx * Lx + Ny * Ly + Nz * Lz) / hn, m, spec_table)
+            spec = _blinn_phong(Nx, Ny, Nz, Lx, Ly, Lz, V, m, spec_table)
             spec *= E
             spec *= ndl > 0
             spec_all += spec
@@ -770,6 +787,7 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
             lin_all[r0:r1, c1:, ch] = bg_all[r0:r1] * tints[ch]
         if c1 > c0:
             shade_span(r0, r1, c0, c1)
+    _blend_contact_zone(lin_all, render_out["contact_mm"], z_all, hit_all, colour.margin_mm, K[0, 0])
     # Optics (before the sensor clips), then auto exposure on a centre-weighted window.
     sigma = float(colour.blur_px) * W / 640.0
     if sigma > 0.05:
@@ -793,6 +811,35 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
     if colour.chroma_subsampling:
         out = yuyv_round_trip(out)
     return out
+
+
+def _blend_contact_zone(lin, contact_mm, depth_mm, hit, margin_mm, fx):
+    """Blend the radiance ``lin`` (H, W, 3, in place) with its blur where bone and soft tissue meet.
+
+    The twin's tissue meets the bone at a sharp crease; real tissue meets it over a rounded
+    fillet ``margin_mm`` wide whose shading turns gradually. Within the contact zone
+    (``contact_mm`` < margin) the image is mixed with a Gaussian blur of sigma margin / 3 (mm, at
+    the zone's median depth, in pixels through ``fx``) by 1 - smoothstep(contact_mm / margin).
+    """
+    import cv2
+
+    near = hit & (contact_mm < margin_mm)
+    if not near.any():
+        return
+    sigma_px = margin_mm / 3.0 * fx / float(np.median(depth_mm[near]))
+    d = np.clip(contact_mm / np.float32(margin_mm), 0.0, 1.0)
+    w = np.float32(1.0) - d * d * (np.float32(3.0) - np.float32(2.0) * d)
+    w *= near
+    rows = np.flatnonzero(near.any(1))
+    cols = np.flatnonzero(near.any(0))
+    pad = int(np.ceil(3 * sigma_px)) + 1
+    r0, r1 = max(0, rows[0] - pad), min(lin.shape[0], rows[-1] + pad + 1)
+    c0, c1 = max(0, cols[0] - pad), min(lin.shape[1], cols[-1] + pad + 1)
+    box = lin[r0:r1, c0:c1]
+    blurred = cv2.GaussianBlur(box, (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE)
+    blurred -= box
+    blurred *= w[r0:r1, c0:c1, None]
+    box += blurred
 
 
 def yuyv_round_trip(rgb):
