@@ -90,6 +90,33 @@ def sim_config():
     c.scene.view_distance_power = 4.0  # "offset": camera distance density ~ d**power on distance_mm (0 uniform, 2 uniform
     #                                    over the shell's volume); 4 gives the paper's femur share of the 128 crop (~0.075)
 
+    # The colour camera's view of the wound (shading.py; drawn per capture session into shading.SessionColour).
+    c.colour = ml_collections.ConfigDict()
+    c.colour.enabled = True  # False: today's fixed-colour shader with the light on the camera (bit-identical frames)
+    c.colour.smooth_normals = True  # shade with vertex normals interpolated at the hit (False: faceted triangles)
+    c.colour.embalmed_range = (0.0, 1.0)  # tissue state drawn uniformly: 0 fresh-frozen .. 1 embalmed (desaturated, brownish grey)
+    c.colour.albedo_jitter = 0.08  # per-session relative std of each tissue's brightness (half of it per channel: hue), person to person
+    c.colour.bone_pink_range = (0.0, 0.4)  # share of the pink hue of marrow and blood in fresh bone (fading to none when embalmed)
+    c.colour.cartilage_grey_range = (0.0, 1.0)  # cartilage 0 yellow-white .. 1 grey (worn, embalmed)
+    c.colour.blood_cover_range = (0.0, 0.6)  # fraction of the bone under blood films (fixed to the bone's surface)
+    c.colour.margin_mm_range = (2.0, 6.0)  # width over which bone and soft tissue colours blend where they meet (mm)
+    c.colour.n_lights_range = (1, 2)  # world-fixed operating lights per session (inclusive)
+    c.colour.light_distance_mm_range = (800.0, 1500.0)  # operating light to the knee (mm)
+    c.colour.light_tilt_deg_range = (10.0, 45.0)  # operating light's direction from the knee, from straight up (deg)
+    c.colour.camera_light_probability = 0.3  # chance that a session also has a light beside the camera (headlight)
+    c.colour.ambient_range = (0.08, 0.2)  # room and bounce light (drapes, bone), relative to the main operating light
+    c.colour.shadow_residual_range = (0.2, 0.6)  # share of an operating light still reaching its cast shadow (light
+    #                                              heads of 0.5-0.7 m: shadow dilution)
+    c.colour.shadows = True  # cast shadows: shadow rays from the surface to each world-fixed light
+    c.colour.shadow_step_px = 2  # shadow rays on every n-th pixel in each direction, interpolated between (soft edges)
+    c.colour.exposure_target_range = (0.13, 0.22)  # auto exposure: mean linear brightness of the metered centre
+    c.colour.exposure_drift = 0.03  # per-frame relative std of the exposure gain (auto-exposure hunting)
+    c.colour.white_balance_range = 0.08  # per-session white balance error: each of R, B off by up to +-this (relative)
+    c.colour.white_balance_drift = 0.01  # per-frame relative std of R and B gains
+    c.colour.blur_px_range = (0.4, 0.9)  # optics + demosaicing: Gaussian PSF sigma at 640 px width (scaled with width)
+    c.colour.noise_dn = 2.0  # read noise std (8-bit levels), plus shot noise 0.08 sqrt(level)
+    c.colour.yuyv = True  # the D415 colour stream is YUYV 4:2:2: two horizontal neighbours share one chroma
+
     c.tracker = ml_collections.ConfigDict()
     c.tracker.fiducial_noise_mm = 0.1  # marker-origin RMS of the optical tracker
     c.tracker.calib_rot_err_deg = 0.5  # hand-eye calibration error (T_camMarker_cam)

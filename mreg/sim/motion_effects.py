@@ -48,6 +48,7 @@ import numpy as np
 
 from mreg.geometry import se3_np
 from mreg.sim.props import ROOM_PART_NAMES
+from mreg.sim.shading import render_fields
 from mreg.sim.render import GroupedRaycaster, SceneRaycaster, camera_grid, render_view
 
 
@@ -513,12 +514,14 @@ def capture_moving_frame(bench, motion, *, timestamp_s, rng, T_world_femur_track
     yn_c = camera_grid(cam.K_colour, 1, Hc)[1]
     colour_row_in_depth = lambda rows: dep_times(cam.K_depth[1, 1] * np.interp(rows, np.arange(Hc), yn_c) + cam.K_depth[1, 2])
     eye = np.eye(4)
-    colour_fields = tuple(capture.COLOUR_FIELDS) + ("geometry_id",)
+    colour_fields = tuple(render_fields(bench.colour)) + ("geometry_id",)
 
     def colour_branch():
         """The colour view, its geometry at the depth rows' times (where the point map's surface lies), the shading job, the smear."""
         cv = render_rolling(rig, grc, motion, col_times, cam.K_colour, eye, Wc, Hc, colour_fields, bands, bench.adaptive_cast)
-        jobs = [capture._colour_view_then_shade(None, cam, T_wc, int(shade_seed), bench.adaptive_cast, view=v)[1]
+        shadow_rc = rig.posed(grc, T_wf, motion)  # the scene at the frame's time casts the shadows
+        jobs = [capture._colour_view_then_shade(shadow_rc, cam, T_wc, int(shade_seed), bench.adaptive_cast,
+                                                colour=bench.colour, view=v)[1]
                 for v in [cv] + [w for w in [world_texture_view(rig, grc, motion, cv)] if w is not None]]
         cvd = {"hit": cv["hit"], "depth_mm": depth_along_rays_at(rig, grc, motion, cv, colour_row_in_depth)}
         return cv, cvd, jobs, smear_px(rig, grc, motion, cv, eye, me.colour_exposure_s)
