@@ -215,6 +215,31 @@ def test_groups_at_one_pose_render_as_the_whole_scene(bench):
         rig.T_femur_bone(-5.0)
 
 
+def test_grouped_shading_fields_are_each_members_own_in_the_scene_frame(bench):
+    from mreg.sim.render import SHADING_FIELDS
+
+    cfg, b = bench
+    spec = protocol_frames(b, cfg)[0]
+    grc = mfx.leg_rig(b).raycaster(b.knee.flexion_deg)
+    T_leg = _translation([30.0, -20.0, 10.0])  # the leg moved away from the world-fixed parts' rest pose
+    posed = grc.posed_groups([T_leg, np.eye(4)])
+    world_only = grc.members[1].posed(np.eye(4))
+    assert posed._T_member_scene[1] is not None  # the world parts' maps go through the move into the scene frame
+    cam, fields = b.cam, ("label", "material", "normal_cam") + SHADING_FIELDS
+    for T_wc in (spec["T_world_cam"], spec["T_world_cam"] @ _translation([0.0, 80.0, 0.0])):
+        two = render_view(posed, cam.K_colour, T_wc, cam.colour.width, cam.colour.height, fields=fields)
+        one = render_view(world_only, cam.K_colour, T_wc, cam.colour.width, cam.colour.height, fields=fields)
+        same = one["hit"] & two["hit"] & (np.abs(one["depth_mm"] - two["depth_mm"]) < 1e-3)
+        assert same.sum() > 1000  # world-fixed pixels the leg does not hide
+        np.testing.assert_allclose(two["normal_smooth_cam"][same], one["normal_smooth_cam"][same], atol=1e-4)
+        np.testing.assert_allclose(two["contact_mm"][same], one["contact_mm"][same], atol=1e-3)
+        np.testing.assert_array_equal(two["contact_material"][same], one["contact_material"][same])
+        # the scene frame is the leg's (the first member's): the world parts' maps are the moved ones checked above
+        n = two["normal_smooth_cam"][two["hit"]]
+        np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-4)
+        assert (np.einsum("ij,ij->i", n, two["normal_cam"][two["hit"]]) > 0).all()
+
+
 def test_hand_held_with_every_new_effect_off_is_todays_twin():
     import json
 

@@ -300,6 +300,25 @@ class GroupedRaycaster(SceneRaycaster):
         self._T_member_scene = [None if np.array_equal(m.T_world_scene, self.T_world_scene) else
                                 m.T_scene_world @ self.T_world_scene for m in members]
         self._tables = None
+        self._shading_rows = None
+
+    def shading_table(self):
+        """``SceneRaycaster.shading_table`` of every member's triangles, their affine maps moved into the scene frame."""
+        if self._shading_rows is None:
+            rows = []
+            for m, T in zip(self.members, self._T_member_scene):
+                tab = m.shading_table()[:-1]
+                if T is not None:  # p_member = R p + t: n_scene = R^T (A p_member + b), contact a . p_member + c
+                    R, t = np.asarray(T[:3, :3], np.float64), np.asarray(T[:3, 3], np.float64)
+                    A = tab[:, :9].astype(np.float64).reshape(-1, 3, 3)
+                    b, a = tab[:, 9:12].astype(np.float64), tab[:, 12:15].astype(np.float64)
+                    A_scene = np.einsum("ji,fjk,kl->fil", R, A, R)
+                    b_scene = (np.einsum("fij,j->fi", A, t) + b) @ R
+                    tab = np.concatenate([A_scene.reshape(-1, 9), b_scene, a @ R, (tab[:, 15] + a @ t)[:, None],
+                                          tab[:, 16:17]], axis=1).astype(np.float32)
+                rows.append(tab)
+            self._shading_rows = np.concatenate(rows + [self.members[0].shading_table()[-1:]])
+        return self._shading_rows
 
     def _pose_tables(self):
         """(normals (T + 1, 3) float32, plane offsets (T + 1,)) of every member's triangles in the scene frame."""
