@@ -265,6 +265,14 @@ def _depth_array(depth_mm, cam=None):
     return d.astype(np.float32, copy=False)
 
 
+def _image_like(a, shape, name):
+    """A float32 copy of ``a``, which must have shape ``shape``."""
+    a = np.asarray(a, np.float32)
+    if a.shape != tuple(shape):
+        raise CameraError(f"{name} must have shape {tuple(shape)}; got {a.shape}")
+    return a.copy()
+
+
 def _image3(a, shape, name):
     a = np.asarray(a)
     if a.shape != tuple(shape) + (3,):
@@ -367,14 +375,15 @@ def correlated_normal(rng, shape, sigma_px):
     return n * np.float32(1.0 / np.sum(k * k))
 
 
-def apply_depth_noise(depth_mm, cam, rng, cfg=None, time_s=0.0):
+def apply_depth_noise(depth_mm, cam, rng, cfg=None, time_s=0.0, bias_mm=None):
     """Noisy depth (H, W) float32 mm from exact depth; 0 (no depth) stays 0.
 
     In the disparity domain of the depth imager, d = fx*B/z:
     d' = d + d_bias + subpixel_rms_px * n, with n unit-variance Gaussian-correlated noise and
     d_bias the per-device bias field (bias_rms_mm at bias_ref_depth_mm, hence ~z^2 in depth);
     z' = fx*B/d', then quantised to ``cam.depth_unit_mm`` (if ``quantise``).
-    ``enabled=False`` returns the depth unchanged.
+    ``bias_mm`` (H, W): the bias field at bias_ref_depth_mm to use instead of ``bias_field_mm``
+    (a drawn unit's, d415_device.bias_field_mm). ``enabled=False`` returns the depth unchanged.
     """
     c = resolve_noise_config(cfg)
     z = _depth_array(depth_mm, cam)
@@ -387,9 +396,9 @@ def apply_depth_noise(depth_mm, cam, rng, cfg=None, time_s=0.0):
     d = np.divide(fb, z, out=np.zeros_like(z), where=has)
     H, W = z.shape
     zr = np.float32(c.bias_ref_depth_mm)
-    if c.bias_rms_mm or c.bias_drift_rms_mm:
+    if bias_mm is not None or c.bias_rms_mm or c.bias_drift_rms_mm:
         # dz = -z^2/(fB) dd: a disparity offset fB*b/zr^2 gives a depth bias b*(z/zr)^2
-        bias_d = bias_field_mm(H, W, c, time_s)
+        bias_d = bias_field_mm(H, W, c, time_s) if bias_mm is None else _image_like(bias_mm, z.shape, "bias_mm")
         bias_d *= fb / (zr * zr)
         d -= bias_d
     if c.subpixel_rms_px:
@@ -672,15 +681,19 @@ def random_pixels(rng, shape, rate):
 # --------------------------------------------------------------------------- capture
 
 
-def capture_depth(render_depth, normals, material, cam, visible_fn, rng, cfg=None, light_pos_cam=None, time_s=0.0):
+def capture_depth(render_depth, normals, material, cam, visible_fn, rng, cfg=None, light_pos_cam=None, time_s=0.0,
+                  unit=None):
     """Simulated D415 depth frame from a rendered exact z-depth.
 
     ``render_depth`` (H, W) mm z-depth in the depth frame (0 = no hit), ``normals`` (H, W, 3)
     depth-frame normals (any orientation), ``material`` (H, W) int ids (or None) mapped through
     ``cfg.material_specularity``, ``visible_fn(origin_cam, points_cam) -> bool`` for the stereo
     occlusion test (None: skip), ``rng`` np.random.Generator, ``light_pos_cam`` (3,) mm of the
-    surgical light (None: no specular spots). Returns (depth_mm (H, W) float32, 0 where invalid;
-    valid (H, W) bool). ``cfg.enabled=False``: exact depth with geometric invalidity only.
+    surgical light (None: no specular spots). ``unit``: a drawn ``d415_device.D415Unit`` (None:
+    the single unit of ``cfg``): its wet holes join the invalid masks, its under-surface bias and
+    edge fattening change the depth before the flying pixels, its bias field replaces ``cfg``'s.
+    Returns (depth_mm (H, W) float32, 0 where invalid; valid (H, W) bool).
+    ``cfg.enabled=False``: exact depth with geometric invalidity only (the unit is ignored).
     """
     c = resolve_noise_config(cfg)
     z = _depth_array(render_depth, cam)
@@ -691,7 +704,18 @@ def capture_depth(render_depth, normals, material, cam, visible_fn, rng, cfg=Non
     invalid = np.zeros(z.shape, bool)
     for m in masks.values():
         invalid |= m
-    if c.enabled:
+    if c.enabled and unit is not None:
+        from mreg.sim import d415_device
+
+        if spec is not None and normals is not None:
+            invalid |= d415_device.wet_holes(z, normals, spec, unit, cam, rng, light_pos_cam)
+        z_unit = d415_device.subsurface_depth(z, material, unit, cam.depth)
+        z_unit, _ = d415_device.fatten_edges(z_unit, unit.edge_fattening_px, c.edge_jump_mm, c.edge_jump_rel)
+        z_meas, edge_drop = flying_pixels(z_unit, rng, c)
+        invalid |= edge_drop
+        z_meas = apply_depth_noise(z_meas, cam, rng, c, time_s=time_s,
+                                   bias_mm=d415_device.bias_field_mm(unit, cam.depth, time_s))
+    elif c.enabled:
         z_meas, edge_drop = flying_pixels(z, rng, c)
         invalid |= edge_drop
         z_meas = apply_depth_noise(z_meas, cam, rng, c, time_s=time_s)

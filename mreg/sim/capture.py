@@ -21,7 +21,7 @@ import numpy as np
 
 from mreg.geometry.camera import deproject_depth
 from mreg.io.frames import LABELS
-from mreg.sim import anatomy, camera as d415cam, scene as scenelib, tracker as trk
+from mreg.sim import anatomy, camera as d415cam, d415_device, scene as scenelib, tracker as trk
 from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
 from mreg.sim.shading import shade_rgb
@@ -53,6 +53,7 @@ class Bench:
     align: str  # "resample" | "rs_align"
     adaptive_cast: bool = True  # render.render_view(adaptive=...): fill pixels between samples on one triangle
     colour_worker: str = "thread"  # "thread" | "process": where the colour camera is rendered and shaded
+    device: object = None  # d415_device.D415Unit of this session (None: noise_cfg's single unit, no device effects)
 
 
 def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
@@ -94,7 +95,8 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  camera_marker=trk.default_camera_marker(), femur_marker=trk.default_femur_marker(),
                  align=str(cfg.camera.get("align", "resample")),
                  adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")),
-                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")))
+                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")),
+                 device=d415_device.draw_unit(cfg.camera.device, seed, session, noise_cfg, scenelib.MATERIALS))
 
 
 def _colour_worker_mode(mode):
@@ -296,6 +298,7 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
     T_world_depth = T_world_cam @ cam.T_colour_depth
     dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
                      adaptive=bench.adaptive_cast, nthreads=nthreads)
+    _add_reported_colour_view(bench, dv, rc, T_world_depth, nthreads=nthreads)
     if occlusion_thread:
         job = _worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
     else:
@@ -314,15 +317,39 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
 def _measure_depth(bench, dv, rng, timestamp_s):
     """The D415 model on the depth imager's view (noise and invalid pixels but the stereo occlusion)."""
     return d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], bench.cam, None, rng, bench.noise_cfg,
-                                 light_pos_cam=LIGHT_POS_DEPTH_MM, time_s=float(timestamp_s))
+                                 light_pos_cam=LIGHT_POS_DEPTH_MM, time_s=float(timestamp_s), unit=bench.device)
+
+
+def _reported_cam(bench):
+    """The camera with the bench unit's reported depth-to-colour extrinsics, or None (no error, or noise off)."""
+    if bench.noise_cfg.enabled and d415_device.has_extrinsic_error(bench.device):
+        return d415_device.reported_cam(bench.cam, bench.device)
+    return None
+
+
+def _add_reported_colour_view(bench, dv, rc, T_world_depth, nthreads=0):
+    """With an extrinsic error and "resample" alignment: dv["colour_view_reported"], the view of the colour
+    camera where the unit's reported extrinsics put it (T_world_depth @ T_depth_colour reported), whose
+    rays the alignment fills with depth."""
+    cam_rep = _reported_cam(bench)
+    if cam_rep is None or bench.align != "resample":
+        return
+    dv["colour_view_reported"] = render_view(rc, cam_rep.K_colour, T_world_depth @ cam_rep.T_depth_colour,
+                                             cam_rep.colour.width, cam_rep.colour.height, fields=(),
+                                             adaptive=bench.adaptive_cast, nthreads=nthreads)
 
 
 def _colour_point_map(bench, cv, dv, depth_meas, valid_d):
-    cam = bench.cam
+    """(xyz (H, W, 3) colour frame, valid) of the depth aligned to colour, with the unit's reported extrinsics.
+
+    The rgb and label stay the true colour camera's (``cv``); the depth lands where the reported
+    extrinsics put it, so colour and depth edges are offset by the calibration error.
+    """
+    cam = _reported_cam(bench) or bench.cam
     if bench.align == "rs_align":
         aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
         return d415cam.colour_point_map(aligned, cam), valid
-    return _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
+    return _resample_to_colour(dv.get("colour_view_reported", cv), dv["depth_mm"], depth_meas, valid_d, cam)
 
 
 def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, raycaster=None,
@@ -415,6 +442,7 @@ def capture_burst(bench, T_world_cam, T_world_femur, n_frames, *, timestamp_s=0.
     try:
         dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
                          adaptive=bench.adaptive_cast)
+        _add_reported_colour_view(bench, dv, rc, T_world_depth)
         occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam)
         cv, shade_job = jobs[0].result()
     finally:  # never leave a worker running past this call
