@@ -281,3 +281,30 @@ def test_population_off_is_the_bench_without_a_unit_and_the_unit_changes_depth_o
     dz = (c["xyz"][..., 2] - a["xyz"][..., 2])[both]
     assert 0.3 < np.median(np.abs(dz)) < 5.0  # mm: bias, subsurface, extrinsics (edges move by far more)
     np.testing.assert_array_equal(_frame(on)["xyz"], c["xyz"])  # the same session repeats
+
+
+def test_moved_view_matches_a_render_of_the_moved_camera():
+    import cv2
+
+    from mreg.sim.anatomy import parametric_femur
+
+    from mreg.sim.render import look_at
+
+    femur = parametric_femur()
+    rc = SceneRaycaster([SceneMesh(femur, LABELS["femur"], "bone")])
+    unit = _null_unit(extrinsic_rotvec_err_rad=tuple(np.radians([0.2, -0.15, 0.1])), extrinsic_trans_err_mm=(0.6, -0.5, 0.3))
+    rep = D.reported_cam(CAM, unit)
+    T_view_moved = CAM.T_colour_depth @ rep.T_depth_colour
+    lo, hi = femur.vertices.min(0), femur.vertices.max(0)
+    target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.15 * (hi[2] - lo[2])])  # distal femur
+    T_world_cam = look_at(target + [0.0, -400.0, 60.0], target, [0.0, 0.0, 1.0])
+    view = render_view(rc, CAM.K_colour, T_world_cam, CAM.colour.width, CAM.colour.height, fields=())
+    exact = render_view(rc, CAM.K_colour, T_world_cam @ T_view_moved, CAM.colour.width, CAM.colour.height, fields=())
+    moved = D.moved_view(view, CAM.K_colour, T_view_moved)
+    assert exact["hit"].sum() > 5000
+    inner = cv2.erode(exact["hit"].astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    assert np.all(moved["hit"][inner])
+    err = np.abs(moved["depth_mm"] - exact["depth_mm"])[inner]
+    # bilinear reads of a faceted mesh: ~0.01 mm; a self-occlusion edge inside the silhouette may pick the other surface
+    assert np.percentile(err, 99) < 0.15 and np.median(err) < 0.01, np.percentile(err, [50, 99, 100])
+    assert np.mean(moved["hit"] != exact["hit"]) < 0.01

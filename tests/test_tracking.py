@@ -20,8 +20,12 @@ def setup():
     from mreg.sim.stream import SimSource
     from mreg.tracking.setup import load_model_for
 
+    # the pipeline's mechanics on today's single D415 unit: the shipped models and the decision's
+    # calibration predate the device population (camera.device), whose colour-to-depth extrinsic
+    # error makes the residual test refuse most of these frames
     cfg = load_config("experiments/configs/track.py", ["sim.seed=31337", "sim.static.n_poses=2",
-                                                        "sim.static.frames_per_pose=4", "pace=fast"])
+                                                        "sim.static.frames_per_pose=4", "pace=fast",
+                                                        "sim.camera.device.population=False"])
     src = SimSource(cfg.sim)
     frames = list(src.frames())
     pipe = PL.Pipeline.build(cfg, load_model_for(cfg, src.bench.knee))

@@ -298,7 +298,6 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
     T_world_depth = T_world_cam @ cam.T_colour_depth
     dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
                      adaptive=bench.adaptive_cast, nthreads=nthreads)
-    _add_reported_colour_view(bench, dv, rc, T_world_depth, nthreads=nthreads)
     if occlusion_thread:
         job = _worker().submit(occlusion_mask, rc, T_world_depth, dv["depth_mm"], cam, nthreads=nthreads)
     else:
@@ -327,29 +326,22 @@ def _reported_cam(bench):
     return None
 
 
-def _add_reported_colour_view(bench, dv, rc, T_world_depth, nthreads=0):
-    """With an extrinsic error and "resample" alignment: dv["colour_view_reported"], the view of the colour
-    camera where the unit's reported extrinsics put it (T_world_depth @ T_depth_colour reported), whose
-    rays the alignment fills with depth."""
-    cam_rep = _reported_cam(bench)
-    if cam_rep is None or bench.align != "resample":
-        return
-    dv["colour_view_reported"] = render_view(rc, cam_rep.K_colour, T_world_depth @ cam_rep.T_depth_colour,
-                                             cam_rep.colour.width, cam_rep.colour.height, fields=(),
-                                             adaptive=bench.adaptive_cast, nthreads=nthreads)
-
-
 def _colour_point_map(bench, cv, dv, depth_meas, valid_d):
     """(xyz (H, W, 3) colour frame, valid) of the depth aligned to colour, with the unit's reported extrinsics.
 
     The rgb and label stay the true colour camera's (``cv``); the depth lands where the reported
-    extrinsics put it, so colour and depth edges are offset by the calibration error.
+    extrinsics put it (the "resample" alignment fills the rays of the colour camera where the
+    reported extrinsics place it, ``d415_device.moved_view`` of ``cv``), so colour and depth edges
+    are offset by the calibration error.
     """
-    cam = _reported_cam(bench) or bench.cam
+    cam_rep = _reported_cam(bench)
+    cam = cam_rep or bench.cam
     if bench.align == "rs_align":
         aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
         return d415cam.colour_point_map(aligned, cam), valid
-    return _resample_to_colour(dv.get("colour_view_reported", cv), dv["depth_mm"], depth_meas, valid_d, cam)
+    if cam_rep is not None:  # T_colour_reportedColour = T_colour_depth @ T_depth_reportedColour
+        cv = d415_device.moved_view(cv, cam.K_colour, bench.cam.T_colour_depth @ cam_rep.T_depth_colour)
+    return _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
 
 
 def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, raycaster=None,
@@ -442,7 +434,6 @@ def capture_burst(bench, T_world_cam, T_world_femur, n_frames, *, timestamp_s=0.
     try:
         dv = render_view(rc, cam.K_depth, T_world_depth, cam.depth.width, cam.depth.height, fields=DEPTH_FIELDS,
                          adaptive=bench.adaptive_cast)
-        _add_reported_colour_view(bench, dv, rc, T_world_depth)
         occluded = occlusion_mask(rc, T_world_depth, dv["depth_mm"], cam)
         cv, shade_job = jobs[0].result()
     finally:  # never leave a worker running past this call

@@ -284,35 +284,42 @@ def wet_holes(depth_mm, normals_cam, specularity, unit, cam, rng, light_pos_cam=
     rows, cols = unit.wet_patch_grid
     g = rng.standard_normal((rows + 2, cols + 2)).astype(np.float32)
     out = np.zeros(z.shape, bool)
+    spec = np.asarray(specularity, np.float32)
     if unit.wetness <= 0:
         return out
-    patch = cv2.resize(g, (W, H), interpolation=cv2.INTER_CUBIC)
-    sig = f32(unit.wet_patch_sigma)
-    spec = np.asarray(specularity, np.float32)
-    # a pixel can pass only where wetness * spec * exp(sigma g - sigma^2/2) > threshold
-    gain = spec * f32(unit.wetness) * np.exp(sig * patch - sig * sig / 2)
-    vs, us = np.nonzero((z > 0) & (gain > f32(unit.wet_threshold)))
-    if vs.size == 0:
+    cand = np.flatnonzero((z > 0) & (spec * f32(unit.wetness) * f32(np.exp(unit.wet_patch_sigma * np.abs(g).max()))
+                                     > f32(unit.wet_threshold)))
+    if cand.size == 0:
         return out
+    patch = cv2.resize(g, (W, H), interpolation=cv2.INTER_CUBIC).ravel()[cand]
+    sig = f32(unit.wet_patch_sigma)
+    gain = spec.ravel()[cand] * f32(unit.wetness) * np.exp(sig * patch - sig * sig / 2)
+    keep = gain > f32(unit.wet_threshold)  # the lobe is <= 1
+    cand, gain = cand[keep], gain[keep]
+    if cand.size == 0:
+        return out
+    vs, us = np.divmod(cand, W)
     K = cam.K_depth
-    zz = z[vs, us]
+    zz = z.ravel()[cand]
     px = ((us - K[0, 2]) / K[0, 0]).astype(f32) * zz
     py = ((vs - K[1, 2]) / K[1, 1]).astype(f32) * zz
-    n = np.asarray(normals_cam, np.float32)[vs, us]
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), f32(1e-12))
-    p = np.stack([px, py, zz], 1)
-    eye = np.array([cam.baseline_mm / 2, 0.0, 0.0], np.float32)
-    view = eye - p
-    view /= np.linalg.norm(view, axis=1, keepdims=True)
-    best = np.zeros(vs.size, np.float32)
-    sources = [eye] + ([np.asarray(light_pos_cam, np.float32)] if light_pos_cam is not None else [])
-    for src in sources:
-        h = (src - p)
-        h /= np.linalg.norm(h, axis=1, keepdims=True)
-        h += view
-        h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), f32(1e-12))
-        np.maximum(best, np.abs(np.sum(n * h, 1)), out=best)
-    out[vs, us] = gain[vs, us] * best ** f32(unit.wet_shininess) > f32(unit.wet_threshold)
+    n = np.asarray(normals_cam, np.float32).reshape(-1, 3)[cand]
+    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+    nn = f32(1.0) / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), f32(1e-12))
+    ex = f32(cam.baseline_mm / 2)  # the projector, between the imagers; also where the view is taken from
+    vx, vy, vz = ex - px, -py, -zz
+    vn = f32(1.0) / np.sqrt(vx * vx + vy * vy + vz * vz)
+    vx, vy, vz = vx * vn, vy * vn, vz * vn
+    best = np.zeros(cand.size, np.float32)
+    sources = [(ex, 0.0, 0.0)] + ([tuple(np.asarray(light_pos_cam, np.float64))] if light_pos_cam is not None else [])
+    for sx, sy, sz in sources:
+        lx, ly, lz = f32(sx) - px, f32(sy) - py, f32(sz) - zz
+        ln = f32(1.0) / np.maximum(np.sqrt(lx * lx + ly * ly + lz * lz), f32(1e-12))
+        hx, hy, hz = lx * ln + vx, ly * ln + vy, lz * ln + vz
+        hn = f32(1.0) / np.maximum(np.sqrt(hx * hx + hy * hy + hz * hz), f32(1e-12))
+        np.maximum(best, np.abs(nx * hx + ny * hy + nz * hz) * hn, out=best)
+    best *= nn
+    out.ravel()[cand] = gain * best ** f32(unit.wet_shininess) > f32(unit.wet_threshold)
     return out
 
 
@@ -326,6 +333,55 @@ def reported_cam(cam, unit):
     t = np.asarray(cam.colour_translation_mm, np.float64) + np.asarray(unit.extrinsic_trans_err_mm)
     return dataclasses.replace(cam, colour_translation_mm=tuple(float(x) for x in t),
                                colour_rotvec_rad=tuple(float(x) for x in rotvec.ravel()))
+
+
+def moved_view(view, K, T_view_moved, iterations=2, edge_tol_mm=2.0):
+    """(depth_mm, hit) of a camera moved slightly from ``view``'s (same K), from the view's own depth.
+
+    ``view``: a render_view dict (``depth_mm``, ``hit``) of a pinhole camera with intrinsics K;
+    ``T_view_moved`` (4, 4) maps the moved camera's coordinates into the view's (a fraction of a
+    degree and a few mm). Each moved pixel's ray X = s R r + t meets the surface where its z in
+    the view equals the view's depth at X's projection: s is found by fixed-point iteration from
+    the pixel's own depth (parallax of a few mm moves the projection by ~1e-3 px per mm of s, so
+    it converges in one or two steps; it starts from the nearest depth around the pixel, so it
+    finds the nearer of two surfaces on one ray), reading the depth bilinearly where that agrees with the
+    nearest pixel to ``edge_tol_mm`` and the nearest pixel across depth edges. Returns a dict
+    with depth_mm (H, W) float32 (0 where nothing is hit) and hit (H, W) bool.
+    """
+    f32 = np.float32
+    z = np.asarray(view["depth_mm"], np.float32)
+    hit = np.asarray(view["hit"], bool)
+    H, W = z.shape
+    K = np.asarray(K, np.float64)
+    T = np.asarray(T_view_moved, np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    xn = ((np.arange(W) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
+    yn = ((np.arange(H) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
+    a = [f32(R[i, 0]) * xn + f32(R[i, 1]) * yn + f32(R[i, 2]) for i in range(3)]
+    fx, fy, cx, cy = (f32(K[0, 0]), f32(K[1, 1]), f32(K[0, 2]), f32(K[1, 2]))
+    if not hit.any():
+        return dict(depth_mm=np.zeros_like(z), hit=np.zeros_like(hit))
+    # start from the nearest depth within the largest pixel shift, so that where the ray meets two
+    # surfaces the iteration finds the nearer one (the one the moved camera sees)
+    angle = np.linalg.norm(cv2.Rodrigues(R)[0])
+    shift_px = max(K[0, 0], K[1, 1]) * (angle + np.linalg.norm(t) / max(float(z[hit].min()), 1.0))
+    r = int(np.ceil(shift_px)) + 1
+    near = cv2.erode(np.where(hit, z, f32(np.inf)), np.ones((2 * r + 1, 2 * r + 1), np.uint8),
+                     borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    s = np.where(np.isfinite(near), near, f32(z[hit].max())).astype(np.float32)
+    for _ in range(int(iterations)):
+        X = s * a[0] + f32(t[0])
+        Y = s * a[1] + f32(t[1])
+        Z = s * a[2] + f32(t[2])
+        Z = np.where(Z > 1e-6, Z, f32(1e-6))
+        mx = X / Z * fx + cx
+        my = Y / Z * fy + cy
+        z_lin = cv2.remap(z, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        z_near = cv2.remap(z, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        z_t = np.where(np.abs(z_lin - z_near) < f32(edge_tol_mm), z_lin, z_near)
+        s = np.where(z_t > 0, (z_t - f32(t[2])) / a[2], s)
+    moved_hit = (z_near > 0) & (z_t > 0) & (s > 0)  # the view's depth is 0 exactly where it hits nothing
+    return dict(depth_mm=np.where(moved_hit, s, f32(0.0)).astype(np.float32), hit=moved_hit)
 
 
 def has_extrinsic_error(unit):
