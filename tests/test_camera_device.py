@@ -308,3 +308,10 @@ def test_moved_view_matches_a_render_of_the_moved_camera():
     # bilinear reads of a faceted mesh: ~0.01 mm; a self-occlusion edge inside the silhouette may pick the other surface
     assert np.percentile(err, 99) < 0.15 and np.median(err) < 0.01, np.percentile(err, [50, 99, 100])
     assert np.mean(moved["hit"] != exact["hit"]) < 0.01
+
+
+def test_bad_wet_lobe_is_refused():
+    dev = sim_config().camera.device
+    dev.wet_threshold = 0.0
+    with pytest.raises(D.DeviceError, match="wet_threshold"):
+        _units(dev, 0, [0])

@@ -127,6 +127,8 @@ def draw_unit(device_cfg, seed, session, noise_cfg, materials):
     units = int(c.units)
     if units < 0:
         raise DeviceError(f"camera.device.units must be >= 0 (0: a new unit per session); got {units}")
+    if float(c.wet_threshold) <= 0 or float(c.wet_shininess) <= 0:
+        raise DeviceError("camera.device.wet_threshold and wet_shininess must be > 0")
     rng = np.random.default_rng([int(seed), int(session), DEVICE_STREAM])
     if units:
         index = int(rng.integers(units))
@@ -153,8 +155,6 @@ def draw_unit(device_cfg, seed, session, noise_cfg, materials):
     dt = _uniform(rng, trans) * _random_direction(rng)
     if units:  # the wound's wetness belongs to the session, not to the revisited unit
         wetness = _uniform(np.random.default_rng([int(seed), int(session), DEVICE_STREAM, 2]), wet)
-    if float(c.wet_threshold) <= 0 or float(c.wet_shininess) <= 0:
-        raise DeviceError("camera.device.wet_threshold and wet_shininess must be > 0")
     return D415Unit(unit_id=bias_seed, bias_seed=bias_seed, bias_ref_depth_mm=float(noise_cfg.bias_ref_depth_mm),
                     bias_grid=tuple(int(x) for x in noise_cfg.bias_grid), subsurface_mm=tuple(scale * s for s in table),
                     wetness=wetness, wet_shininess=float(c.wet_shininess), wet_threshold=float(c.wet_threshold),
