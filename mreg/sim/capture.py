@@ -24,7 +24,7 @@ import numpy as np
 
 from mreg.geometry.camera import deproject_depth
 from mreg.io.frames import LABELS
-from mreg.sim import anatomy, camera as d415cam, motion_effects, scene as scenelib, tracker as trk
+from mreg.sim import anatomy, camera as d415cam, d415_device, motion_effects, scene as scenelib, tracker as trk
 from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.femur_shape import session_knee
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
@@ -60,6 +60,7 @@ class Bench:
     motion_effects: object = None  # motion_effects.MotionEffects (cfg.camera.motion), for frames of a FrameMotion
     knee_at: object = None  # knee_at(flexion_deg=...) -> anatomy.Knee of this bench's bones at another flexion
     colour: object = None  # shading.SessionColour (c.colour); None: today's fixed-colour shader
+    device: object = None  # d415_device.D415Unit of this session (None: noise_cfg's single unit, no device effects)
 
 
 def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
@@ -101,7 +102,8 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")),
                  motion_effects=motion_effects.motion_effects_config(cfg.camera.motion, seed, session),
                  knee_at=functools.partial(session_knee, cfg, session, seed=seed),
-                 colour=draw_session_colour(cfg.colour, seed, session, fr.distal_centre, axes.up))
+                 colour=draw_session_colour(cfg.colour, seed, session, fr.distal_centre, axes.up),
+                 device=d415_device.draw_unit(cfg.camera.device, seed, session, noise_cfg, scenelib.MATERIALS))
 
 
 def _colour_worker_mode(mode):
@@ -335,14 +337,31 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
 def _measure_depth(bench, dv, rng, timestamp_s):
     """The D415 model on the depth imager's view (noise and invalid pixels but the stereo occlusion)."""
     return d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], bench.cam, None, rng, bench.noise_cfg,
-                                 light_pos_cam=LIGHT_POS_DEPTH_MM, time_s=float(timestamp_s))
+                                 light_pos_cam=LIGHT_POS_DEPTH_MM, time_s=float(timestamp_s), unit=bench.device)
+
+
+def _reported_cam(bench):
+    """The camera with the bench unit's reported depth-to-colour extrinsics, or None (no error, or noise off)."""
+    if bench.noise_cfg.enabled and d415_device.has_extrinsic_error(bench.device):
+        return d415_device.reported_cam(bench.cam, bench.device)
+    return None
 
 
 def _colour_point_map(bench, cv, dv, depth_meas, valid_d):
-    cam = bench.cam
+    """(xyz (H, W, 3) colour frame, valid) of the depth aligned to colour, with the unit's reported extrinsics.
+
+    The rgb and label stay the true colour camera's (``cv``); the depth lands where the reported
+    extrinsics put it (the "resample" alignment fills the rays of the colour camera where the
+    reported extrinsics place it, ``d415_device.moved_view`` of ``cv``), so colour and depth edges
+    are offset by the calibration error.
+    """
+    cam_rep = _reported_cam(bench)
+    cam = cam_rep or bench.cam
     if bench.align == "rs_align":
         aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
         return d415cam.colour_point_map(aligned, cam), valid
+    if cam_rep is not None:  # T_colour_reportedColour = T_colour_depth @ T_depth_reportedColour
+        cv = d415_device.moved_view(cv, cam.K_colour, bench.cam.T_colour_depth @ cam_rep.T_depth_colour)
     return _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)
 
 
