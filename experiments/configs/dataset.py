@@ -26,7 +26,7 @@ def get_config():
 
     c.labelling = ml_collections.ConfigDict()
     c.labelling.icp = True
-    c.labelling.label_distance_mm = 5.0  # reach of the probe surface (nearest probe point)
+    c.labelling.label_distance_mm = 8.0  # reach of the probe surface (nearest probe point): the bias at 1 m included
     c.labelling.surface_k = 6  # probe points (the nearest within that reach) whose tangent planes make the surface at a pixel
     c.labelling.surface_sigma_mm = 1.5  # their Gaussian weights' width
     c.labelling.average_frames = 8  # the camera held still this many frames (30 Hz); the labeller runs on their mean
@@ -38,6 +38,7 @@ def get_config():
     c.labelling.noise_mm_at_500 = 0.2  # window-averaged depth noise at 500 mm (z^2 law): widens the gate with range
     c.labelling.noise_k = 1.0  # gate = max(outside_mm, noise_k * noise(z))
     c.labelling.detrend = True  # remove a robust image-plane fit of the offsets (camera bias, residual tilt)
+    c.labelling.detrend_degree = 4  # > 1: then a robust polynomial of this degree over the pixels (the bias's ripples)
     c.labelling.fill_outside_mm = 2.5  # fill the mask's holes whose pixels lie within this of the surface
     c.labelling.min_component_px = 50  # drop smaller connected components
     c.labelling.prior_rot_deg = c.tracker.calib_rot_err_deg  # ICP prior: the calibration's expected error (rotation)

@@ -153,20 +153,26 @@ def _box_mean(values, weights, k):
     return num / np.maximum(den, 1e-6)
 
 
-def detrend_offsets(s, rows, cols, width, *, core_mm=1.5, tukey_mm=1.0, iterations=4):
-    """Signed offsets ``s`` (M,) minus a robust plane a + b u + c v fitted over the image.
+def detrend_offsets(s, rows, cols, width, *, core_mm=1.5, tukey_mm=1.0, iterations=4, degree=1):
+    """Signed offsets ``s`` (M,) minus a robust plane a + b u + c v fitted over the image, and
+    with ``degree`` > 1 minus a robust polynomial of that degree over the pixels too.
 
     What is left after ICP is a smooth offset between the probe surface and the point map
-    (the depth camera's low-order bias, residual tilt): a Tukey-weighted least-squares plane
-    in image coordinates, started from the pixels within ``core_mm`` of the surface, removes
-    it, so that tissue lying on the bone shows as a positive residual. Returns s unchanged
-    when fewer than 3 core pixels exist.
+    (the depth camera's bias, residual tilt): a Tukey-weighted least-squares plane in image
+    coordinates, started from the pixels within ``core_mm`` of the surface, removes its
+    low-order part, so that tissue lying on the bone shows as a positive residual. A D415's
+    bias also has ripples and rings a plane cannot follow (several mm at 1 m): a polynomial in
+    the pixels' coordinates (centred and scaled to their extent), Tukey-weighted with a width
+    halving from 4 ``tukey_mm`` to ``tukey_mm`` (graduated, so ripples of several mm are
+    followed while tissue patches stay outliers), removes that. Returns s unchanged when fewer
+    than 3 core pixels exist.
     """
     s = np.asarray(s, np.float64)
     w = (np.abs(s) < core_mm).astype(np.float64)
     if w.sum() < 3:
         return s
-    A = np.stack([np.ones_like(s), np.asarray(cols) / width, np.asarray(rows) / width], 1)
+    rows, cols = np.asarray(rows), np.asarray(cols)
+    A = np.stack([np.ones_like(s), cols / width, rows / width], 1)
     coef = np.zeros(3)
     for _ in range(iterations):
         coef = np.linalg.lstsq(A * w[:, None], s * w, rcond=None)[0]
@@ -174,7 +180,20 @@ def detrend_offsets(s, rows, cols, width, *, core_mm=1.5, tukey_mm=1.0, iteratio
         w = _tukey(r, tukey_mm)
         if w.sum() < 3:
             break
-    return s - A @ coef
+    r = s - A @ coef
+    degree = int(degree)
+    if degree <= 1:
+        return r
+    u = (cols - cols.mean()) / max(float(np.ptp(cols)), 1.0)
+    v = (rows - rows.mean()) / max(float(np.ptp(rows)), 1.0)
+    B = np.stack([u ** i * v ** j for i in range(degree + 1) for j in range(degree + 1 - i)], 1)
+    if len(r) <= 2 * B.shape[1]:
+        return r
+    level = np.zeros_like(r)
+    for it in range(iterations + 2):
+        w = _tukey(r - level, max(tukey_mm, 4.0 * tukey_mm * 0.5 ** it))
+        level = B @ np.linalg.lstsq(B * w[:, None], r * w, rcond=None)[0]
+    return r - level
 
 
 def clean_mask(mask, *, min_component_px=0, fill=None):
@@ -200,7 +219,8 @@ def clean_mask(mask, *, min_component_px=0, fill=None):
 
 def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_normals=None, outside_mm=None,
                        inside_mm=None, min_normal_cos=0.5, smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0,
-                       detrend=False, fill_outside_mm=None, min_component_px=0, surface_k=1, surface_sigma_mm=1.5,
+                       detrend=False, detrend_degree=1, fill_outside_mm=None, min_component_px=0, surface_k=1,
+                       surface_sigma_mm=1.5,
                        return_vote=False):
     """(H, W) bool: valid pixels whose point lies on the probed surface.
 
@@ -251,6 +271,7 @@ def label_from_surface(xyz, valid, surface_points, max_dist_mm, *, surface_norma
     return _gate_offsets(xyz, valid, idx[near], pts[near, 2], s_val, n_q, max_dist_mm=max_dist_mm, outside_mm=outside_mm,
                          inside_mm=inside_mm, min_normal_cos=min_normal_cos, smooth_px=smooth_px,
                          noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
+                         detrend_degree=detrend_degree,
                          fill_outside_mm=fill_outside_mm, min_component_px=min_component_px, return_vote=return_vote)
 
 
@@ -286,8 +307,8 @@ def label_from_mesh(xyz, valid, vertices, triangles, T_cam_mesh, max_dist_mm, re
 
 
 def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=None, inside_mm=None, min_normal_cos=0.5,
-                  smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0, detrend=False, fill_outside_mm=None, min_component_px=0,
-                  return_vote=False):
+                  smooth_px=5, noise_mm_at_500=0.0, noise_k=1.0, detrend=False, detrend_degree=1,
+                  fill_outside_mm=None, min_component_px=0, return_vote=False):
     """The per-pixel test of label_from_surface on candidate pixels ``cand`` (flat indices) with
     depth ``z``, signed offsets ``s_val`` and surface normals ``n_q`` (M, 3); with ``return_vote``
     also ``depth_vote`` of the offsets (detrended as the test's, not window-averaged)."""
@@ -307,7 +328,7 @@ def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=No
     k = int(smooth_px)
     s_smooth = _box_mean(s_map.reshape(H, W), w_map.reshape(H, W), k).reshape(-1)[cand]
     if detrend:
-        s_smooth = detrend_offsets(s_smooth, cand // W, cand % W, W)
+        s_smooth = detrend_offsets(s_smooth, cand // W, cand % W, W, degree=detrend_degree)
     # normals of a box-smoothed point map (noise at 640x360 makes per-pixel normals rough)
     num = cv2.boxFilter(np.where(valid[..., None], xyz, 0).astype(np.float32), -1, (5, 5), normalize=False)
     cnt = cv2.boxFilter(valid.astype(np.float32), -1, (5, 5), normalize=False)
@@ -325,7 +346,8 @@ def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=No
     mask = clean_mask(mask.reshape(H, W), min_component_px=min_component_px, fill=fill)
     if not return_vote:
         return mask
-    s_raw = detrend_offsets(s_val, cand // W, cand % W, W) if detrend else np.asarray(s_val, np.float64)
+    s_raw = (detrend_offsets(s_val, cand // W, cand % W, W, degree=detrend_degree) if detrend
+             else np.asarray(s_val, np.float64))
     vote = np.zeros(H * W, np.float32)
     vote[cand] = depth_vote(s_raw, gate, inside_mm)
     return mask, vote.reshape(H, W)
@@ -468,7 +490,8 @@ def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
 
 def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distance_mm=3.0, outside_mm=0.5,
                inside_mm=3.0, min_normal_cos=0.7, max_dist_mm=(5.0, 3.0, 1.5), min_fitness=0.1, smooth_px=7,
-               noise_mm_at_500=0.45, noise_k=1.0, detrend=True, fill_outside_mm=2.5, min_component_px=50,
+               noise_mm_at_500=0.45, noise_k=1.0, detrend=True, detrend_degree=1, fill_outside_mm=2.5,
+               min_component_px=50,
                prior_rot_deg=0.5, prior_trans_mm=1.0, icp_noise_mm=4.0, icp_min_normal_cos=0.9, icp_behind_mm=1.5,
                colour_refine=False, colour_band_px=3, colour_prior_per_px=4.0, colour_edge_weight=10.0,
                colour_edge_beta=4.0, colour_depth_weight=0.0, surface_k=1, surface_sigma_mm=1.5):
@@ -501,6 +524,7 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
     mask, vote = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=surface_normals(P_aligned),
                                     outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
                                     smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
+                                    detrend_degree=detrend_degree,
                                     fill_outside_mm=fill_outside_mm, min_component_px=min_component_px,
                                     surface_k=surface_k, surface_sigma_mm=surface_sigma_mm, return_vote=True)
     if colour_refine and mask.any():
@@ -544,7 +568,7 @@ def averaged_frame(frames, min_fraction=0.5):
 
 
 GATE_KEYS = ("outside_mm", "inside_mm", "min_normal_cos", "smooth_px", "noise_mm_at_500", "noise_k", "detrend",
-             "fill_outside_mm", "min_component_px")  # the per-pixel test's keywords (label_from_surface / label_from_mesh)
+             "detrend_degree", "fill_outside_mm", "min_component_px")  # the per-pixel test's keywords (label_from_surface / label_from_mesh)
 COLOUR_KEYS = ("colour_refine", "colour_band_px", "colour_prior_per_px", "colour_edge_weight",
                "colour_edge_beta", "colour_depth_weight")  # the colour refinement's keywords (refine_with_colour without the prefix)
 LABEL_KEYS = ("icp", "label_distance_mm", "surface_k", "surface_sigma_mm", *GATE_KEYS, "prior_rot_deg",

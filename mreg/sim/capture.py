@@ -91,7 +91,9 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     eye = target + 1500.0 * axes.up + 600.0 * distal_dir
     T_world_tracker = trk.look_at_tracker(target, eye, axes.thigh_up)
     n_probe = int(tr.probe_points)
-    surf = scenelib.exposed_femur_points(knee, exposure=1.0, n=8 * n_probe, seed=seed * 1000 + session)
+    surf = scenelib.exposed_femur_points(knee, exposure=1.0, n=8 * n_probe, seed=seed * 1000 + session,
+                                         clutter=cfg.scene, clutter_key=(seed, session),
+                                         n_retractors=int(cfg.scene.n_retractors))
     P_f = trk.digitise(surf, None, n_probe, T_femurMarker_femur, rng=rng, tip_noise_mm=float(tr.probe_tip_noise_mm))
     return Bench(session=session, knee=knee, exposure=exposure, parts=parts, cam=cam, noise_cfg=noise_cfg,
                  T_world_tracker=T_world_tracker, T_camMarker_cam=T_camMarker_cam, T_camMarker_cam_calibrated=T_cal,

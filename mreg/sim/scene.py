@@ -880,18 +880,26 @@ def scene_triangle_count(parts):
     return int(sum(len(p.mesh.triangles) for p in parts))
 
 
-def exposed_femur_points(knee, exposure=1.0, n=2000, seed=0, *, n_views=64, rays_per_view=6000):
+def exposed_femur_points(knee, exposure=1.0, n=2000, seed=0, *, n_views=64, rays_per_view=6000, clutter=None,
+                         clutter_key=(0, 0), n_retractors=2):
     """Femur-frame points (N, 3) on the femur that are visible through the incision from above.
 
     Casts rays from ``n_views`` viewpoints on a cap of directions (within 55 deg of the wound's
     outward normal, 250-450 mm away) at the wound opening through the scene built with
     ``exposure`` (remnants included, retractors left out: the surgeon moves them while
     digitising); keeps the first hits on the femur, thinned on a 1.5 mm grid and subsampled to n.
+    ``clutter`` / ``clutter_key`` / ``n_retractors``: the session's, as ``build_scene`` took them, so the
+    incision is the session's (its distal extension, its widening over the patella); of the scene
+    only the bones and tissue stand in the way (hands, sponges, suction and instruments are moved
+    aside while digitising).
     """
     if n <= 0:
         raise SceneError(f"n must be positive, got {n}")
     rng = np.random.default_rng(seed)
-    parts = build_scene(knee, exposure=exposure, retractors=False, seed=seed)
+    parts = build_scene(knee, exposure=exposure, retractors=False, seed=seed, clutter=clutter, clutter_key=clutter_key,
+                        n_retractors=n_retractors)
+    anatomy_labels = {LABELS[k] for k in ("femur", "tibia", "patella", "soft_tissue")}
+    parts = [p for p in parts if p.label in anatomy_labels]
     scene = _raycasting_scene([p.mesh for p in parts])
     labels = np.array([p.label for p in parts])
     env = build_envelope(knee, seed=0)
