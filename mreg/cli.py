@@ -71,6 +71,9 @@ COMMANDS = {
 }
 
 
+RUN_FOLDER_COMMANDS = ("report",)  # commands that take a run folder (``dir``) instead of --config / --out
+
+
 class UserError(Exception):
     """An error the user can fix; printed without a traceback."""
 
@@ -100,8 +103,8 @@ def build_parser():
     sub = p.add_subparsers(dest="command", required=True)
     for name, (_, cfg_file, help_, add_args) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_)
-        if cfg_file:
-            sp.add_argument("--config", default=str(DEFAULT_CONFIGS / cfg_file),
+        if name not in RUN_FOLDER_COMMANDS:
+            sp.add_argument("--config", default=str(DEFAULT_CONFIGS / cfg_file) if cfg_file else None,
                             help=f"experiment config (default experiments/configs/{cfg_file})")
             sp.add_argument("--out", default=f"runs/{name}", help="output directory")
         add_args(sp)
@@ -132,7 +135,7 @@ def main(argv=None):
         rest, overrides = _split_overrides(argv)
         args = build_parser().parse_args(rest)
         target = COMMANDS[args.command][0]
-        if COMMANDS[args.command][1] is None:  # a command over an existing run folder: no config, no run files
+        if args.command in RUN_FOLDER_COMMANDS:  # over an existing run folder: no config, no run files of its own
             print(f"wrote {_resolve(target)(args.dir)}")
             return 0
         cfg = load_config(args.config, overrides) if args.config else None

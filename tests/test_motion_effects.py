@@ -122,6 +122,7 @@ def test_blur_of_a_still_scene_changes_nothing_and_a_smear_spreads_an_edge():
 
 def test_depth_offset_moves_depth_by_speed_times_offset(bench):
     cfg, b = bench
+    b = dataclasses.replace(b, colour=None)  # the fixed shader: its image does not depend on the caster's grouping
     spec = protocol_frames(b, cfg)[0]
     T_wc = spec["T_world_cam"]
     v_mm_s, offset_s = 47.0, 0.008
@@ -263,6 +264,9 @@ def test_hand_held_with_every_new_effect_off_is_todays_twin():
 
 def test_world_fixed_parts_keep_their_texture_while_the_leg_moves(bench):
     cfg, b = bench
+    # the fixed shader (the session colour's auto exposure, drift and the leg's moving shadows change the sheet's
+    # pixels between frames; the texture lookup both shaders share is what is tested)
+    b = dataclasses.replace(b, colour=None)
     motion = protocol_frames(b, cfg)[0]["motion"]
     frames = [capture.capture_frame(b, None, None, timestamp_s=t, rng=np.random.default_rng(1), motion=motion,
                                     shade_seed=3) for t in (0.3, 0.9)]

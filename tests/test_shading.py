@@ -53,7 +53,8 @@ def _colour(lights, **kw):
 @pytest.fixture(scope="module")
 def benches():
     """(cfg, bench with colour on, the same bench with colour off, frame specs)."""
-    cfg = load_config(CFG, ["tracker.probe_points=200", "static.n_poses=2", "static.frames_per_pose=1"])
+    # the camera aimed at the knee (the view the auto exposure meters: its centre); offset views are twin_stats'
+    cfg = load_config(CFG, ["tracker.probe_points=200", "static.n_poses=2", "static.frames_per_pose=1", "scene.view=centred"])
     on = capture.make_bench(cfg, 0)
     off = dataclasses.replace(on, colour=None)
     return cfg, on, off, protocol_frames(on, cfg)
@@ -266,9 +267,10 @@ def test_auto_exposure_keeps_the_image_level_when_the_lights_brighten(benches):
     bright = dataclasses.replace(on.colour, lights=tuple(dataclasses.replace(l, intensity=4 * l.intensity)
                                                          for l in on.colour.lights))
     b = shade_session(cv, T, bright, raycaster=rc)
-    assert abs(a.mean() - b.mean()) < 0.1 * a.mean()
     fixed, fixed_bright = shade_rgb(cv, T, seed=0), shade_rgb(cv, T, seed=0, light=SurgicalLight(intensity=4 * 1.25))
     assert fixed_bright.mean() > 1.3 * fixed.mean()  # the fixed gain of colour.enabled=False follows the light
+    # auto exposure takes most of it out (the room behind the wound is lit by the ambient light, not the lamps)
+    assert abs(a.mean() - b.mean()) < 0.25 * abs(fixed_bright.mean() - fixed.mean()) * a.mean() / fixed.mean()
 
 
 def test_yuyv_shares_chroma_between_pixel_pairs():
@@ -286,7 +288,7 @@ def test_yuyv_shares_chroma_between_pixel_pairs():
 
 
 def test_a_material_without_shading_parameters_is_named():
-    with pytest.raises(ShadingError, match="'glove'"):
-        shading._mat("glove")
+    with pytest.raises(ShadingError, match="'unobtainium'"):
+        shading._mat("unobtainium")
     for m in MATERIALS:
         shading._mat(m)

@@ -279,7 +279,8 @@ def test_capture_burst_first_frame_is_capture_frame_and_its_noise_is_fresh_per_f
     clean = dataclasses.replace(b, noise_cfg=b.noise_cfg.copy_and_resolve_references())
     clean.noise_cfg.enabled = False
     exact = capture.capture_frame(clean, spec["T_world_cam"], np.eye(4), rng=np.random.default_rng(7), raycaster=rc)
-    every = np.all([f["valid"] for f in burst], 0) & exact["valid"]
+    # within the D415's working range (the operating room behind the wound is 2-4 m away, where edges dominate)
+    every = np.all([f["valid"] for f in burst], 0) & exact["valid"] & (exact["xyz"][..., 2] < 1200.0)
     assert every.mean() > 0.2
 
     def fine(z):  # the error minus its 15 px local mean: the random part (the device's bias field is smooth)

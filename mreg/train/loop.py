@@ -270,7 +270,7 @@ def init_from_trained(state, ckpt_dir):
             raise St.DataMismatchError(f"train.init_from={ckpt_dir}: its {name} do not match this config's model "
                                        "(another architecture or input channels)")
     weights = {"params": trained.params, "batch_stats": trained.batch_stats}
-    ema = None if state.ema is None else jax.tree_util.tree_map(jnp.asarray, weights)
+    ema = None if state.ema is None else jax.tree_util.tree_map(lambda a: jnp.array(a, copy=True), weights)  # own buffers (donated)
     return state.replace(params=weights["params"], batch_stats=weights["batch_stats"], ema=ema)
 
 
