@@ -74,12 +74,17 @@ def femur_crop_share(label, centre_rc, size):
     return float((window == FEMUR).sum() / (size * size))
 
 
-def device_of(bench):
-    """(unit id, its bias field at the reference depth (H, W) mm) of a bench's D415."""
+def device_of(bench, depth_mm):
+    """(unit id, bias-field RMS at ``depth_mm``) of a bench's D415 (its drawn unit, or the config's single one)."""
+    from mreg.sim import d415_device
     from mreg.sim.camera import bias_field_mm
 
+    if bench.device is not None:
+        return int(bench.device.unit_id), float(d415_device.bias_rms_mm_at(bench.device, depth_mm))
     cam, noise = bench.cam, bench.noise_cfg
-    return int(noise.device_seed), bias_field_mm(cam.depth.height, cam.depth.width, noise)
+    field = bias_field_mm(cam.depth.height, cam.depth.width, noise)
+    rms = float(np.sqrt(np.mean(np.square(field, dtype=np.float64))))
+    return int(noise.device_seed), rms * (depth_mm / float(noise.bias_ref_depth_mm)) ** 2
 
 
 def femur_of(bench):
@@ -97,9 +102,7 @@ def measure(cfg, out_dir):
     frames, sessions = [], []
     for session in tqdm(range(int(cfg.n_sessions)), desc="twin-stats", unit="session"):
         bench, poses = session_views(cfg, session)
-        unit, bias = device_of(bench)
-        ref = float(bench.noise_cfg.bias_ref_depth_mm)
-        bias_rms = float(np.sqrt(np.mean(np.square(bias, dtype=np.float64)))) * (float(cfg.bias_depth_mm) / ref) ** 2
+        unit, bias_rms = device_of(bench, float(cfg.bias_depth_mm))
         sessions.append({"session": session, "femur": femur_of(bench), "device": unit, "bias_rms_mm": bias_rms})
         rc = raycaster_for(bench, np.eye(4))
         for i, pose in enumerate(poses):

@@ -40,10 +40,11 @@ LABELS = {"translation_mm": "3D translational error (mm)", "rotation_deg": "3D r
 
 
 def summary(values):
-    """mean, sd (ddof 1), 95 % confidence interval of the mean (normal), median, p95 of |x|, n; None if empty."""
+    """mean, sd (ddof 1), 95 % confidence interval of the mean (normal), median, p95 of |x|, n; without
+    values every figure is None and n is 0."""
     x = np.asarray([v for v in values if v is not None and np.isfinite(v)], np.float64)
     if x.size == 0:
-        return None
+        return {"mean": None, "sd": None, "ci95": None, "median": None, "p95_abs": None, "n": 0}
     sd = float(x.std(ddof=1)) if x.size > 1 else 0.0
     half = 1.96 * sd / np.sqrt(x.size)
     mean = float(x.mean())
@@ -69,17 +70,19 @@ def error_summary(errors, keys=ERROR_KEYS):
 
 
 def _fmt(s, nd=2):
-    return "—" if s is None else f"{s['mean']:.{nd}f} ± {s['sd']:.{nd}f}"
+    return "none accepted" if s is None or s["mean"] is None else f"{s['mean']:.{nd}f} ± {s['sd']:.{nd}f}"
 
 
 def _ci(s, nd=2):
-    return "—" if s is None else f"[{s['ci95'][0]:.{nd}f}, {s['ci95'][1]:.{nd}f}]"
+    return "—" if s is None or s["ci95"] is None else f"[{s['ci95'][0]:.{nd}f}, {s['ci95'][1]:.{nd}f}]"
 
 
 def _target_cell(section, key, s):
     t = TARGETS.get(section, {}).get(key)
     if t is None or s is None:
         return ""
+    if s["mean"] is None:
+        return f"≤ {t:g}: **missed (no pose)**"
     excess = abs(s["mean"]) - t
     return f"≤ {t:g}: met" if excess <= 0 else f"≤ {t:g}: **missed by {excess:.2f}**"
 
@@ -114,6 +117,12 @@ def plot_static(errors, path):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [1, 4]})
+    if not errors:
+        for ax in axes:
+            ax.text(0.5, 0.5, "no accepted registration", ha="center", va="center", transform=ax.transAxes)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return
     axes[0].boxplot([[e["translation_mm"] for e in errors]], widths=0.5)
     axes[0].set_xticks([1], ["translation"])
     axes[0].set_ylabel("mm")

@@ -267,7 +267,10 @@ def test_population_off_is_the_bench_without_a_unit_and_the_unit_changes_depth_o
     on, off = benches
     assert off.device is None and on.device is not None
     for f in dataclasses.fields(capture.Bench):  # the device's draw leaves every other part of the bench alone
-        if f.name not in ("device", "knee", "parts", "tracker_model", "camera_marker", "femur_marker", "noise_cfg"):
+        if f.name == "knee_at":  # a partial of the session's knee assembly: the same function and arguments
+            assert (on.knee_at.func, on.knee_at.args[1:], on.knee_at.keywords) == \
+                (off.knee_at.func, off.knee_at.args[1:], off.knee_at.keywords)
+        elif f.name not in ("device", "knee", "parts", "tracker_model", "camera_marker", "femur_marker", "noise_cfg"):
             np.testing.assert_array_equal(np.asarray(getattr(on, f.name)), np.asarray(getattr(off, f.name)), f.name)
     assert on.noise_cfg == off.noise_cfg
     a, b = _frame(off), _frame(dataclasses.replace(on, device=None))
@@ -277,7 +280,7 @@ def test_population_off_is_the_bench_without_a_unit_and_the_unit_changes_depth_o
     for key in a:  # depth effects leave colour, labels and poses alone (the tracker draws follow the depth's)
         if key not in ("xyz", "valid", "T_tracker_camMarker", "T_tracker_femurMarker"):
             np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(c[key]), err_msg=key)
-    both = a["valid"] & c["valid"]
+    both = a["valid"] & c["valid"] & (a["xyz"][..., 2] < 1200.0)  # the wound, not the room (the bias grows as z^2)
     dz = (c["xyz"][..., 2] - a["xyz"][..., 2])[both]
     assert 0.3 < np.median(np.abs(dz)) < 5.0  # mm: bias, subsurface, extrinsics (edges move by far more)
     np.testing.assert_array_equal(_frame(on)["xyz"], c["xyz"])  # the same session repeats

@@ -15,7 +15,7 @@ def test_summary_matches_numpy():
     assert s["mean"] == pytest.approx(x.mean()) and s["sd"] == pytest.approx(x.std(ddof=1))
     half = 1.96 * x.std(ddof=1) / np.sqrt(200)
     np.testing.assert_allclose(s["ci95"], [x.mean() - half, x.mean() + half])
-    assert report.summary([]) is None
+    assert report.summary([]) == {"mean": None, "sd": None, "ci95": None, "median": None, "p95_abs": None, "n": 0}
 
 
 def _fake_run(tmp_path, static_mm=0.5, dynamic_mm=2.0):
@@ -65,7 +65,8 @@ def test_demo_runs_end_to_end_and_writes_the_keys_it_promises(tmp_path):
     res = json.loads((out / "results.json").read_text())
     for section, key in (("static", "translation_mm"), ("static", "rotation_deg"), ("dynamic", "translation_mm"),
                          ("dynamic", "rotation_deg")):
-        assert res[section][key]["mean"] >= 0.0
+        s = res[section][key]  # a mean over the poses there are (none: None, and the report says so)
+        assert (s["n"] == 0 and s["mean"] is None) or (s["n"] > 0 and s["mean"] >= 0.0)
     assert res["update_ms"]["median"] > 0 and res["seconds"] > 0
     assert res["run"]["static_frames"] == 4 and res["run"]["dynamic_frames"] == 30
     assert (out / "report.md").is_file() and (out / "overlay.png").is_file()

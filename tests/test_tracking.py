@@ -20,14 +20,14 @@ def setup():
     from mreg.sim.stream import SimSource
     from mreg.tracking.setup import load_model_for
 
-    # the pipeline's mechanics on the twin the shipped networks and the decision's calibration were made on:
-    # FemurR.stl as in its file, one D415 unit (on the default population draw re-acquisition after the
-    # camera's jump fails and the colour-to-depth extrinsic error makes the residual test refuse most frames)
+    # the pipeline's mechanics on the tidy bench with the networks trained on it (models/tidy): on the default
+    # twin the decision (calibrated on the tidy bench) refuses most registrations and acquisition fails
+    from mreg.sim.defaults import tidy_overrides
+
     cfg = load_config("experiments/configs/track.py", ["sim.seed=31337", "sim.static.n_poses=2",
                                                         "sim.static.frames_per_pose=4", "pace=fast",
-                                                        "sim.anatomy.population=('FemurR.stl',)",
-                                                        "sim.anatomy.shape.enabled=False",
-                                                        "sim.camera.device.population=False"])
+                                                        "models.localiser=tidy/localiser", "models.segmenter=tidy/segmenter",
+                                                        *tidy_overrides("sim.")])
     src = SimSource(cfg.sim)
     frames = list(src.frames())
     pipe = PL.Pipeline.build(cfg, load_model_for(cfg, src.bench.knee))
@@ -122,7 +122,8 @@ def test_mreg_track_command_on_a_frames_folder(setup, tmp_path):
         rec = {"rgb": f.rgb, "xyz": f.xyz, "valid": f.valid, "K": f.K, "timestamp_s": np.float64(f.timestamp_s)}
         save_frame(tmp_path / "frames" / f"{f.index:06d}.npz", rec, require_truth=False)
     out = tmp_path / "run"
-    assert main(["track", "--source", str(tmp_path / "frames"), "--out", str(out), "--config.pace=fast"]) == 0
+    assert main(["track", "--source", str(tmp_path / "frames"), "--out", str(out), "--config.pace=fast",
+                 "--config.models.localiser=tidy/localiser", "--config.models.segmenter=tidy/segmenter"]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["n_frames"] == 3 and res["accepted"] >= 2 and "errors" not in res  # no ground truth here
     assert (out / "config.json").is_file() and len((out / "poses.jsonl").read_text().splitlines()) == 3

@@ -18,6 +18,7 @@ def get_config():
     c.seed = 9201  # the bench: never a training seed
     c.track = load_config(Path(__file__).with_name("track.py"))  # the pipeline as `mreg track` runs it
     c.track.sim.workers = 2  # render processes
+    c.track.sim.anatomy.femur = "femurs/bp3d_taro_femur_r.stl"  # the patient: a real femur the shipped networks never saw
     c.static = ml_collections.ConfigDict(dict(n_poses=8, frames_per_pose=5))
     c.dynamic = ml_collections.ConfigDict(dict(duration_s=12.0))
     c.cache_dir = "runs/cache/demo_frames"  # rendered sequences, keyed by their config ("" = render into the run)

@@ -147,3 +147,21 @@ def sim_config():
     c.tracker.probe_points = 1500
     c.tracker.probe_tip_noise_mm = 0.25
     return c
+
+
+# The tidy bench: one femur as in its file, one D415 unit, the fixed colours, no clutter, the camera
+# aimed at the knee from 300-700 mm, no motion effects, the hand-held leg moved as a whole. Overrides
+# of sim_config() (and of the simulate config's protocol blocks): for ablations, and for tests of
+# mechanics that need registrations the decision accepts.
+TIDY_OVERRIDES = (
+    "anatomy.population=('FemurR.stl',)", "anatomy.shape.enabled=False", "camera.device.population=False",
+    "colour.enabled=False", "scene.clutter=False", "scene.n_retractors=2", "scene.view=centred",
+    "camera.motion.enabled=False",
+)
+TIDY_PROTOCOL_OVERRIDES = ("static.distance_mm=(300.0, 700.0)", "hand_held.leg_only=False", "hand_held.lift_deg=0.0",
+                           "hand_held.flexion_amplitude_deg=0.0")
+
+
+def tidy_overrides(prefix="", protocol=True):
+    """TIDY_OVERRIDES (and, with ``protocol``, TIDY_PROTOCOL_OVERRIDES) under ``prefix`` (e.g. "sim." in a track config)."""
+    return [prefix + o for o in TIDY_OVERRIDES + (TIDY_PROTOCOL_OVERRIDES if protocol else ())]
