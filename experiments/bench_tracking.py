@@ -189,10 +189,9 @@ def report(res, cfg):
         f"(output filter `{cfg.track.tracking.filter}`), frames offered at 30 Hz in real time (the newest "
         "waits in a slot of one). Errors at the distal femur centre (translation) and about the screw axis "
         "(rotation); dynamic errors are those of the pose as delivered against the truth at delivery time.", "",
-        "The sequences show the femur the networks were trained on (the twin's Visible Human femur), seen by "
-        "the twin's one D415 unit in its scene; the twin is still easier than an operating room (colour, "
-        "device-to-device distortion, clutter), so read these as what the method does on the twin, not as "
-        "cadaver figures.", "",
+        "The sequences are of the twin as the run's config.json sets it up (the default twin, or the tidy "
+        "bench of `mreg.sim.defaults.TIDY_OVERRIDES`); read these as what the method does on that twin, not "
+        "as cadaver figures.", "",
         "| | paper (cadaver, 4-core i7) | mreg |", "|---|---|---|",
         f"| static error | 2.74 mm / 6.66° | {_fmt(r['static_translation_mm_mean'])} mm / {_fmt(r['static_rotation_deg_mean'])}° |",
         f"| dynamic error, default hand-held motion ({_speed(r, 'dynamic')}) | 10–12 mm | "

@@ -86,15 +86,17 @@ def markdown(folds):
              "Written by `python experiments/leave_one_femur_out.py`. Each network trained on twin captures "
              "whose femurs exclude one real femur, then tested on that femur, undeformed, against the "
              "simulator's truth (its femur pixels with valid depth). Baseline: the starting checkpoints.", "",
-             "| held-out femur | train / test captures | segmenter weighted IoU (baseline) | localiser error px (baseline) |",
-             "|---|---|---|---|"]
+             "| held-out femur | training labels | train / test captures | segmenter weighted IoU (baseline) | "
+             "localiser error px (baseline) |",
+             "|---|---|---|---|---|"]
     for r in folds:
         iou = _metric(r, "segmenter", "trained", "weighted_iou")
         iou0 = _metric(r, "segmenter", "baseline", "weighted_iou")
         px = _metric(r, "localiser", "trained", "loc_error_px_mean")
         px0 = _metric(r, "localiser", "baseline", "loc_error_px_mean")
         f = lambda v, fmt: "—" if v is None else fmt.format(v)  # noqa: E731
-        lines.append(f"| `{r['femur']}` | {r['train_captures']} / {r['test_captures']} | {f(iou, '{:.1%}')} ({f(iou0, '{:.1%}')}) | "
+        lines.append(f"| `{r['femur']}` | {r['labels']} (auto-label IoU {r['train_label_iou']:.3f}) | "
+                     f"{r['train_captures']} / {r['test_captures']} | {f(iou, '{:.1%}')} ({f(iou0, '{:.1%}')}) | "
                      f"{f(px, '{:.2f}')} ({f(px0, '{:.2f}')}) |")
     lines += ["", f"Paper (one cadaver, its own test set): weighted IoU {PAPER['weighted_iou']:.1%}, localisation "
               f"{PAPER['loc_error_px_mean']} px. Targets on held-out femurs: IoU ≥ {TARGETS['weighted_iou']:.0%}, "
