@@ -15,7 +15,7 @@ Writes DIR/results.json:
   and ``colour_smear_px_per_mm_s`` (that smear over the frame's distal speed), with
   ``colour_smear_px_at_median_speed``;
 - ``flexion_grid_setup_s``: the knee assemblies on the flexion grid (once per bench, before the timings);
-- ``depth_colour_offset_ms`` (this session's draw) and ``depth_colour_misalignment_mm_at_47_mm_s``
+- ``depth_colour_offset_ms`` (the capture session's draw) and ``depth_colour_misalignment_mm_at_47_mm_s``
   (47 mm/s times the offset; the offset range's bound too);
 - with ``--track_s S``: ``tracking``: the pipeline (as bench_tracking runs it, real-time pacing,
   the shipped models) on an S-second hand-held sequence of bench_tracking's dynamic seed,

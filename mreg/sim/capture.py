@@ -60,7 +60,7 @@ class Bench:
     motion_effects: object = None  # motion_effects.MotionEffects (cfg.camera.motion), for frames of a FrameMotion
     knee_at: object = None  # knee_at(flexion_deg=...) -> anatomy.Knee of this bench's bones at another flexion
     colour: object = None  # shading.SessionColour (c.colour); None: today's fixed-colour shader
-    device: object = None  # d415_device.D415Unit of this session (None: noise_cfg's single unit, no device effects)
+    device: object = None  # d415_device.D415Unit of the capture session (None: noise_cfg's single unit, no device effects)
 
 
 def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):

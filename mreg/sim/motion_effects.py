@@ -88,7 +88,7 @@ class MotionEffects:
     depth_readout_s: float = 0.0
     colour_exposure_s: float = 0.0
     depth_exposure_s: float = 0.0
-    depth_colour_offset_s: float = 0.0  # this session's draw
+    depth_colour_offset_s: float = 0.0  # the capture session's draw
     bands: int = 1
     blur_samples_max: int = 9
     depth_smear_edge_mm: float = 10.0
