@@ -69,6 +69,23 @@ def test_detrend_offsets_removes_a_plane_and_keeps_a_bump():
     assert np.all(np.abs(r[bump > 0] - 2.0) < 0.25)
 
 
+def test_polynomial_detrend_follows_a_ripple_of_millimetres_and_keeps_tissue_on_the_bone():
+    rng = np.random.default_rng(1)
+    rows, cols = np.mgrid[0:60, 0:90]
+    rows, cols = rows.ravel(), cols.ravel()
+    u, v = cols / 90.0, rows / 60.0
+    ripple = 2.5 * np.sin(1.4 * np.pi * u + 0.5) * np.cos(0.9 * np.pi * v)  # +-2.5 mm, under a period across the bone
+    patch = ((rows - 20) ** 2 + (cols - 60) ** 2 < 25).astype(float) * 2.0  # tissue 2 mm thick
+    s = ripple + patch + 0.05 * rng.standard_normal(rows.size)
+    plane = detrend_offsets(s, rows, cols, 90)
+    poly = detrend_offsets(s, rows, cols, 90, degree=4)
+    bone = patch == 0
+    assert np.std(plane[bone]) > 1.0  # a plane cannot follow the ripple
+    assert np.percentile(np.abs(poly[bone]), 95) < 0.5  # the polynomial does
+    assert np.median(poly[patch > 0]) > 1.5  # and the tissue stays above the bone
+    np.testing.assert_array_equal(detrend_offsets(s, rows, cols, 90, degree=1), plane)
+
+
 def test_surface_test_rejects_tissue_on_the_bone_and_keeps_the_bone():
     xyz, valid, P, N, patch = _plane_scene(bump_mm=2.0, noise_mm=0.3)
     m = label_from_surface(xyz, valid, P, 3.0, surface_normals=N, outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.7,
