@@ -220,6 +220,7 @@ def test_corrupt_frame_ends_playback_after_the_good_frames(tmp_path):
 
 _KILLED_WRITER = r"""
 import os, signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job's shell starts it with SIGINT ignored
 sys.path.insert(0, {tests!r}); sys.path.insert(0, {root!r})
 from test_realsense_io import synthetic_frames
 from mreg.io.realsense import export_recording
