@@ -29,7 +29,6 @@ Writes DIR/results.json with the keys below and DIR/dynamic_error.png (error ove
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import sys
@@ -60,17 +59,10 @@ def _sequence_config(cfg, name):
 
 
 def rendered(cfg, name):
-    """The frames folder of a sequence, rendered by ``mreg simulate`` unless cached."""
-    from mreg.config import to_dict
-    from mreg.sim.run import run as simulate
+    """The frames folder of a sequence, rendered by ``mreg simulate`` unless cached (``mreg.demo.rendered``)."""
+    from mreg.demo import rendered as rendered_sequence
 
-    s = _sequence_config(cfg, name)
-    key = hashlib.sha1(json.dumps(to_dict(s), sort_keys=True).encode()).hexdigest()[:12]
-    out = Path(cfg.cache_dir) / f"{name}_{key}"
-    if not (out / "results.json").is_file():
-        res = simulate(s, out)
-        (out / "results.json").write_text(json.dumps(res, default=str))
-    return out / "frames"
+    return rendered_sequence(_sequence_config(cfg, name), cfg.cache_dir, Path(cfg.cache_dir) / name)
 
 
 def _run(cfg, pipeline, frames_dir, out_dir, pace):
