@@ -3,7 +3,7 @@
     python experiments/bench_models.py --out DIR [--repeats N] [--batch B]
 
 Times one 128x128 U-Net pass and one 355x627 localiser pass (batch 1 by default, eval mode) for
-the default (CPU) and the paper-size widths (4-channel U-Net input, the paper's), and the shipped
+the CPU-sized (``default``: ``mreg.models.CPU_UNET``, ``CPU_WIDTHS``) and the paper-size widths (4-channel U-Net input, the paper's), and the shipped
 models as configured in models/*/config.json ("shipped": the 7-channel U-Net of width 12, the
 localiser at its half-resolution input), and writes DIR/results.json with ``unet_ms`` and
 ``localiser_ms`` = {width_name: median ms}, the parameter counts, input shapes and the device.
@@ -24,12 +24,15 @@ import jax.numpy as jnp
 
 from mreg import models as Mo
 
+CHANNELS = {"unet": 4, "localiser": 3}  # the U-Net on the paper's depth-only input
+UNET_FIELDS = dict(in_channels=CHANNELS["unet"], use_batchnorm=True, dropout=0.0)
+LOCALISER_FIELDS = dict(dropout=0.0, pool_after=(0, 1))
 WIDTHS = {
-    "unet": {"default": Mo.DEFAULT_UNET, "paper": Mo.PAPER_UNET},
-    "localiser": {"default": {"widths": Mo.DEFAULT_WIDTHS}, "paper": {"widths": Mo.PAPER_WIDTHS}},
+    "unet": {"default": dict(Mo.CPU_UNET, **UNET_FIELDS), "paper": dict(Mo.PAPER_UNET, **UNET_FIELDS)},
+    "localiser": {"default": dict(widths=Mo.CPU_WIDTHS, **LOCALISER_FIELDS),
+                  "paper": dict(widths=Mo.PAPER_WIDTHS, **LOCALISER_FIELDS)},
 }
 INPUT_HW = {"unet": (128, 128), "localiser": Mo.LOCALISER_INPUT_HW}
-CHANNELS = {"unet": 4, "localiser": 3}
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
@@ -44,7 +47,7 @@ def variants(arch, batch):
         cfg = json.loads(shipped.read_text())
         model = Mo.build_model(cfg["model"])
         if arch == "unet":
-            hw, c = (int(cfg["augment"]["crop_size"]),) * 2, int(cfg["model"].get("in_channels", 4))
+            hw, c = (int(cfg["augment"]["crop_size"]),) * 2, int(cfg["model"]["in_channels"])
         else:
             hw, c = tuple(cfg["data"]["input_hw"]), 3
         out["shipped"] = (model, (batch,) + tuple(hw) + (c,))

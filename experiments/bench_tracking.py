@@ -107,7 +107,7 @@ def paper_size_segment_ms(pipeline, frames_dir, repeats=20):
     from mreg.io.sources import FrameDirSource
 
     net = pipeline.segment.net
-    module = Mo.UNet(**Mo.PAPER_UNET, in_channels=net.in_channels)
+    module = Mo.build_model(dict(net.config.model.to_dict(), **Mo.PAPER_UNET))
     variables = Mo.init_variables(module, 0, (1, pipeline.segment.crop, pipeline.segment.crop, net.in_channels))
     seg = INF.Segment(INF.Network(kind="segmenter", module=module, variables=variables, config=net.config, path="paper"))
     f = next(iter(FrameDirSource(frames_dir).frames()))

@@ -68,7 +68,7 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_config(Path(__file__).parent / "configs" / "dataset.py", [f"seed={args.seed}", *args.set])
     lab = {k: v for k, v in label_kwargs(cfg.labelling).items() if k != "icp"}
-    n_avg = int(cfg.labelling.get("average_frames", 1))
+    n_avg = int(cfg.labelling.average_frames)
     # the colour refinement's keywords (refine_with_colour's names), applied to the depth-only label
     colour = {k[len("colour_"):]: lab[k] for k in COLOUR_KEYS[1:] if k in lab}
     depth_only_iou, refined_iou, refine_s = [], [], []
@@ -100,7 +100,7 @@ def main():
             # every IoU is the first frame's (its valid pixels, its ground truth)
             frames = capture.capture_burst(b, p["T_world_cam"], np.eye(4), n_avg, rng=np.random.default_rng([args.seed, s, i]),
                                            raycaster=rc)
-            f, fl = frames[0], averaged_frame(frames, float(cfg.labelling.get("average_min_fraction", 0.5)))
+            f, fl = frames[0], averaged_frame(frames, float(cfg.labelling.average_min_fraction))
             gt = f["label"] == 1
             f_clean = capture.capture_frame(b_clean, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]),
                                             raycaster=rc)

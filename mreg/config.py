@@ -2,7 +2,8 @@
 
 ``load_config(path, overrides)`` imports the file, applies ``a.b=value``
 overrides (the value parsed as a Python literal and cast to the existing
-field's type) and refuses unknown keys with a message listing the known ones.
+field's type) and refuses unknown keys with a message listing the known ones. ``default_config(name)`` loads
+one of the config files mreg ships (``CONFIG_DIR``), the home of every default.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import json
 from pathlib import Path
 
 import ml_collections
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "experiments" / "configs"
 
 
 class ConfigError(ValueError):
@@ -41,6 +44,11 @@ def load_config(path, overrides=()):
             raise ConfigError(f"override {item!r} is not of the form key=value")
         set_key(cfg, key.strip(), parse_value(raw))
     return cfg
+
+
+def default_config(name, overrides=()):
+    """The shipped config ``CONFIG_DIR/<name>.py`` (e.g. ``"train_segmenter"``) with ``overrides``."""
+    return load_config(CONFIG_DIR / f"{name}.py", overrides)
 
 
 def parse_value(raw):

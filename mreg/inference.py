@@ -141,10 +141,8 @@ class Segment:
 
     def __init__(self, net, crop=None, tta="none"):
         _check_kind(net, "segmenter")
-        from mreg.train.steps import cfg_get
-
         self.net = net
-        self.crop = int(crop or cfg_get(net.config, "augment.crop_size", 128))
+        self.crop = int(crop or net.config.augment.crop_size)
         f = 2 ** int(net.module.depth)
         if self.crop % f:
             raise InferenceError(f"segmenter crop {self.crop} must be divisible by 2**depth = {f}")

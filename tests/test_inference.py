@@ -8,6 +8,13 @@ from mreg.train import loop as L, steps as St
 from mreg.train.commands import prepare_localiser_arrays
 
 
+def _predict(task):
+    """The training evaluation's network output: (B, c, c) femur probability or (B, 2) centre."""
+    import jax
+
+    return jax.jit(lambda state, batch: St.eval_step(task, state, batch)[1])
+
+
 @pytest.fixture(scope="module")
 def frame():
     from mreg.config import load_config
@@ -33,7 +40,7 @@ def test_segment_equals_the_training_evaluation(frame):
     win = np.s_[r0:r0 + 128, c0:c0 + 128]
     task, state, _ = L.load_trained(INF.resolve_checkpoint("segmenter"))
     batch = {k: frame[k][win][None] for k in ("xyz", "valid", "label", "rgb")}
-    ref = np.asarray(St.make_predict(task)(state, batch))[0] * frame["valid"][win]
+    ref = np.asarray(_predict(task)(state, batch))[0] * frame["valid"][win]
     np.testing.assert_allclose(np.asarray(prob), ref, atol=2e-4)
     gt = m[win]
     iou = (np.asarray(prob) * gt).sum() / (np.asarray(prob).sum() + gt.sum() - (np.asarray(prob) * gt).sum())
@@ -47,7 +54,7 @@ def test_localise_equals_the_training_evaluation_in_full_resolution_pixels(frame
     task, state, cfg = L.load_trained(INF.resolve_checkpoint("localiser"))
     arrays = prepare_localiser_arrays(frame["rgb"][None], np.zeros((1, 2)), tuple(cfg.data.crop_hw),
                                       int(cfg.data.downscale))
-    c_net = np.asarray(St.make_predict(task)(state, {"rgb": arrays["rgb"], "centre_rc": arrays["centre_rc"]}))[0]
+    c_net = np.asarray(_predict(task)(state, {"rgb": arrays["rgb"], "centre_rc": arrays["centre_rc"]}))[0]
     f = int(cfg.data.downscale)
     r0, c0 = (360 - cfg.data.crop_hw[0]) // 2, (640 - cfg.data.crop_hw[1]) // 2
     np.testing.assert_allclose(centre, c_net * f + (f - 1) / 2 + [r0, c0], atol=1e-2)

@@ -57,17 +57,17 @@ def _localiser_param_count(widths):
 
 
 def test_localiser_shapes_heatmap_and_batch_stats():
-    model = Mo.Localiser(widths=(8, 16, 16, 16, 8), dropout=0.3)
+    model = Mo.Localiser(widths=(8, 16, 16, 16, 8), dropout=0.3, pool_after=(0, 1))
     shape = (2, 99, 163, 3)
     v = _init(model, shape)
     assert Mo.param_count(v["params"]) == _localiser_param_count((8, 16, 16, 16, 8))
     x = jnp.asarray(np.random.default_rng(1).normal(size=shape), jnp.float32)
     centre, heat = jax.jit(model.apply)(v, x)
-    h, w = position_map(99, 163).shape[:2]
+    h, w = position_map(99, 163, (0, 1)).shape[:2]
     assert centre.shape == (2, 2) and heat.shape == (2, h, w)
     np.testing.assert_allclose(np.asarray(heat.sum((1, 2))), 1.0, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(centre),
-                               np.einsum("bhw,hwc->bc", np.asarray(heat), position_map(99, 163)), rtol=1e-5)
+                               np.einsum("bhw,hwc->bc", np.asarray(heat), position_map(99, 163, (0, 1))), rtol=1e-5)
     assert np.all(np.asarray(centre) >= 0) and np.all(np.asarray(centre) <= [98, 162])
     # train mode: batch stats move, dropout depends on the rng
     f = jax.jit(lambda v, x, r: model.apply(v, x, train=True, rngs={"dropout": r}, mutable=["batch_stats"]))
@@ -79,9 +79,9 @@ def test_localiser_shapes_heatmap_and_batch_stats():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("widths", [Mo.DEFAULT_WIDTHS, Mo.PAPER_WIDTHS])
+@pytest.mark.parametrize("widths", [Mo.CPU_WIDTHS, Mo.PAPER_WIDTHS])
 def test_localiser_builds_at_input_size(widths):
-    model = Mo.Localiser(widths=widths)
+    model = Mo.Localiser(widths=widths, dropout=0.0, pool_after=(0, 1))
     v = _init(model, (1,) + Mo.LOCALISER_INPUT_HW + (3,))
     assert Mo.param_count(v["params"]) == _localiser_param_count(widths)
     centre, heat = jax.jit(model.apply)(v, jnp.zeros((1,) + Mo.LOCALISER_INPUT_HW + (3,)))
@@ -117,7 +117,7 @@ def _unet_param_count(base, depth, cin=4, bn=True):
 
 @pytest.mark.slow
 def test_unet_default_shapes_heads_and_batch_stats():
-    model = Mo.UNet(dropout=0.2)
+    model = Mo.UNet(**Mo.CPU_UNET, in_channels=4, use_batchnorm=True, dropout=0.2)
     v = _init(model, (1, 32, 32, 4))  # parameters do not depend on the crop size
     assert Mo.param_count(v["params"]) == _unet_param_count(16, 3)
     x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 128, 128, 4)), jnp.float32)
@@ -126,7 +126,7 @@ def test_unet_default_shapes_heads_and_batch_stats():
     assert logits.shape == (2, 128, 128)
     p = apply(v, x, activate=True)
     np.testing.assert_allclose(np.asarray(p), 1 / (1 + np.exp(-np.asarray(logits))), rtol=1e-5, atol=1e-6)
-    relu = Mo.UNet(dropout=0.2, head_activation="relu")
+    relu = Mo.UNet(**Mo.CPU_UNET, in_channels=4, use_batchnorm=True, dropout=0.2, head_activation="relu")
     np.testing.assert_allclose(np.asarray(relu.apply(v, x, activate=True)), np.maximum(np.asarray(logits), 0),
                                atol=1e-6)
     out, upd = model.apply(v, x, train=True, rngs={"dropout": jax.random.key(0, impl="rbg")}, mutable=["batch_stats"])
@@ -141,17 +141,17 @@ def test_unet_default_shapes_heads_and_batch_stats():
 
 @pytest.mark.slow
 def test_unet_variants_param_counts():
-    for kw in (dict(base_width=8, depth=2, in_channels=3), dict(base_width=4, depth=3, use_batchnorm=False)):
-        model = Mo.UNet(**kw)
-        v = _init(model, (1, 16, 16, kw.get("in_channels", 4)))
-        assert Mo.param_count(v["params"]) == _unet_param_count(kw["base_width"], kw["depth"],
-                                                                kw.get("in_channels", 4),
-                                                                kw.get("use_batchnorm", True))
+    for kw in (dict(base_width=8, depth=2, in_channels=3, use_batchnorm=True),
+               dict(base_width=4, depth=3, in_channels=4, use_batchnorm=False)):
+        model = Mo.UNet(**kw, dropout=0.0)
+        v = _init(model, (1, 16, 16, kw["in_channels"]))
+        assert Mo.param_count(v["params"]) == _unet_param_count(kw["base_width"], kw["depth"], kw["in_channels"],
+                                                                kw["use_batchnorm"])
 
 
 @pytest.mark.slow
 def test_unet_paper_size_builds_at_128():
-    model = Mo.UNet(**Mo.PAPER_UNET)
+    model = Mo.UNet(**Mo.PAPER_UNET, in_channels=4, use_batchnorm=True, dropout=0.0)
     v = _init(model, (1, 128, 128, 4))
     n = Mo.param_count(v["params"])
     assert n == _unet_param_count(64, 4)
@@ -187,21 +187,39 @@ def test_normalise_point_map():
 
 # ----------------------------------------------------------------------------- signatures
 
+UNET_CFG = {"architecture": "unet", "base_width": 8, "depth": 2, "in_channels": 4, "use_batchnorm": True,
+            "dropout": 0.1}
+
+
 def test_signatures_and_build():
-    u = Mo.build_model({"architecture": "unet", "base_width": 8, "depth": 2})
-    assert isinstance(u, Mo.UNet) and u.base_width == 8 and u.depth == 2
+    u = Mo.build_model(UNET_CFG)
+    assert isinstance(u, Mo.UNet) and u.base_width == 8 and u.depth == 2 and u.dropout == 0.1
     sig = Mo.model_signature(u)
     assert sig == {"architecture": "unet", "base_width": 8, "depth": 2, "in_channels": 4, "use_batchnorm": True}
-    assert Mo.model_signature({"architecture": "unet", "base_width": 8, "depth": 2}) == sig
+    assert Mo.model_signature(UNET_CFG) == sig
     Mo.check_signature(sig, dict(sig))
     with pytest.raises(Mo.ModelMismatchError, match="base_width: expected 8, checkpoint has 16"):
-        Mo.check_signature(sig, Mo.model_signature(Mo.UNet()))
-    loc = Mo.model_signature(Mo.build_model({"architecture": "localiser", "widths": [8, 8, 8, 8, 8]}))
+        Mo.check_signature(sig, Mo.model_signature(dict(UNET_CFG, **Mo.CPU_UNET)))
+    loc = Mo.model_signature(Mo.build_model({"architecture": "localiser", "widths": [8, 8, 8, 8, 8], "dropout": 0.0,
+                                             "pool_after": [0, 1]}))
     assert loc == {"architecture": "localiser", "widths": [8, 8, 8, 8, 8], "pool_after": [0, 1]}
     with pytest.raises(Mo.ModelMismatchError, match="architecture"):
         Mo.check_signature(sig, loc)
     with pytest.raises(Mo.ModelMismatchError, match="unknown architecture"):
         Mo.build_model({"architecture": "resnet"})
+
+
+def test_build_model_needs_every_field_of_the_config_and_no_other():
+    """The model block of a config is the one home of the network's size: no module default fills a gap."""
+    no_channels = {k: v for k, v in UNET_CFG.items() if k != "in_channels"}
+    with pytest.raises(Mo.ModelMismatchError, match=r"missing fields \['in_channels'\]"):
+        Mo.build_model(no_channels)
+    with pytest.raises(Mo.ModelMismatchError, match=r"unknown fields \['widths'\]"):
+        Mo.build_model(dict(UNET_CFG, widths=(8, 8, 8, 8, 8)))
+    with pytest.raises(Mo.ModelMismatchError, match=r"missing fields \['dropout', 'pool_after'\]"):
+        Mo.build_model({"architecture": "localiser", "widths": [8, 8, 8, 8, 8]})
+    # module constants outside the configs keep their values: the sigmoid head, BN momentum 0.9
+    assert Mo.build_model(UNET_CFG).head_activation == "sigmoid"
 
 
 def test_flip_average_maps_mirrored_predictions_back_and_cancels_a_flipping_bias():

@@ -29,11 +29,53 @@ def test_network_positional_picks_the_default_config():
 
 @pytest.mark.parametrize("name", ["train_segmenter.py", "train_localiser.py", "sweep.py"])
 def test_configs_build_tasks(name):
+    """Every setting the task holds is the config's value (the config files are the one home of the defaults)."""
     from mreg.train import steps as St
 
     cfg = load_config(CONFIGS / name)
     task = St.make_task(cfg, 1000)
-    assert task.kind == cfg.task
+    assert task.kind == cfg.task and task.loss_kind == cfg.loss.kind
+    assert task.steps_per_epoch == 1000 // cfg.train.batch_size
+    assert (task.monitor, task.monitor_mode, task.ema_decay) == (cfg.train.monitor, cfg.train.monitor_mode,
+                                                                 cfg.train.ema_decay)
+    assert task.augment == cfg.augment.to_dict()
+    for field, value in cfg.model.items():
+        if field != "architecture":
+            assert getattr(task.model, field) == (tuple(value) if isinstance(value, (list, tuple)) else value), field
+    if cfg.task == "segmenter":
+        assert task.input_shape(2) == (2, cfg.augment.crop_size, cfg.augment.crop_size, cfg.model.in_channels)
+        assert task.stored_size == cfg.data.stored_size
+        pretrain = cfg.loss.relu_pretrain_epochs * task.steps_per_epoch if cfg.loss.kind == "paper_mse" else 0
+        assert {k: float(v) for k, v in task.hparams.items()} == {
+            "relu_pretrain_steps": pretrain, "bce_weight": cfg.loss.bce_weight, "dice_weight": cfg.loss.dice_weight}
+    else:
+        assert task.input_shape(2) == (2,) + tuple(cfg.data.input_hw) + (3,)
+        assert {k: float(v) for k, v in task.hparams.items()} == {"js_weight": cfg.loss.js_weight,
+                                                                 "js_sigma_px": cfg.loss.js_sigma_px}
+
+
+def test_a_missing_config_key_is_an_error():
+    from mreg.train import steps as St
+
+    cfg = load_config(CONFIGS / "train_segmenter.py")
+    del cfg.train["ema_decay"]
+    with pytest.raises(AttributeError, match="ema_decay"):
+        St.make_task(cfg)
+
+
+def test_a_model_override_reaches_the_network():
+    import jax
+
+    from mreg.train import steps as St
+
+    cfg = load_config(CONFIGS / "train_segmenter.py", ["model.base_width=6", "model.depth=2", "model.in_channels=4"])
+    task = St.make_task(cfg)
+    params = jax.eval_shape(lambda: St.init_state(task, 0)).params
+    assert params["down0"]["conv0"]["kernel"].shape == (3, 3, 4, 6)  # 4 input channels, width 6
+    assert params["bottom"]["conv0"]["kernel"].shape == (3, 3, 12, 24)  # depth 2: 6-12, bottom 24
+    assert "down2" not in params
+    loc = St.make_task(load_config(CONFIGS / "train_localiser.py", ["model.widths=(4, 8, 8, 8, 6)"]))
+    assert jax.eval_shape(lambda: St.init_state(loc, 0)).params["conv4"]["kernel"].shape == (3, 3, 8, 6)
 
 
 def test_prepare_localiser_arrays_moves_the_centre_with_the_pixels():
@@ -61,11 +103,29 @@ TINY_SEG = ["model.base_width=4", "model.depth=1", "train.batch_size=4", "train.
 
 @pytest.mark.slow
 def test_train_then_evaluate_segmenter(tmp_path):
+    from mreg.config import to_dict
+    from mreg.models import model_signature
+    from mreg.train import checkpoint as C, loop as L, steps as St
+
     cfg = load_config(CONFIGS / "train_segmenter.py", TINY_SEG)
     args = argparse.Namespace(network="segmenter")
     r = Cm.train_cmd(cfg, tmp_path / "run", args)
     assert {"weighted_iou", "weighted_pa", "iou", "pa", "precision", "recall"} <= set(r)
-    assert (tmp_path / "run" / "checkpoints" / "signature.json").is_file()
+    assert r["task"] == "segmenter" and r["epochs_run"] == 1 and r["n_train"] == 12 and r["n_test"] == 4
+    ckpt = tmp_path / "run" / "checkpoints"
+    # the checkpoint holds the resolved config (the overrides in it) and the model's signature
+    saved = json.loads((ckpt / "config.json").read_text())
+    assert saved == to_dict(cfg)
+    assert saved["model"]["base_width"] == 4 and saved["augment"]["crop_size"] == 16
+    assert json.loads((ckpt / "signature.json").read_text()) == model_signature(cfg.model.to_dict())
+    assert C.read_config(ckpt).to_dict() == cfg.to_dict()
+    # restore round trip: the best state, evaluated on the test split again, gives the reported metrics
+    task, state, _ = L.load_trained(ckpt)
+    assert int(state.step) == r["best_step"] and task.model.base_width == 4
+    test = L.summarize_task(task, L.evaluate_arrays(task, St.make_eval_step(task), state,
+                                                    Cm.training_data(cfg)["test"], cfg.train.eval_batch_size))
+    for k in ("weighted_iou", "iou", "precision", "recall"):
+        assert test[k] == pytest.approx(r[k], rel=1e-6, abs=1e-7), k
     ev_cfg = load_config(CONFIGS / "train_segmenter.py", TINY_SEG + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
     e = Cm.evaluate_cmd(ev_cfg, tmp_path / "ev", args)
     assert e["n_images"] == 6 and 0 <= e["weighted_iou"] <= 1 and e["step"] == r["best_step"]
@@ -83,6 +143,28 @@ def test_evaluate_localiser_reports_full_resolution_pixels(tmp_path):
     ev = load_config(CONFIGS / "train_localiser.py", over + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
     e = Cm.evaluate_cmd(ev, tmp_path / "ev", argparse.Namespace(network="localiser"))
     assert {"loc_error_px_mean", "loc_error_px_sd"} <= set(e) and e["n_images"] == 4
+
+
+def test_a_checkpoint_config_without_a_newer_key_reads_complete(tmp_path):
+    """read_config fills the keys an older checkpoint lacks from the current defaults, keeps the saved ones,
+    and locks the result."""
+    from mreg.config import to_dict
+    from mreg.train import checkpoint as C
+
+    saved = to_dict(load_config(CONFIGS / "train_segmenter.py", ["model.base_width=4", "optim.lr=0.01"]))
+    del saved["train"]["ema_decay"], saved["augment"]["photometric"], saved["eval"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    cfg = C.read_config(tmp_path)
+    default = load_config(CONFIGS / "train_segmenter.py")
+    assert cfg.train.ema_decay == default.train.ema_decay == 0.0
+    assert cfg.augment.photometric is True and cfg.eval.to_dict() == default.eval.to_dict()
+    assert cfg.model.base_width == 4 and cfg.optim.lr == 0.01  # saved values kept
+    assert set(cfg.to_dict()) == set(default.to_dict())
+    with pytest.raises(AttributeError, match="locked"):
+        cfg.train.new_key = 1
+    (tmp_path / "config.json").write_text(json.dumps(dict(saved, task="resnet")))
+    with pytest.raises(C.CheckpointError, match="task"):
+        C.read_config(tmp_path)
 
 
 def _tiny_dataset(directory, n=10):

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import ml_collections as mlc
 import pytest
 
+from mreg.config import default_config
 from mreg.models import ModelMismatchError
 from mreg.train import checkpoint as C
 from mreg.train import loop as L
@@ -16,22 +17,23 @@ from mreg.train import steps as St
 from mreg.train import synthetic as S
 
 
-def seg_cfg(**over):
-    cfg = mlc.ConfigDict(dict(
-        task="segmenter", seed=0,
-        model=dict(architecture="unet", base_width=4, depth=2, in_channels=4, use_batchnorm=True, dropout=0.1),
-        loss=dict(kind="paper_mse", relu_pretrain_epochs=1, bce_weight=1.0, dice_weight=1.0),
-        optim=dict(lr=3e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=0, end_factor=0.1, clip_norm=0.0),
-        train=dict(batch_size=4, eval_batch_size=8, epochs=3, patience=0, data_seed=1, ckpt_every_steps=2,
-                   log_every_steps=1, monitor="weighted_iou", monitor_mode="max", data_parallel=False),
-        data=dict(stored_size=40, downscale=1.0), augment=dict(crop_size=32)))
-    for k, v in over.items():
-        node = cfg
-        *head, last = k.split(".")
-        for h in head:
-            node = node[h]
-        node[last] = v
+def configured(name, settings):
+    """The shipped config ``name`` with ``settings`` ({"a.b": value}) applied."""
+    cfg = default_config(name)
+    cfg.update_from_flattened_dict(settings)
     return cfg
+
+
+# a U-Net small enough for the CPU tests; every other key keeps the value of train_segmenter.py
+SEG_TEST = {"model.base_width": 4, "model.depth": 2, "model.in_channels": 4, "model.dropout": 0.1,
+            "loss.kind": "paper_mse", "loss.relu_pretrain_epochs": 1, "optim.lr": 3e-3, "optim.warmup_steps": 0,
+            "optim.end_factor": 0.1, "optim.clip_norm": 0.0, "train.batch_size": 4, "train.eval_batch_size": 8,
+            "train.epochs": 3, "train.patience": 0, "train.data_seed": 1, "train.ckpt_every_steps": 2,
+            "train.log_every_steps": 1, "data.stored_size": 40, "augment.crop_size": 32}
+
+
+def seg_cfg(**over):
+    return configured("train_segmenter", dict(SEG_TEST, **over))
 
 
 @pytest.fixture(scope="module")
@@ -64,12 +66,17 @@ def test_bce_dice_matches_numpy():
     np.testing.assert_allclose(got, 0.7 * bce + 0.3 * np.mean(1 - dice), rtol=1e-5)
 
 
+# a small localiser at a constant learning rate, without weight averaging or the warp
+LOC_TEST = {"model.widths": (8, 16, 16, 16, 8), "model.dropout": 0.0, "optim.lr": 3e-3, "optim.weight_decay": 0.0,
+            "optim.schedule": "constant", "optim.warmup_steps": 0, "optim.clip_norm": 0.0, "train.batch_size": 8,
+            "train.eval_batch_size": 8, "train.epochs": 1, "train.patience": 0, "train.ckpt_every_steps": 0,
+            "train.log_every_steps": 10, "train.ema_decay": 0.0, "data.input_hw": (48, 80), "data.downscale": 1,
+            "augment.brightness": 0.1, "augment.contrast": 0.1, "augment.saturation": 0.1, "augment.shift_px": 0.0,
+            "augment.scale_min": 1.0, "augment.scale_max": 1.0, "augment.rot_deg": 0.0}
+
+
 def _loc_task(kind, **loss):
-    cfg = mlc.ConfigDict(dict(
-        task="localiser", seed=0, model=dict(architecture="localiser", widths=(8, 16, 16, 16, 8), dropout=0.0),
-        loss=dict(kind=kind, **loss), optim=dict(lr=3e-3, weight_decay=0.0, schedule="constant"),
-        train=dict(batch_size=8, epochs=1), data=dict(input_hw=(48, 80)),
-        augment=dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.1, contrast=0.1, saturation=0.1)))
+    cfg = configured("train_localiser", dict(LOC_TEST, **{"loss.kind": kind}, **{f"loss.{k}": v for k, v in loss.items()}))
     return cfg, St.make_task(cfg, 8)
 
 
@@ -85,7 +92,7 @@ def test_localiser_losses_by_kind():
     assert set(js.hparams) == {"js_weight", "js_sigma_px"} and sq.hparams == {}
     from mreg.models.localiser import position_map
     from mreg.train import losses as LS
-    pos = jnp.asarray(position_map(48, 80))
+    pos = jnp.asarray(position_map(48, 80, (0, 1)))
     assert pos.shape[:2] == (3, 5)
     want = (np.sqrt(26) - 1) / 2 + 0.5 * float(LS.heatmap_js_loss(heat, pos, b, 8.0))
     assert float(St.localiser_loss(js, (a, heat), b, js.hparams)) == pytest.approx(want, rel=1e-6)
@@ -186,7 +193,8 @@ def test_checkpoint_of_another_width_names_the_field(tmp_path):
         C.restore(tmp_path, tmpl, "best", expected_signature=C.model_cfg_signature(other.model))
     with pytest.raises(ModelMismatchError, match="base_width"):
         C.Checkpointer(tmp_path, other)  # resuming into the folder of another model
-    loc = mlc.ConfigDict({"model": {"architecture": "localiser", "widths": (4, 8, 8, 8, 4)}})
+    loc = mlc.ConfigDict({"model": {"architecture": "localiser", "widths": (4, 8, 8, 8, 4), "dropout": 0.0,
+                                    "pool_after": (0, 1)}})
     with pytest.raises(ModelMismatchError, match="architecture: expected 'localiser'"):
         C.restore(tmp_path, tmpl, "best", expected_signature=C.model_cfg_signature(loc.model))
     task2, state2, cfg2 = L.load_trained(tmp_path)  # rebuilt from the stored config

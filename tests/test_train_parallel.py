@@ -12,13 +12,14 @@ from mreg.train import parallel as Par
 SCRIPT = textwrap.dedent("""
     import os
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
-    import numpy as np, jax, ml_collections as mlc
+    import numpy as np, jax
     from mreg.train import parallel as Par, steps as St, synthetic as S
     assert jax.device_count() == 4, jax.devices()
-    cfg = mlc.ConfigDict(dict(task="segmenter", seed=0,
-        model=dict(architecture="unet", base_width=4, depth=1, in_channels=4, use_batchnorm=True, dropout=0.2),
-        loss=dict(kind="paper_mse", relu_pretrain_epochs=1), optim=dict(lr=3e-3, weight_decay=1e-4),
-        train=dict(batch_size=8, epochs=2), data=dict(stored_size=24), augment=dict(crop_size=16)))
+    from mreg.config import default_config
+    cfg = default_config("train_segmenter", ["model.base_width=4", "model.depth=1", "model.in_channels=4",
+        "model.dropout=0.2", "loss.kind='paper_mse'", "loss.relu_pretrain_epochs=1", "optim.lr=3e-3",
+        "optim.schedule='constant'", "optim.warmup_steps=0", "optim.clip_norm=0.0", "train.batch_size=8",
+        "train.epochs=2", "data.stored_size=24", "augment.crop_size=16"])
     task = St.make_task(cfg, 8)
     d = S.segmenter_arrays(8, 24, 0)
     mesh = Par.make_mesh()

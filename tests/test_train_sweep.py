@@ -7,20 +7,21 @@ import jax
 import ml_collections as mlc
 import pytest
 
+from mreg.config import default_config
 from mreg.train import steps as St
 from mreg.train import sweep as W
 from mreg.train import synthetic as S
 
 
 def sweep_cfg():
-    return mlc.ConfigDict(dict(
-        task="segmenter", seed=0,
-        model=dict(architecture="unet", base_width=4, depth=1, in_channels=4, use_batchnorm=True, dropout=0.2),
-        loss=dict(kind="bce_dice", relu_pretrain_epochs=0, bce_weight=1.0, dice_weight=1.0),
-        optim=dict(lr=1e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=1, end_factor=0.1, clip_norm=0.0),
-        train=dict(batch_size=4, eval_batch_size=8, epochs=2, data_seed=0, monitor="weighted_iou", monitor_mode="max"),
-        data=dict(stored_size=24, downscale=1.0), augment=dict(crop_size=16),
-        sweep=dict(lr=[1e-3, 1e-2], weight_decay=[], seed=[0, 3], bce_weight=[1.0, 0.2], dice_weight=[])))
+    """experiments/configs/sweep.py at the size of a CPU test."""
+    cfg = default_config("sweep")
+    cfg.update_from_flattened_dict({
+        "model.depth": 1, "model.dropout": 0.2, "loss.relu_pretrain_epochs": 0, "optim.lr": 1e-3,
+        "optim.warmup_steps": 1, "optim.end_factor": 0.1, "optim.clip_norm": 0.0, "train.batch_size": 4,
+        "train.eval_batch_size": 8, "train.epochs": 2, "data.stored_size": 24, "augment.crop_size": 16, "model.in_channels": 4,
+        "sweep.lr": [1e-3, 1e-2], "sweep.seed": [0, 3], "sweep.bce_weight": [1.0, 0.2]})
+    return cfg
 
 
 def test_members_are_the_cartesian_product():
@@ -61,13 +62,12 @@ def test_each_member_equals_its_config_trained_alone():
 
 
 def test_localiser_js_weight_members_equal_their_configs_alone():
-    cfg = mlc.ConfigDict(dict(
-        task="localiser", seed=0, model=dict(architecture="localiser", widths=(8, 16, 16, 16, 8), dropout=0.0),
-        loss=dict(kind="distance_js", js_weight=1.0, js_sigma_px=16.0),
-        optim=dict(lr=3e-3, weight_decay=0.0, schedule="constant"),
-        train=dict(batch_size=8, epochs=1), data=dict(input_hw=(48, 80)),
-        augment=dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.1, contrast=0.1, saturation=0.1),
-        sweep=dict(js_weight=[0.0, 2.0])))
+    from test_train_loop import LOC_TEST, configured
+
+    cfg = configured("train_localiser", dict(LOC_TEST, **{"loss.kind": "distance_js", "loss.js_weight": 1.0,
+                                                           "loss.js_sigma_px": 16.0}))
+    cfg.sweep = mlc.ConfigDict(dict(lr=[], weight_decay=[], seed=[], bce_weight=[], dice_weight=[],
+                                    js_weight=[0.0, 2.0]))
     members = W.members_from_config(cfg)
     assert [m["js_weight"] for m in members] == [0.0, 2.0]
     d = S.localiser_arrays(8, (48, 80), 0)

@@ -10,6 +10,11 @@ from mreg.data import transforms as T
 
 H_IMG, W_IMG = 120, 200  # small "full image"
 K = intrinsics_matrix(150.3, 149.7, 101.4, 58.6)  # fx != fy on purpose
+# augment settings (every key the functions need; the training configs hold their own)
+SEG_AUG = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3), scale_min=0.9, scale_max=1.1)
+JITTER = dict(brightness=0.15, contrast=0.2, saturation=0.3)
+LOC_AUG = dict(hflip_prob=0.5, vflip_prob=0.5, **JITTER, shift_px=0.0, scale_min=1.0, scale_max=1.0,
+               rot_deg=0.0)  # flips and photometric jitter, no warp
 
 
 def _scene(seed=0, h=H_IMG, w=W_IMG):
@@ -241,7 +246,7 @@ def test_jit_and_vmap_match_plain_calls():
 
 @pytest.mark.slow
 def test_augment_segmenter_jit_vmap_and_consistency():
-    cfg = dict(crop_size=40, rot_ks=(0, 1, 3))
+    cfg = dict(SEG_AUG, crop_size=40, rot_ks=(0, 1, 3))
     crops = [_crop(seed) for seed in range(4)]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *crops)
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
@@ -286,7 +291,7 @@ def test_rgb_flip_moves_target():
 def test_augment_localiser_target_follows_flips():
     rgb = np.zeros((30, 50, 3), np.uint8)
     rgb[7, 12] = 255
-    cfg = dict(brightness=0.0, contrast=0.0, saturation=0.0)  # geometry only
+    cfg = dict(LOC_AUG, brightness=0.0, contrast=0.0, saturation=0.0)  # geometry only
     outs = set()
     for i in range(16):
         out, c = T.augment_localiser(jnp.asarray(rgb), jnp.array([7.0, 12.0]), jax.random.PRNGKey(i), cfg)
@@ -298,9 +303,9 @@ def test_augment_localiser_target_follows_flips():
     rgbs = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 30, 50, 3), dtype=np.uint8))
     cs = jnp.array([[3.0, 4.0], [10.0, 20.0], [25.0, 45.0]])
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
-    vo, vc = jax.jit(jax.vmap(lambda r, c, k: T.augment_localiser(r, c, k)))(rgbs, cs, keys)
+    vo, vc = jax.jit(jax.vmap(lambda r, c, k: T.augment_localiser(r, c, k, LOC_AUG)))(rgbs, cs, keys)
     for i in range(3):
-        o, c = T.augment_localiser(rgbs[i], cs[i], keys[i])
+        o, c = T.augment_localiser(rgbs[i], cs[i], keys[i], LOC_AUG)
         np.testing.assert_allclose(np.asarray(vo[i]), np.asarray(o), atol=1e-6)
         np.testing.assert_allclose(np.asarray(vc[i]), np.asarray(c))
 
@@ -317,12 +322,12 @@ def test_photometric_adjustments():
     flat = np.asarray(T.adjust_contrast(rgb, 0.0))
     assert np.ptp(flat) < 1e-6
     out = np.asarray(T.photometric_jitter(jnp.asarray((np.asarray(rgb) * 255).astype(np.uint8)),
-                                          jax.random.PRNGKey(0)))
+                                          jax.random.PRNGKey(0), **JITTER))
     assert out.dtype == np.float32 and out.min() >= 0 and out.max() <= 1
     assert not np.allclose(out, np.asarray(rgb), atol=1e-2)
-    planes = np.asarray(T.photometric_jitter(jnp.moveaxis(rgb, -1, 0), jax.random.PRNGKey(1), channel_axis=0))
+    planes = np.asarray(T.photometric_jitter(jnp.moveaxis(rgb, -1, 0), jax.random.PRNGKey(1), **JITTER, channel_axis=0))
     np.testing.assert_allclose(np.moveaxis(planes, 0, -1),
-                               np.asarray(T.photometric_jitter(rgb, jax.random.PRNGKey(1))), atol=1e-6)
+                               np.asarray(T.photometric_jitter(rgb, jax.random.PRNGKey(1), **JITTER)), atol=1e-6)
 
 
 def test_bad_input_errors():
@@ -334,7 +339,12 @@ def test_bad_input_errors():
         T.transformed_intrinsics(K, (0, 0), 10, "shear")
     c = _crop(hw=(64, 40))
     with pytest.raises(T.TransformError, match="square"):
-        T.augment_segmenter(c, jax.random.PRNGKey(0), dict(crop_size=None))
+        T.augment_segmenter(c, jax.random.PRNGKey(0), dict(SEG_AUG, crop_size=None))
+    with pytest.raises(T.TransformError, match=r"augment settings \['rot_ks'\]"):
+        T.augment_segmenter(c, jax.random.PRNGKey(0), {k: v for k, v in SEG_AUG.items() if k != "rot_ks"})
+    with pytest.raises(T.TransformError, match=r"augment settings \['shift_px', 'rot_deg'\]"):
+        T.augment_localiser(c["xyz"], jnp.zeros(2), jax.random.PRNGKey(0),
+                            {k: v for k, v in LOC_AUG.items() if k not in ("shift_px", "rot_deg")})
 
 
 def _blob(H, W, centre, sigma=1.5):
@@ -384,7 +394,7 @@ def test_warp_identity_and_inverse():
 def test_augment_localiser_geometry():
     tgt = np.array([14.2, 23.6])
     img, rr, cc = _blob(40, 60, tgt)
-    cfg = dict(brightness=0.0, contrast=0.0, saturation=0.0, shift_px=5.0, scale_min=0.9, scale_max=1.1,
+    cfg = dict(LOC_AUG, brightness=0.0, contrast=0.0, saturation=0.0, shift_px=5.0, scale_min=0.9, scale_max=1.1,
                rot_deg=15.0)
     fn = jax.jit(jax.vmap(lambda r, c, k: T.augment_localiser(r, c, k, cfg)))
     keys = jax.random.split(jax.random.PRNGKey(2), 8)
@@ -396,13 +406,7 @@ def test_augment_localiser_geometry():
         np.testing.assert_allclose(np.asarray(outs[i]), np.asarray(o), atol=1e-5)
         moved.append(np.asarray(c))
     assert len({tuple(np.round(c, 3)) for c in moved}) == 8  # every draw differs
-    # geometry off (the default) leaves the flips and jitter of a key unchanged
     rgb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (30, 50, 3), dtype=np.uint8))
-    off = dict(shift_px=0.0, scale_min=1.0, scale_max=1.0, rot_deg=0.0)
-    a, ca = T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(9))
-    b, cb = T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(9), off)
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(np.asarray(ca), np.asarray(cb))
     for bad in (dict(scale_min=1.2, scale_max=1.1), dict(shift_px=-1.0), dict(scale_min=0.0)):
         with pytest.raises(T.TransformError):
-            T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(0), bad)
+            T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(0), dict(LOC_AUG, **bad))

@@ -25,6 +25,6 @@ def get_config():
                                             frequency_range_hz=(0.1, 1.2), max_speed_mm_s=230.0))
     c.compare_filters = ("none", "moving_average")  # also run the two motions with these output filters
     c.init_frames = 100  # static frames registered from scratch each (init_success_rate)
-    c.paper_size = True
-    c.docs_path = ""  # also write the markdown report here (docs/tracking.md) and the plot beside it  # also time the per-frame segmenter at the paper's size (random weights)
+    c.paper_size = True  # also time the per-frame segmenter at the paper's size (random weights)
+    c.docs_path = ""  # also write the markdown report here (docs/tracking.md) and the plot beside it
     return c

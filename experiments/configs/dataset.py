@@ -19,7 +19,7 @@ def get_config():
     c.n_samples = 100  # augmented samples (>= captures; the first n_captures are unaugmented)
     c.flexion_range_deg = (0.0, 100.0)
     c.exposure_range = (0.3, 1.0)
-    c.distance_mm = (400.0, 1000.0)  # camera to the distal femur centre (mm, uniform); (300, 700) before the offset view
+    c.distance_mm = (400.0, 1000.0)  # camera to the distal femur centre (mm, uniform)
     c.cone_deg = 40.0
     c.scale_range = (0.9, 1.1)
     c.split_fractions = (0.6, 0.2, 0.2)

@@ -18,7 +18,7 @@ def get_config():
     c.static = ml_collections.ConfigDict()
     c.static.n_poses = 2
     c.static.frames_per_pose = 5
-    c.static.distance_mm = (400.0, 1000.0)  # camera to the distal femur centre (mm, uniform); (300, 700) before the offset view
+    c.static.distance_mm = (400.0, 1000.0)  # camera to the distal femur centre (mm, uniform)
     c.static.cone_deg = 35.0
 
     c.hand_held = ml_collections.ConfigDict()

@@ -1,8 +1,8 @@
 """`mreg sweep`: a vmapped sweep of the segmenter over learning rate, loss and seed.
 
 All members train at once in one jitted vmapped step (mreg.train.sweep); the members are the
-Cartesian product of the ``sweep`` lists (an empty list keeps the base value). Small by
-default (width 4, 8 members, BCE+Dice weights) so it runs in minutes on the CPU.
+Cartesian product of the ``sweep`` lists (an empty list keeps the base value; ``js_weight`` is
+the localiser's ``distance_js`` weight). Width 4, 8 members, BCE+Dice weights: minutes on the CPU.
 """
 
 import importlib.util
@@ -21,5 +21,5 @@ def get_config():
     c.optim.warmup_steps = 10
     c.data.source = "synthetic"
     c.data.n_synthetic = 160
-    c.sweep = dict(lr=[1e-3, 3e-3], weight_decay=[], seed=[0, 1], bce_weight=[1.0, 0.3], dice_weight=[])
+    c.sweep = dict(lr=[1e-3, 3e-3], weight_decay=[], seed=[0, 1], bce_weight=[1.0, 0.3], dice_weight=[], js_weight=[])
     return c

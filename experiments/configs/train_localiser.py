@@ -1,23 +1,16 @@
 """`mreg train localiser`: the AlexNet-like ROI localiser on half-resolution RGB.
 
-The paper's input is the RGB image cropped to 355x627; on this CPU the crop is downscaled by 2
-(area mean) to 177x313, and the DEFAULT widths (24-64-96-96-64) are used; reported errors
-``loc_error_px_*`` are in full-resolution pixels (x ``data.downscale``), as the paper's 5.2 px.
-The paper size is ``--config.model.widths='(96, 256, 384, 384, 256)' --config.data.downscale=1
+Input: the RGB image centre-cropped to ``data.crop_hw`` (the paper's 355x627) and downscaled by
+``data.downscale`` (area mean) to ``data.input_hw`` (177x313), through the CPU-sized trunk
+``model.widths`` (24-64-96-96-64). Errors ``loc_error_px_*`` are in full-resolution pixels
+(x ``data.downscale``), as the paper's 5.2 px. The paper size is
+``--config.model.widths='(96, 256, 384, 384, 256)' --config.data.downscale=1
 --config.data.input_hw='(355, 627)'``. Loss: the distance to the target plus the heatmap's JS
 divergence from a Gaussian at it (``distance_js``, DSNT's); the paper's squared distance is
 ``--config.loss.kind=sq_distance``. Augmentation, in this order: flips, photometric jitter and a
-random similarity warp of the input (shift +-12 input px, scale 0.9-1.1, roll +-10 deg; the target
-moves with it). Validation,
-the best checkpoint and ``mreg evaluate`` use a moving average of the weights (``train.ema_decay``).
-Measured: ~330 ms a train step (batch 16 at 177x313, default widths), 28 s an epoch of 1,260
-images with its validation (2,772 s / 100) on this 2-core machine.
-The shipped model (models/localiser) is this config on ``runs/dataset_v3b`` (2,100 captures):
-100 epochs, 46 min here (best epoch 100); test split 2.92 px, 2.58 px with the four-pass flips
-(``mreg evaluate --config.eval.tta=hv``); 3.02 px on 50 fresh captures. The raw weights of the same
-step score 2.95 px on the test split. The 90-epoch run before it (no averaging, the jitter after
-the warp) scored 3.06 / 2.68 px. After 8 epochs each on the same data (no warp): squared distance
-5.13 px, distance 4.81, distance + JS 4.82.
+random similarity warp of the input (the target moves with it). Validation, the best checkpoint
+and ``mreg evaluate`` use a moving average of the weights (``train.ema_decay``). The shipped
+model's resolved config is models/localiser/config.json; its figures are in docs/results.md.
 """
 
 import ml_collections
@@ -34,7 +27,7 @@ def get_config():
     c.optim = dict(lr=1e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=100, end_factor=0.05,
                    clip_norm=10.0, b1=0.9, b2=0.999)
     # ema_decay: validation, the checkpoints' users and `mreg evaluate` run a moving average of the
-    # weights (horizon ~1 / (1 - decay) = 500 steps, 6 epochs)
+    # weights (horizon ~1 / (1 - decay) = 500 steps, 6 epochs of 1,260 images); 0 = the raw weights
     c.train = dict(batch_size=16, eval_batch_size=32, epochs=100, patience=15, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
                    data_parallel=False, resume=True, progress=True, ema_decay=0.998,

@@ -94,10 +94,10 @@ def simulate_session(cfg_json, session):
     flexion, exposure = bench.knee.flexion_deg, bench.exposure
     rc = capture.raycaster_for(bench, np.eye(4))
     records, skipped = [], Counter()
-    min_fraction = float(cfg.labelling.get("average_min_fraction", 0.5))  # of a burst's frames, for its mean point map
+    min_fraction = float(cfg.labelling.average_min_fraction)  # of a burst's frames, for its mean point map
     for i, p in enumerate(poses):
         # the camera held still for labelling.average_frames frames; the sample is the first
-        frames = capture.capture_burst(bench, p["T_world_cam"], np.eye(4), int(cfg.labelling.get("average_frames", 1)),
+        frames = capture.capture_burst(bench, p["T_world_cam"], np.eye(4), int(cfg.labelling.average_frames),
                                        timestamp_s=p["timestamp_s"], rng=np.random.default_rng([int(cfg.seed), session, i, 3]),
                                        raycaster=rc, shade_seed=session * 1000 + i)
         frame = frames[0]

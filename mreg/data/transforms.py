@@ -71,15 +71,6 @@ def _is_pixel_array(a, hw):
     return hasattr(a, "ndim") and a.ndim >= 2 and tuple(a.shape[:2]) == tuple(hw)
 
 
-def _cfg_get(cfg, name, default):
-    if cfg is None:
-        return default
-    try:
-        return cfg.get(name, default)
-    except AttributeError:
-        return getattr(cfg, name, default)
-
-
 def _zero_invalid(sample):
     """Force invalid pixels of vector keys to exactly +0.0 (a sign flip would give -0.0)."""
     valid = sample["valid"]
@@ -348,7 +339,7 @@ def adjust_saturation(rgb, factor, channel_axis=-1):
     return jnp.clip((rgb - g) * factor + g, 0.0, 1.0)
 
 
-def photometric_jitter(rgb, key, brightness=0.15, contrast=0.2, saturation=0.3, channel_axis=-1):
+def photometric_jitter(rgb, key, brightness, contrast, saturation, channel_axis=-1):
     """Random brightness (+-b), contrast (x[1-c, 1+c]) and saturation (x[1-s, 1+s]) -> float [0, 1].
 
     ``channel_axis`` says where the three colour channels are (-1: (H, W, 3); 0: (3, H, W) planes,
@@ -422,28 +413,34 @@ def _warp_planes_target(planes, centre_rc, scale, angle_rad, shift_rc):
 
 # ----------------------------------------------------------------------------- composed
 
-DEFAULT_SEGMENTER_AUG = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),
-                             scale_min=0.9, scale_max=1.1)
-# geometry beyond the flips is off by default (shift_px = rot_deg = 0, scale 1): configs written
-# before it existed resume and re-run unchanged; experiments/configs/train_localiser.py turns it on
-DEFAULT_LOCALISER_AUG = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2,
-                             saturation=0.3, shift_px=0.0, scale_min=1.0, scale_max=1.0, rot_deg=0.0)
+SEGMENTER_AUG_KEYS = ("crop_size", "hflip_prob", "vflip_prob", "rot_ks", "scale_min", "scale_max")
+LOCALISER_AUG_KEYS = ("hflip_prob", "vflip_prob", "brightness", "contrast", "saturation", "shift_px",
+                      "scale_min", "scale_max", "rot_deg")
+
+
+def _settings(cfg, keys, what):
+    """``{key: cfg[key]}`` for the augmentation settings ``keys`` (the ``augment`` block of a
+    training config); a missing one is a TransformError naming it."""
+    missing = [k for k in keys if k not in cfg]
+    if missing:
+        raise TransformError(f"{what} needs the augment settings {missing} (has {sorted(cfg)})")
+    return {k: cfg[k] for k in keys}
 
 
 def _where_tree(cond, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
-def augment_segmenter(sample, key, cfg=None, return_params=False):
+def augment_segmenter(sample, key, cfg, return_params=False):
     """Random crop (to ``crop_size``; None/0 = keep), h/v flips, a rotation k in ``rot_ks``, scale.
 
-    ``cfg`` a dict/ConfigDict with the keys of ``DEFAULT_SEGMENTER_AUG`` (missing keys take those
-    defaults); it must be static: jit with a closure, ``jax.jit(lambda s, k: augment_segmenter(s,
+    ``cfg`` a dict/ConfigDict with the keys ``SEGMENTER_AUG_KEYS`` (the training config's
+    ``augment`` block; every key required); it must be static: jit with a closure, ``jax.jit(lambda s, k: augment_segmenter(s,
     k, cfg))``. The sample must be square after the crop when ``rot_ks`` holds odd k. Order: crop,
     hflip, vflip, rot90(k), scale. With ``return_params`` also returns
     ``{'hflip', 'vflip', 'k', 'scale'}`` (traced) so a caller can rebuild the transformed K.
     """
-    g = lambda n: _cfg_get(cfg, n, DEFAULT_SEGMENTER_AUG[n])
+    g = _settings(cfg, SEGMENTER_AUG_KEYS, "augment_segmenter").__getitem__
     kc, kh, kv, kr, ks = jax.random.split(key, 5)
     size = g("crop_size")
     H, W = _hw(sample)
@@ -470,17 +467,18 @@ def augment_segmenter(sample, key, cfg=None, return_params=False):
     return sample
 
 
-def augment_localiser(rgb, centre_rc, key, cfg=None):
+def augment_localiser(rgb, centre_rc, key, cfg):
     """Random h/v flips, photometric jitter and a random similarity warp of a localiser input.
 
     Applied in that order; the target moves with every geometric step. The warp
     (:func:`warp_rgb_target`) draws a shift uniform in +-``shift_px`` per axis (input pixels), a
     scale uniform in [``scale_min``, ``scale_max``] and a rotation uniform in +-``rot_deg``
     degrees; it is skipped (traced away) when all three are off. ``rgb`` (H, W, 3) uint8 or float
-    in [0, 1]; ``centre_rc`` (2,) the target (row, col). Returns (rgb float32 in [0, 1], centre (2,) float32). ``cfg`` keys as
-    ``DEFAULT_LOCALISER_AUG``; static (close over it when jitting).
+    in [0, 1]; ``centre_rc`` (2,) the target (row, col). Returns (rgb float32 in [0, 1], centre (2,)
+    float32). ``cfg`` a dict/ConfigDict with the keys ``LOCALISER_AUG_KEYS`` (every key required);
+    static (close over it when jitting).
     """
-    g = lambda n: _cfg_get(cfg, n, DEFAULT_LOCALISER_AUG[n])
+    g = _settings(cfg, LOCALISER_AUG_KEYS, "augment_localiser").__getitem__
     kh, kv, kp = jax.random.split(key, 3)
     kw = jax.random.fold_in(key, 3)  # the warp's own stream: flips and jitter draw as before
     planes = jnp.moveaxis(to_float_rgb(rgb), -1, 0)  # (3, H, W): see _warp_planes_target

@@ -1,18 +1,20 @@
 """Networks (flax.linen): the RGB ROI localiser and the point-map U-Net segmenter.
 
 ``build_model(cfg)`` makes either from a config mapping (``architecture`` = 'localiser' or
-'unet' plus that module's fields); ``model_signature`` is the architecture/width dict stored with
+'unet' plus that module's fields: the ``model`` block of a training config); ``model_signature`` is the architecture/width dict stored with
 a checkpoint and ``check_signature`` compares two of them with an error naming the mismatch.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import jax
 
-from mreg.models.localiser import (DEFAULT_WIDTHS, LOCALISER_INPUT_HW, PAPER_WIDTHS, Localiser,
+from mreg.models.localiser import (CPU_WIDTHS, LOCALISER_INPUT_HW, PAPER_WIDTHS, Localiser,
                                    normalise_rgb, position_map)
-from mreg.models.unet import (DEFAULT_UNET, PAPER_UNET, POINT_SCALE_MM, UNET_CHANNELS, UNet, point_map_median,
+from mreg.models.unet import (CPU_UNET, PAPER_UNET, POINT_SCALE_MM, UNET_CHANNELS, UNet, point_map_median,
                               flip_average_prob, head, normalise_point_map, unet_input)
 
 
@@ -25,13 +27,6 @@ _SIGNATURE_FIELDS = {
     "localiser": ("widths", "pool_after"),
 }
 _MODULES = {"unet": UNet, "localiser": Localiser}
-
-
-def _get(cfg, name, default=None):
-    try:
-        return cfg.get(name, default)
-    except AttributeError:
-        return getattr(cfg, name, default)
 
 
 def _plain(v):
@@ -62,18 +57,23 @@ def init_variables(model, key, input_shape):
 
 
 def build_model(cfg):
-    """Localiser or UNet from a mapping with ``architecture`` and (optional) module fields."""
-    arch = _get(cfg, "architecture")
+    """Localiser or UNet from a mapping with ``architecture`` and the module's fields.
+
+    Every field without a module default (the shape, channels, dropout) is required; a missing or
+    unknown field is a ModelMismatchError naming it.
+    """
+    cfg = dict(cfg)
+    arch = cfg.pop("architecture", None)
     if arch not in _MODULES:
         raise ModelMismatchError(f"unknown architecture {arch!r}; known: {sorted(_MODULES)}")
     cls = _MODULES[arch]
-    fields = [f for f in cls.__dataclass_fields__ if f not in ("parent", "name")]
-    kwargs = {}
-    for f in fields:
-        v = _get(cfg, f, None)
-        if v is not None:
-            kwargs[f] = tuple(v) if isinstance(v, list) else v
-    return cls(**kwargs)
+    fields = {n: f for n, f in cls.__dataclass_fields__.items() if n not in ("parent", "name")}
+    unknown = sorted(set(cfg) - set(fields))
+    missing = [n for n, f in fields.items() if n not in cfg and f.default is dataclasses.MISSING]
+    if unknown or missing:
+        raise ModelMismatchError(f"{arch} model config: unknown fields {unknown}, missing fields {missing} "
+                                 f"(fields: {sorted(fields)})")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
 
 
 def model_signature(model_or_cfg):
@@ -100,6 +100,6 @@ def check_signature(expected, found, what="checkpoint"):
 __all__ = [
     "Localiser", "UNet", "build_model", "init_variables", "model_signature", "check_signature", "param_count",
     "ModelMismatchError", "normalise_point_map", "unet_input", "normalise_rgb", "position_map",
-    "head", "LOCALISER_INPUT_HW", "PAPER_WIDTHS", "DEFAULT_WIDTHS", "PAPER_UNET", "DEFAULT_UNET",
+    "head", "LOCALISER_INPUT_HW", "PAPER_WIDTHS", "CPU_WIDTHS", "PAPER_UNET", "CPU_UNET",
     "POINT_SCALE_MM", "UNET_CHANNELS", "flip_average_prob", "point_map_median",
 ]

@@ -14,15 +14,13 @@ this through the stack (``position_map``), using the same 'SAME' padding rule as
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import jax.numpy as jnp
 import flax.linen as nn
 
 LOCALISER_INPUT_HW = (355, 627)
 PAPER_WIDTHS = (96, 256, 384, 384, 256)
-DEFAULT_WIDTHS = (24, 64, 96, 96, 64)
+CPU_WIDTHS = (24, 64, 96, 96, 64)  # a CPU-sized trunk (experiments/bench_models.py times it)
 KERNELS = (11, 5, 3, 3, 3)
 STRIDES = (4, 1, 1, 1, 1)
 POOL = (3, 2)  # window, stride
@@ -43,7 +41,7 @@ def _same_out_and_pad(n, k, s):
     return out, total // 2
 
 
-def layer_geometry(pool_after=(0, 1)):
+def layer_geometry(pool_after):
     """(kernel, stride) of every spatial layer in order: convs and pools."""
     layers = []
     for i, (k, s) in enumerate(zip(KERNELS, STRIDES)):
@@ -53,7 +51,7 @@ def layer_geometry(pool_after=(0, 1)):
     return layers
 
 
-def position_map(height, width, pool_after=(0, 1)):
+def position_map(height, width, pool_after):
     """(h, w, 2) float32 centres (row, col) in input pixels of the final feature map's cells."""
     coords = []
     for n in (height, width):
@@ -72,14 +70,15 @@ class Localiser(nn.Module):
     """ROI localiser: (B, H, W, 3) normalised RGB -> ((B, 2) centre (row, col) px, (B, h, w) heatmap).
 
     ``widths`` the five conv channel counts (``PAPER_WIDTHS`` = 96-256-384-384-256 as AlexNet;
-    ``DEFAULT_WIDTHS`` a CPU-sized one); ``dropout`` rate before the 1x1 conv (train only);
-    ``pool_after`` the conv indices followed by a max-pool (default (0, 1): final stride 16).
+    ``CPU_WIDTHS`` a CPU-sized one); ``dropout`` rate before the 1x1 conv (train only);
+    ``pool_after`` the conv indices followed by a max-pool ((0, 1): final stride 16). A training
+    run's values are its config's ``model`` block (experiments/configs/train_localiser.py).
     Call with ``train=True`` (and a 'dropout' rng, ``mutable=['batch_stats']``) to train.
     """
 
-    widths: tuple = DEFAULT_WIDTHS
-    dropout: float = 0.0
-    pool_after: tuple = (0, 1)
+    widths: tuple
+    dropout: float
+    pool_after: tuple
     bn_momentum: float = 0.9
 
     @nn.compact
@@ -133,7 +132,3 @@ def flip_average(predict_rc, rgb, tta="hv"):
         preds.append(jnp.stack([row, col], -1))
     return jnp.mean(jnp.stack(preds), 0)
 
-
-def final_stride(pool_after=(0, 1)):
-    """Input pixels per cell of the final feature map."""
-    return math.prod(s for _, s in layer_geometry(pool_after))

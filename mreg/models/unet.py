@@ -10,10 +10,12 @@ frame).
 
 Architecture: ``depth`` down-steps; level i has ``base_width * 2**i`` channels, two 3x3 convs
 (each + batch norm, optional, + ReLU) per level, 2x2 max-pool down, 2x2 stride-2 transposed
-conv up, skip concatenation, and a 1x1 conv head giving one logit per pixel. ``base_width=64,
-depth=4`` is the classic U-Net (64-128-256-512-1024), the paper size; the default
-``base_width=16, depth=3`` (16-32-64-128) is CPU-sized. The crop side must be divisible by
-``2**depth``.
+conv up, skip concatenation, and a 1x1 conv head giving one logit per pixel. ``PAPER_UNET``
+(``base_width=64, depth=4``) is the classic U-Net (64-128-256-512-1024), the paper size;
+``CPU_UNET`` (``base_width=16, depth=3``: 16-32-64-128) a CPU-sized one that
+experiments/bench_models.py times. The size a training run uses is its config's ``model`` block
+(experiments/configs/train_segmenter.py): the module's shape fields have no defaults. The crop
+side must be divisible by ``2**depth``.
 
 ``head_activation`` is 'sigmoid' (the paper's output, a femur probability) or 'relu' (the paper's
 pre-training head); the module returns logits, ``activate=True`` applies the head activation.
@@ -29,7 +31,7 @@ from mreg.models.localiser import TTA_FLIPS, normalise_rgb
 
 POINT_SCALE_MM = 50.0
 PAPER_UNET = dict(base_width=64, depth=4)
-DEFAULT_UNET = dict(base_width=16, depth=3)
+CPU_UNET = dict(base_width=16, depth=3)
 
 
 def normalise_point_map(xyz, valid, scale_mm=POINT_SCALE_MM, median_mm=None):
@@ -137,13 +139,17 @@ class _ConvBlock(nn.Module):
 
 
 class UNet(nn.Module):
-    """U-Net: (B, H, W, in_channels) -> (B, H, W) logits (or activations with ``activate``)."""
+    """U-Net: (B, H, W, in_channels) -> (B, H, W) logits (or activations with ``activate``).
 
-    base_width: int = DEFAULT_UNET["base_width"]
-    depth: int = DEFAULT_UNET["depth"]
-    in_channels: int = 4
-    use_batchnorm: bool = True
-    dropout: float = 0.0
+    ``in_channels`` one of ``UNET_CHANNELS``; ``dropout`` the rate at the bottom (train only);
+    ``head_activation`` the head ``activate=True`` applies (see the module docstring).
+    """
+
+    base_width: int
+    depth: int
+    in_channels: int
+    use_batchnorm: bool
+    dropout: float
     head_activation: str = "sigmoid"
 
     @nn.compact

@@ -3,7 +3,7 @@
 Layout of a checkpoint folder ``DIR`` (``OUT/checkpoints`` for a training run):
 
 - ``DIR/signature.json``  ``mreg.models.model_signature`` of the model (architecture + widths)
-- ``DIR/config.json``     the full training config
+- ``DIR/config.json``     the full training config (read back by ``read_config``)
 - ``DIR/latest/<step>/``  the most recent states (orbax CheckpointManager, saved every
                           ``train.ckpt_every_steps`` and after each epoch), for resuming
 - ``DIR/best/<step>/``    the state with the best validation metric (kept: 1)
@@ -91,13 +91,39 @@ def read_signature(directory):
 
 
 def read_config(directory):
-    """The training config saved with a checkpoint, as a ConfigDict."""
+    """The training config saved with a checkpoint, as a locked ConfigDict, complete.
+
+    A checkpoint keeps the config it was trained with; a key added to the training configs
+    after it was written is missing there. This is the one place such keys are filled: from the
+    task's current default config (``mreg.config.default_config("train_<task>")``), by
+    ``fill_missing``; every saved key keeps its saved value. The code then reads every key as an
+    attribute. A filled value is the current default: a key that shapes the saved state
+    (``train.ema_decay`` > 0 adds the weight average) must keep a default that matches the
+    checkpoints without it (the segmenter's 0.0).
+    """
     import ml_collections
+
+    from mreg.config import default_config
 
     path = Path(directory) / "config.json"
     if not path.is_file():
         raise CheckpointError(f"{directory} has no config.json")
-    return ml_collections.ConfigDict(json.loads(path.read_text()))
+    cfg = ml_collections.ConfigDict(json.loads(path.read_text()))
+    if cfg.get("task") not in ("segmenter", "localiser"):
+        raise CheckpointError(f"{path}: 'task' must be 'segmenter' or 'localiser', got {cfg.get('task')!r}")
+    fill_missing(cfg, default_config(f"train_{cfg.task}"))
+    cfg.lock()
+    return cfg
+
+
+def fill_missing(cfg, default):
+    """Add to ``cfg`` (in place) every key of ``default`` it lacks, at any depth; returns ``cfg``."""
+    for key, value in default.items():
+        if key not in cfg:
+            cfg[key] = value
+        elif hasattr(value, "items") and hasattr(cfg[key], "items"):
+            fill_missing(cfg[key], value)
+    return cfg
 
 
 def restore(directory, template, which="best", step=None, expected_signature=None, managers=None):

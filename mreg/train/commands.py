@@ -108,9 +108,7 @@ def _synthetic(cfg, n, seed):
 
 
 def _uses_rgb(cfg):
-    from mreg.train import steps as St
-
-    return cfg.task == "segmenter" and int(St.cfg_get(cfg, "model.in_channels", 4) or 4) == 7
+    return cfg.task == "segmenter" and int(cfg.model.in_channels) == 7
 
 
 def _with_rgb(cfg, ds, idx, arrays):
@@ -131,11 +129,11 @@ def _task_arrays(cfg, ds, idx):
 
 def training_data(cfg):
     """{'train', 'val', 'test'} arrays for ``cfg.task`` from ``cfg.data`` (see module doc)."""
-    from mreg.train import steps as St, synthetic as S
+    from mreg.train import synthetic as S
 
-    src = St.cfg_get(cfg, "data.source", "synthetic")
+    src = cfg.data.source
     if src == "synthetic":
-        return S.split(_synthetic(cfg, int(cfg.data.n_synthetic), int(St.cfg_get(cfg, "data.seed", 0))))
+        return S.split(_synthetic(cfg, int(cfg.data.n_synthetic), int(cfg.data.seed)))
     if src == "dataset":
         from mreg.data import dataset as D
 
@@ -143,9 +141,8 @@ def training_data(cfg):
         n = len(ds["session"])
         table = D.augmentation_table(n, n, 0)  # identity table: one sample per capture
         splits = D.split_samples(table, ds["session"], ds["camera_pose_id"],
-                                 mode=St.cfg_get(cfg, "data.split_mode", "random"),
-                                 seed=int(St.cfg_get(cfg, "data.seed", 0)))
-        labels = St.cfg_get(cfg, "data.labels", "auto")
+                                 mode=cfg.data.split_mode, seed=int(cfg.data.seed))
+        labels = cfg.data.labels
         if labels not in ("auto", "ground_truth"):
             raise ConfigError(f"data.labels must be 'auto' or 'ground_truth', got {labels!r}")
         arrays = gt_arrays if labels == "ground_truth" else _task_arrays
@@ -173,15 +170,11 @@ def gt_arrays(cfg, ds, idx):
 def simulate_test_set(cfg, out_dir):
     """Simulate a fresh, seeded test dataset (``eval.sim_sessions`` x ``eval.sim_poses`` captures,
     seed ``eval.seed``: never the training data's seed) into ``out_dir``; returns the dataset dict."""
-    from mreg.config import load_config
+    from mreg.config import default_config
     from mreg.data import dataset as D, make
-    from mreg.train import steps as St
 
-    repo = Path(__file__).resolve().parents[2]
-    seed = int(St.cfg_get(cfg, "eval.seed", 12345))
-    dcfg = load_config(repo / "experiments" / "configs" / "dataset.py",
-                       [f"seed={seed}", f"n_sessions={int(St.cfg_get(cfg, 'eval.sim_sessions', 4))}",
-                        f"poses_per_session={int(St.cfg_get(cfg, 'eval.sim_poses', 10))}", "n_samples=1"])
+    dcfg = default_config("dataset", [f"seed={int(cfg.eval.seed)}", f"n_sessions={int(cfg.eval.sim_sessions)}",
+                                      f"poses_per_session={int(cfg.eval.sim_poses)}", "n_samples=1"])
     make.run(dcfg, out_dir)
     return D.load_dataset(out_dir)
 
@@ -190,11 +183,9 @@ def evaluation_data(cfg, trained_cfg, out_dir=None):
     """Test arrays for ``mreg evaluate`` against the simulator's ground truth: the dataset folder
     ``eval.data_dir`` if given, else a freshly simulated test set (``simulate_test_set``);
     ``eval.source='synthetic'`` uses synthetic arrays (smoke tests)."""
-    from mreg.train import steps as St
-
-    if St.cfg_get(cfg, "eval.source", "simulate") == "synthetic":
-        return _synthetic(trained_cfg, int(St.cfg_get(cfg, "eval.n_images", 64)), int(St.cfg_get(cfg, "eval.seed", 12345)))
-    d = St.cfg_get(cfg, "eval.data_dir", "")
+    if cfg.eval.source == "synthetic":
+        return _synthetic(trained_cfg, int(cfg.eval.n_images), int(cfg.eval.seed))
+    d = cfg.eval.data_dir
     if d:
         from mreg.data import dataset as D
 
@@ -212,21 +203,18 @@ TRAIN_DATA_HOOK = training_data
 
 def train_cmd(cfg, out_dir, args):
     """``mreg train localiser|segmenter``: train, keep the best checkpoint, test metrics."""
-    from mreg.train import loop as L, steps as St
+    from mreg.train import loop as L
 
     _check_network(cfg, args)
     data = TRAIN_DATA_HOOK(cfg)
-    return L.train(cfg, data, out_dir, resume=bool(St.cfg_get(cfg, "train.resume", True)),
-                   progress=bool(St.cfg_get(cfg, "train.progress", True)))
+    return L.train(cfg, data, out_dir, resume=bool(cfg.train.resume), progress=bool(cfg.train.progress))
 
 
 def sweep_cmd(cfg, out_dir, args):
     """``mreg sweep``: vmapped hyperparameter sweep; table, plot and per-member results."""
-    from mreg.train import steps as St
-
     from mreg.train import sweep as W
 
-    return W.sweep(cfg, TRAIN_DATA_HOOK(cfg), out_dir, progress=bool(St.cfg_get(cfg, "train.progress", True)))
+    return W.sweep(cfg, TRAIN_DATA_HOOK(cfg), out_dir, progress=bool(cfg.train.progress))
 
 
 def evaluate_cmd(cfg, out_dir, args):
@@ -234,22 +222,22 @@ def evaluate_cmd(cfg, out_dir, args):
     from mreg.train import loop as L, steps as St
 
     _check_network(cfg, args)
-    ckpt = Path(St.cfg_get(cfg, "eval.checkpoint", ""))
+    ckpt = Path(cfg.eval.checkpoint)
     if not ckpt.is_absolute():
         ckpt = Path(__file__).resolve().parents[2] / ckpt
-    task, state, saved = L.load_trained(ckpt, St.cfg_get(cfg, "eval.which", "best"))
+    task, state, saved = L.load_trained(ckpt, cfg.eval.which)
     if saved.task != cfg.task:
         raise ConfigError(f"checkpoint {ckpt} holds a {saved.task}, not a {cfg.task}")
     arrays = EVAL_DATA_HOOK(cfg, saved, out_dir)
     St.check_arrays(task, arrays, "evaluation data")
-    bs = int(St.cfg_get(saved, "train.eval_batch_size", 16))
-    tta = str(St.cfg_get(cfg, "eval.tta", "none"))
+    bs = int(saved.train.eval_batch_size)
+    tta = str(cfg.eval.tta)
     from mreg.models.localiser import TTA_FLIPS
 
     if tta not in TTA_FLIPS:
         raise ConfigError(f"eval.tta must be one of {sorted(TTA_FLIPS)}, got {tta!r}")
     per = L.evaluate_arrays(task, St.make_eval_step(task, tta), state, arrays, bs)
-    res = L.summarize_task(task, per, float(St.cfg_get(saved, "data.downscale", 1.0) or 1.0))
+    res = L.summarize_task(task, per, float(saved.data.downscale))
     res.update({"checkpoint": str(ckpt), "step": int(state.step), "task": task.kind})
     res["tta"] = tta
     return res

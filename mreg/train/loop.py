@@ -14,16 +14,23 @@ and bookkeeping). Determinism: the order of epoch ``e`` is ``default_rng([data_s
 permutation and step ``s`` draws its dropout/augmentation from ``fold_in(rng, s)``, so a run
 resumed from a checkpoint replays exactly what the uninterrupted run would have done.
 
+``train`` reads top to bottom as its steps: the settings (``LoopSettings``), the splits checked
+(``_check_splits``), the state to start from (``_initial_state``: fresh, resumed or fine-tuned),
+then per epoch ``_train_epoch`` and ``_validate_epoch`` (best checkpoint, early stopping), and
+the best state's test metrics (``_test_best``, ``_results``).
+
 Localiser errors are reported in *original image* pixels: ``loc_error_px_*`` =
 ``data.downscale`` x the error in network-input pixels (``loc_error_input_px_*``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
 from pathlib import Path
+from typing import Callable, NamedTuple
 
 import numpy as np
 import jax
@@ -121,20 +128,173 @@ def _cached_task_and_steps(cfg, n_train):
         if len(_STEP_CACHE) > 8:
             _STEP_CACHE.clear()
         task = St.make_task(cfg, n_train)
-        _STEP_CACHE[key] = (task,) + _step_fns(task, cfg)
+        _STEP_CACHE[key] = (task, _step_fns(task, cfg))
     return _STEP_CACHE[key]
 
 
+class Steps(NamedTuple):
+    """The jitted steps of a run and how a batch and a state are put on the devices."""
+
+    train: Callable  # (state, batch) -> (state, metrics)
+    eval: Callable  # (state, batch) -> per-image metrics
+    put_batch: Callable
+    put_state: Callable
+
+
 def _step_fns(task, cfg):
-    """(train_step, eval_step, put_batch, put_state) — single device or data-parallel."""
-    if St.cfg_get(cfg, "train.data_parallel", False):
+    """Steps on a single device, or data-parallel (``train.data_parallel``)."""
+    if cfg.train.data_parallel:
         from mreg.train import parallel as P
 
         mesh = P.make_mesh()
         ts, es = P.make_sharded_steps(task, mesh)
-        return ts, es, lambda b: P.shard_batch(b, mesh), lambda s: P.replicate(s, mesh)
+        return Steps(ts, es, lambda b: P.shard_batch(b, mesh), lambda s: P.replicate(s, mesh))
     ident = lambda x: x
-    return St.make_train_step(task), St.make_eval_step(task), ident, ident
+    return Steps(St.make_train_step(task), St.make_eval_step(task), ident, ident)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSettings:
+    """The ``train`` block's loop settings (and ``data.downscale``), read once from a config."""
+
+    batch_size: int
+    eval_batch_size: int
+    epochs: int
+    patience: int  # epochs without improvement before stopping; 0 = never stop early
+    data_seed: int
+    ckpt_every_steps: int  # also save ``latest`` every this many steps; 0 = after each epoch only
+    log_every_steps: int
+    downscale: float  # localiser: full-resolution pixels per network-input pixel
+
+    @classmethod
+    def from_config(cls, cfg):
+        s = cls(batch_size=int(cfg.train.batch_size), eval_batch_size=int(cfg.train.eval_batch_size),
+                epochs=int(cfg.train.epochs), patience=int(cfg.train.patience), data_seed=int(cfg.train.data_seed),
+                ckpt_every_steps=int(cfg.train.ckpt_every_steps), log_every_steps=int(cfg.train.log_every_steps),
+                downscale=float(cfg.data.downscale))
+        if s.log_every_steps < 1:
+            raise St.TrainConfigError(f"train.log_every_steps must be >= 1, got {s.log_every_steps}")
+        return s
+
+
+def _fresh_meta():
+    """The loop's bookkeeping saved with every checkpoint (see mreg.train.checkpoint)."""
+    return {"epochs_done": 0, "history": [], "best": None, "best_epoch": None, "bad_epochs": 0,
+            "stopped_early": False, "train_seconds": 0.0}
+
+
+def _check_splits(task, data, batch_size):
+    """Number of training samples, after checking every split against ``task``."""
+    for name in ("train", "val", "test"):
+        if name not in data:
+            raise St.DataMismatchError(f"data has no {name!r} split (has {sorted(data)})")
+    n_train = St.check_arrays(task, data["train"], "train split")
+    St.check_arrays(task, data["val"], "val split")
+    St.check_arrays(task, data["test"], "test split")
+    if n_train < batch_size:
+        raise St.DataMismatchError(f"train split has {n_train} samples, fewer than batch_size {batch_size}")
+    return n_train
+
+
+def _initial_state(cfg, task, ckpt, log, resume):
+    """(state, meta) to start from: ``latest`` when resuming, else fresh weights (or ``train.init_from``'s)."""
+    state = St.init_state(task, int(cfg.seed))
+    if resume and ckpt.latest_step() is not None:
+        state, meta = ckpt.restore(state)
+        log(event="resume", step=int(state.step))
+        return state, meta
+    if cfg.train.init_from:
+        state = init_from_trained(state, str(cfg.train.init_from))
+        log(event="init_from", checkpoint=str(cfg.train.init_from))
+    return state, _fresh_meta()
+
+
+def _train_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start, progress, stop_after_steps):
+    """One epoch of optimizer steps (from where ``state`` stands in it). Returns (state, step at
+    which ``stop_after_steps`` interrupted it, else None)."""
+    spe = task.steps_per_epoch
+    step = int(state.step)
+    start_batch = step - epoch * spe
+    bar = tqdm(total=spe, initial=start_batch, desc=f"{task.kind} epoch {epoch + 1}/{settings.epochs}",
+               disable=not progress, leave=False)
+    try:
+        for batch, _ in batches_from_arrays(data["train"], settings.batch_size, settings.data_seed, epoch, True,
+                                            True, start_batch, task.input_keys):
+            state, m = steps.train(state, steps.put_batch(batch))
+            step += 1  # counted here: int(state.step) would wait for the step to finish
+            bar.update(1)
+            if step % settings.log_every_steps == 0 or step == 1:
+                mm = {k: float(v) for k, v in m.items()}
+                bar.set_postfix(loss=f"{mm['loss']:.4g}")
+                log(event="train", step=step, epoch=epoch, **mm)
+            if stop_after_steps is not None and step >= stop_after_steps:
+                return state, step
+            if settings.ckpt_every_steps and step % settings.ckpt_every_steps == 0:
+                meta["train_seconds"] = time.perf_counter() - t_start
+                ckpt.save_latest(state, meta)
+    finally:
+        bar.close()
+    return state, None
+
+
+def _split_summary(task, steps, state, data, split, settings):
+    """Metric summary (``summarize_task``) of ``state`` on one split."""
+    per = evaluate_arrays(task, steps.eval, state, data[split], settings.eval_batch_size, steps.put_batch)
+    return summarize_task(task, per, settings.downscale)
+
+
+def _validate_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start):
+    """Validate the moving-average weights after ``epoch``, update ``meta`` (best, patience) and
+    save ``best`` (when improved) and ``latest``."""
+    val = _split_summary(task, steps, averaged(state), data, "val", settings)
+    v = float(monitor_value(task, val))
+    if not np.isfinite(v):
+        raise FloatingPointError(f"validation {task.monitor} is {v} after epoch {epoch + 1}")
+    improved = _better(task, v, meta["best"])
+    meta["history"].append({"epoch": epoch + 1, "step": int(state.step), task.monitor: v})
+    meta["epochs_done"] = epoch + 1
+    if improved:
+        meta.update(best=v, best_epoch=epoch + 1, bad_epochs=0)
+    else:
+        meta["bad_epochs"] += 1
+    if settings.patience and meta["bad_epochs"] >= settings.patience:
+        meta["stopped_early"] = True
+    meta["train_seconds"] = time.perf_counter() - t_start
+    log(event="val", epoch=epoch + 1, step=int(state.step), improved=improved, **val)
+    if improved:
+        ckpt.save_best(state, meta)
+    ckpt.save_latest(state, meta)
+
+
+def _test_best(task, steps, state, data, settings, ckpt):
+    """(best state, its test and validation summaries on the averaged weights, its test summary
+    on the raw weights or None without averaging)."""
+    best_state, _ = ckpt.restore(state, which="best")
+    best_state = steps.put_state(best_state)
+    test = _split_summary(task, steps, averaged(best_state), data, "test", settings)
+    val = _split_summary(task, steps, averaged(best_state), data, "val", settings)
+    raw = _split_summary(task, steps, best_state, data, "test", settings) if best_state.ema is not None else None
+    return best_state, test, val, raw
+
+
+def _results(task, state, best_state, meta, test, val_best, test_raw, data, out):
+    """The results dict of a finished run (see the module docstring)."""
+    keys = task.input_keys
+    results = dict(test)
+    results.update({
+        "task": task.kind, "monitor": task.monitor, "best_val": meta["best"], "best_epoch": meta["best_epoch"],
+        "epochs_run": meta["epochs_done"], "stopped_early": meta["stopped_early"], "steps": int(state.step),
+        "best_step": int(best_state.step), "train_seconds": round(float(meta["train_seconds"]), 2),
+        "n_train": len(data["train"][keys[0]]), "n_val": len(data["val"][keys[0]]),
+        "n_test": len(data["test"][keys[0]]),
+        "val": {k: val_best[k] for k in val_best if not k.endswith("_sd")},
+        "param_count": _param_count(best_state.params), "checkpoint": str(out / "checkpoints"),
+        "history": meta["history"],
+    })
+    if test_raw is not None:
+        results["ema_decay"] = task.ema_decay
+        results["test_without_ema"] = {k: test_raw[k] for k in test_raw if k != "n_images"}
+    return results
 
 
 def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=None):
@@ -145,106 +305,28 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for name in ("train", "val", "test"):
-        if name not in data:
-            raise St.DataMismatchError(f"data has no {name!r} split (has {sorted(data)})")
-    task0 = St.make_task(cfg)
-    n_train = St.check_arrays(task0, data["train"], "train split")
-    St.check_arrays(task0, data["val"], "val split")
-    St.check_arrays(task0, data["test"], "test split")
-    task, train_fn, eval_fn, put, put_state = _cached_task_and_steps(cfg, n_train)
-    bs = int(St.cfg_get(cfg, "train.batch_size", 16))
-    if n_train < bs:
-        raise St.DataMismatchError(f"train split has {n_train} samples, fewer than batch_size {bs}")
-    ebs = int(St.cfg_get(cfg, "train.eval_batch_size", bs))
-    epochs = int(St.cfg_get(cfg, "train.epochs", 1))
-    patience = int(St.cfg_get(cfg, "train.patience", 0) or 0)
-    data_seed = int(St.cfg_get(cfg, "train.data_seed", 0))
-    ckpt_every = int(St.cfg_get(cfg, "train.ckpt_every_steps", 0) or 0)
-    log_every = max(int(St.cfg_get(cfg, "train.log_every_steps", 10) or 10), 1)
-    downscale = float(St.cfg_get(cfg, "data.downscale", 1.0) or 1.0)
-    spe = task.steps_per_epoch
-
+    settings = LoopSettings.from_config(cfg)
+    n_train = _check_splits(St.make_task(cfg), data, settings.batch_size)
+    task, steps = _cached_task_and_steps(cfg, n_train)
     ckpt = C.Checkpointer(out / "checkpoints", cfg)
     log = _Log(out / "metrics.jsonl")
-    state = St.init_state(task, int(St.cfg_get(cfg, "seed", 0)))
-    meta = {"epochs_done": 0, "history": [], "best": None, "best_epoch": None, "bad_epochs": 0,
-            "stopped_early": False, "train_seconds": 0.0}
-    if resume and ckpt.latest_step() is not None:
-        state, meta = ckpt.restore(state)
-        log(event="resume", step=int(state.step))
-    elif St.cfg_get(cfg, "train.init_from", ""):
-        state = init_from_trained(state, str(cfg.train.init_from))
-        log(event="init_from", checkpoint=str(cfg.train.init_from))
-    state = put_state(state)
-    keys = task.input_keys
-    t_start = time.perf_counter() - float(meta["train_seconds"])
     try:
-        for epoch in range(int(meta["epochs_done"]), epochs):
+        state, meta = _initial_state(cfg, task, ckpt, log, resume)
+        state = steps.put_state(state)
+        t_start = time.perf_counter() - float(meta["train_seconds"])
+        for epoch in range(int(meta["epochs_done"]), settings.epochs):
             if meta["stopped_early"]:
                 break
-            step = int(state.step)
-            start_batch = step - epoch * spe
-            bar = tqdm(total=spe, initial=start_batch, desc=f"{task.kind} epoch {epoch + 1}/{epochs}",
-                       disable=not progress, leave=False)
-            for batch, _ in batches_from_arrays(data["train"], bs, data_seed, epoch, True, True,
-                                                start_batch, keys):
-                state, m = train_fn(state, put(batch))
-                step += 1  # counted here: int(state.step) would wait for the step to finish
-                bar.update(1)
-                if step % log_every == 0 or step == 1:
-                    mm = {k: float(v) for k, v in m.items()}
-                    bar.set_postfix(loss=f"{mm['loss']:.4g}")
-                    log(event="train", step=step, epoch=epoch, **mm)
-                if stop_after_steps is not None and step >= stop_after_steps:
-                    bar.close()
-                    return {"interrupted_at_step": step}
-                if ckpt_every and step % ckpt_every == 0:
-                    meta["train_seconds"] = time.perf_counter() - t_start
-                    ckpt.save_latest(state, meta)
-            bar.close()
-            val = summarize_task(task, evaluate_arrays(task, eval_fn, averaged(state), data["val"], ebs, put),
-                                 downscale)
-            v = float(monitor_value(task, val))
-            if not np.isfinite(v):
-                raise FloatingPointError(f"validation {task.monitor} is {v} after epoch {epoch + 1}")
-            improved = _better(task, v, meta["best"])
-            meta["history"].append({"epoch": epoch + 1, "step": int(state.step), task.monitor: v})
-            meta["epochs_done"] = epoch + 1
-            if improved:
-                meta.update(best=v, best_epoch=epoch + 1, bad_epochs=0)
-            else:
-                meta["bad_epochs"] += 1
-            if patience and meta["bad_epochs"] >= patience:
-                meta["stopped_early"] = True
-            meta["train_seconds"] = time.perf_counter() - t_start
-            log(event="val", epoch=epoch + 1, step=int(state.step), improved=improved, **val)
-            if improved:
-                ckpt.save_best(state, meta)
-            ckpt.save_latest(state, meta)
-        best_state, best_meta = ckpt.restore(state, which="best")
-        best_state = put_state(best_state)
-        run = lambda st, split: summarize_task(task, evaluate_arrays(task, eval_fn, st, data[split], ebs, put),
-                                               downscale)
-        test, val_best = run(averaged(best_state), "test"), run(averaged(best_state), "val")
-        # the same step's raw weights, for what the average gave
-        test_raw = run(best_state, "test") if best_state.ema is not None else None
+            state, stopped_at = _train_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start,
+                                             progress, stop_after_steps)
+            if stopped_at is not None:
+                return {"interrupted_at_step": stopped_at}
+            _validate_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start)
+        best_state, test, val_best, test_raw = _test_best(task, steps, state, data, settings, ckpt)
     finally:
         log.close()
         ckpt.close()
-    results = dict(test)
-    results.update({
-        "task": task.kind, "monitor": task.monitor, "best_val": meta["best"], "best_epoch": meta["best_epoch"],
-        "epochs_run": meta["epochs_done"], "stopped_early": meta["stopped_early"], "steps": int(state.step),
-        "best_step": int(best_state.step), "train_seconds": round(float(meta["train_seconds"]), 2),
-        "n_train": n_train, "n_val": len(data["val"][keys[0]]), "n_test": len(data["test"][keys[0]]),
-        "val": {k: val_best[k] for k in val_best if not k.endswith("_sd")},
-        "param_count": _param_count(best_state.params), "checkpoint": str(out / "checkpoints"),
-        "history": meta["history"],
-    })
-    if test_raw is not None:
-        results["ema_decay"] = task.ema_decay
-        results["test_without_ema"] = {k: test_raw[k] for k in test_raw if k != "n_images"}
+    results = _results(task, state, best_state, meta, test, val_best, test_raw, data, out)
     (out / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True, default=float))
     return results
 

@@ -79,27 +79,6 @@ class TrainConfigError(ValueError):
     """A training config value that cannot be used."""
 
 
-def cfg_get(cfg, dotted, default=None):
-    """``cfg.a.b`` for a ConfigDict / dict, or ``default`` when any part is missing."""
-    node = cfg
-    for p in dotted.split("."):
-        if node is None:
-            return default
-        try:
-            node = node[p] if p in node else None
-        except TypeError:
-            node = getattr(node, p, None)
-        if node is None:
-            return default
-    return node
-
-
-def _plain(d):
-    if d is None:
-        return {}
-    return d.to_dict() if hasattr(d, "to_dict") else dict(d)
-
-
 # ----------------------------------------------------------------------------- optimizer
 
 def schedule_factor(kind, total_steps, warmup_steps=0, end_factor=0.0):
@@ -122,16 +101,15 @@ def schedule_factor(kind, total_steps, warmup_steps=0, end_factor=0.0):
 
 
 def make_optimizer(ocfg, total_steps):
-    """adamw (learning_rate / weight_decay injected into the state) x schedule factor."""
-    factor = schedule_factor(cfg_get(ocfg, "schedule", "constant"), total_steps,
-                             cfg_get(ocfg, "warmup_steps", 0), cfg_get(ocfg, "end_factor", 0.0))
+    """adamw (learning_rate / weight_decay injected into the state) x schedule factor, from the
+    ``optim`` block of a training config (``clip_norm`` 0 = no clipping)."""
+    factor = schedule_factor(ocfg.schedule, total_steps, ocfg.warmup_steps, ocfg.end_factor)
     parts = []
-    clip = float(cfg_get(ocfg, "clip_norm", 0.0) or 0.0)
+    clip = float(ocfg.clip_norm)
     if clip > 0:
         parts.append(optax.clip_by_global_norm(clip))
     parts.append(optax.inject_hyperparams(optax.adamw)(
-        learning_rate=float(cfg_get(ocfg, "lr", 1e-3)), b1=float(cfg_get(ocfg, "b1", 0.9)),
-        b2=float(cfg_get(ocfg, "b2", 0.999)), weight_decay=float(cfg_get(ocfg, "weight_decay", 0.0))))
+        learning_rate=float(ocfg.lr), b1=float(ocfg.b1), b2=float(ocfg.b2), weight_decay=float(ocfg.weight_decay)))
     parts.append(optax.scale_by_schedule(factor))
     return optax.chain(*parts), factor
 
@@ -163,14 +141,14 @@ class Task:
     loss_kind: str
     hparams: dict  # initial float32 loss hyperparameters (see state.TrainState.hparams)
     augment: dict
-    stored_size: int = 160  # segmenter: side of the stored crops
-    crop_size: int = 128  # segmenter: network input side
-    input_hw: tuple = (177, 313)  # localiser: network input (H, W)
-    in_channels: int = 4
-    monitor: str = "weighted_iou"
-    monitor_mode: str = "max"
-    steps_per_epoch: int = 1
-    ema_decay: float = 0.0  # > 0: keep a moving average of the weights (TrainState.ema)
+    in_channels: int  # network input channels (3 for the localiser's RGB)
+    monitor: str
+    monitor_mode: str
+    steps_per_epoch: int
+    ema_decay: float  # > 0: keep a moving average of the weights (TrainState.ema)
+    stored_size: int | None = None  # segmenter: side of the stored crops (None for the localiser)
+    crop_size: int | None = None  # segmenter: network input side
+    input_hw: tuple | None = None  # localiser: network input (H, W) (None for the segmenter)
 
     def input_shape(self, batch=1):
         if self.kind == "segmenter":
@@ -194,59 +172,67 @@ class Task:
         return SEG_METRICS if self.kind == "segmenter" else LOC_METRICS
 
 
-def make_task(cfg, n_train=None):
-    """Task from a training config (see experiments/configs/train_*.py); ``n_train`` training
-    samples set the steps per epoch (for the schedule and the ReLU pre-training length)."""
-    kind = cfg_get(cfg, "task")
-    if kind not in ("segmenter", "localiser"):
-        raise TrainConfigError(f"config 'task' must be 'segmenter' or 'localiser', got {kind!r}")
-    mcfg = _plain(cfg_get(cfg, "model"))
-    arch = mcfg.get("architecture")
-    want = "unet" if kind == "segmenter" else "localiser"
-    if arch != want:
-        raise TrainConfigError(f"task {kind!r} needs model.architecture {want!r}, got {arch!r}")
-    model = Mo.build_model(mcfg)
-    bs = int(cfg_get(cfg, "train.batch_size", 16))
-    n_train = int(n_train) if n_train else bs
-    spe = max(n_train // bs, 1)
-    epochs = int(cfg_get(cfg, "train.epochs", 1))
-    tx, factor = make_optimizer(cfg_get(cfg, "optim"), spe * epochs)
-    loss_kind = cfg_get(cfg, "loss.kind", "paper_mse" if kind == "segmenter" else "sq_distance")
-    hp = {}
+def _loss_hparams(cfg, kind, steps_per_epoch):
+    """(loss kind, initial loss hyperparameters) of the config's ``loss`` block."""
+    loss_kind = cfg.loss.kind
     if kind == "segmenter":
         if loss_kind not in SEG_LOSSES:
             raise TrainConfigError(f"segmenter loss.kind must be one of {SEG_LOSSES}, got {loss_kind!r}")
-        pre = int(cfg_get(cfg, "loss.relu_pretrain_epochs", 0)) * spe if loss_kind == "paper_mse" else 0
-        hp = {"relu_pretrain_steps": pre,
-              "bce_weight": float(cfg_get(cfg, "loss.bce_weight", 1.0)),
-              "dice_weight": float(cfg_get(cfg, "loss.dice_weight", 1.0))}
+        pre = int(cfg.loss.relu_pretrain_epochs) * steps_per_epoch if loss_kind == "paper_mse" else 0
+        hp = {"relu_pretrain_steps": pre, "bce_weight": float(cfg.loss.bce_weight),
+              "dice_weight": float(cfg.loss.dice_weight)}
     else:
         if loss_kind not in LS.LOCALISER_LOSSES:
             raise TrainConfigError(f"localiser loss.kind must be one of {LS.LOCALISER_LOSSES}, got {loss_kind!r}")
+        hp = {}
         if loss_kind == "distance_js":
-            hp = {"js_weight": float(cfg_get(cfg, "loss.js_weight", 1.0)),
-                  "js_sigma_px": float(cfg_get(cfg, "loss.js_sigma_px", 16.0))}
-    hp = {k: np.float32(v) for k, v in hp.items()}
-    crop = int(cfg_get(cfg, "augment.crop_size", 128) or cfg_get(cfg, "data.stored_size", 160))
-    monitor = cfg_get(cfg, "train.monitor", "weighted_iou" if kind == "segmenter" else "loc_error_px")
-    mode = cfg_get(cfg, "train.monitor_mode", "max" if kind == "segmenter" else "min")
+            hp = {"js_weight": float(cfg.loss.js_weight), "js_sigma_px": float(cfg.loss.js_sigma_px)}
+    return loss_kind, {k: np.float32(v) for k, v in hp.items()}
+
+
+def _input_fields(cfg, kind):
+    """The Task fields that fix the network input: the segmenter's crop sizes and channels, the
+    localiser's input size (``augment.crop_size`` 0 or None: the whole stored crop)."""
+    if kind == "segmenter":
+        stored = int(cfg.data.stored_size)
+        return {"stored_size": stored, "crop_size": int(cfg.augment.crop_size or stored),
+                "in_channels": int(cfg.model.in_channels)}
+    return {"input_hw": tuple(int(n) for n in cfg.data.input_hw), "in_channels": 3}
+
+
+def make_task(cfg, n_train=None):
+    """Task from a training config (see experiments/configs/train_*.py; every key read is required);
+    ``n_train`` training samples set the steps per epoch (for the schedule and the ReLU
+    pre-training length)."""
+    kind = cfg.task
+    if kind not in ("segmenter", "localiser"):
+        raise TrainConfigError(f"config 'task' must be 'segmenter' or 'localiser', got {kind!r}")
+    mcfg = cfg.model.to_dict()
+    want = "unet" if kind == "segmenter" else "localiser"
+    if mcfg["architecture"] != want:
+        raise TrainConfigError(f"task {kind!r} needs model.architecture {want!r}, got {mcfg['architecture']!r}")
+    model = Mo.build_model(mcfg)
+    bs = int(cfg.train.batch_size)
+    n_train = int(n_train) if n_train else bs
+    spe = max(n_train // bs, 1)
+    tx, factor = make_optimizer(cfg.optim, spe * int(cfg.train.epochs))
+    loss_kind, hp = _loss_hparams(cfg, kind, spe)
+    monitor, mode = cfg.train.monitor, cfg.train.monitor_mode
     if mode not in ("max", "min"):
         raise TrainConfigError(f"train.monitor_mode must be 'max' or 'min', got {mode!r}")
-    ema_decay = float(cfg_get(cfg, "train.ema_decay", 0.0) or 0.0)
+    ema_decay = float(cfg.train.ema_decay)
     if not 0.0 <= ema_decay < 1.0:
         raise TrainConfigError(f"train.ema_decay must be in [0, 1), got {ema_decay}")
     names = SEG_METRICS if kind == "segmenter" else LOC_METRICS
     if monitor not in names:
         raise TrainConfigError(f"train.monitor {monitor!r} is not a {kind} metric (one of {names})")
     task = Task(kind=kind, model=model, tx=tx, lr_factor=factor, loss_kind=loss_kind, hparams=hp,
-                augment=_plain(cfg_get(cfg, "augment")), stored_size=int(cfg_get(cfg, "data.stored_size", 160)),
-                crop_size=crop, input_hw=tuple(cfg_get(cfg, "data.input_hw", (177, 313))),
-                in_channels=int(mcfg.get("in_channels", 4) or 4), monitor=monitor, monitor_mode=mode,
-                steps_per_epoch=spe, ema_decay=ema_decay)
+                augment=cfg.augment.to_dict(), monitor=monitor, monitor_mode=mode, steps_per_epoch=spe,
+                ema_decay=ema_decay, **_input_fields(cfg, kind))
     if kind == "segmenter":
-        f = 2 ** int(getattr(model, "depth"))
-        if crop % f:
-            raise TrainConfigError(f"augment.crop_size {crop} must be divisible by 2**model.depth = {f}")
+        f = 2 ** int(model.depth)
+        if task.crop_size % f:
+            raise TrainConfigError(f"augment.crop_size {task.crop_size} must be divisible by 2**model.depth = {f}")
     return task
 
 
@@ -333,12 +319,13 @@ def _segmenter_inputs(task, batch, key, train):
         aug = dict(task.augment)
         aug["crop_size"] = task.crop_size
         keys = jax.random.split(key, xyz.shape[0])
-        jitter = {n: aug.get(n, T.DEFAULT_LOCALISER_AUG[n]) for n in ("brightness", "contrast", "saturation")}
+        jitter = task.uses_rgb and aug["photometric"]
 
         def one(s, k):
             s = T.augment_segmenter(s, k, aug)  # the colour crop moves with the pixels
-            if "rgb" in s and aug.get("photometric", True):  # and gets the localiser's jitter
-                s["rgb"] = T.photometric_jitter(s["rgb"], jax.random.fold_in(k, 1), **jitter)
+            if jitter:  # and gets the localiser's photometric jitter
+                s["rgb"] = T.photometric_jitter(s["rgb"], jax.random.fold_in(k, 1), aug["brightness"],
+                                                aug["contrast"], aug["saturation"])
             return s
         sample = jax.vmap(one)(sample, keys)
     else:
@@ -494,7 +481,3 @@ def make_eval_step(task, tta="none"):
     """``jit(eval_step)`` returning only the per-image metrics (``tta``: see ``eval_step``)."""
     return jax.jit(lambda state, batch: eval_step(task, state, batch, tta)[0])
 
-
-def make_predict(task, tta="none"):
-    """``jit`` (state, batch) -> network output: (B, c, c) femur probability or (B, 2) centre."""
-    return jax.jit(lambda state, batch: eval_step(task, state, batch, tta)[1])

@@ -37,21 +37,27 @@ SWEEP_FIELDS = ("lr", "weight_decay", "seed", "bce_weight", "dice_weight", "js_w
 LOSS_WEIGHTS = ("bce_weight", "dice_weight", "js_weight")  # the members' state.hparams
 
 
+def swept_loss_weights(cfg):
+    """The loss weights a member of this config's task and loss has: the segmenter's BCE and
+    Dice weights, the localiser's JS weight (``loss.kind='distance_js'`` only)."""
+    if cfg.task == "segmenter":
+        return ("bce_weight", "dice_weight")
+    return ("js_weight",) if cfg.loss.kind == "distance_js" else ()
+
+
 def members_from_config(cfg):
-    """List of member dicts {lr, weight_decay, seed, bce_weight, dice_weight, js_weight} (Cartesian product)."""
-    base = {"lr": float(St.cfg_get(cfg, "optim.lr", 1e-3)),
-            "weight_decay": float(St.cfg_get(cfg, "optim.weight_decay", 0.0)),
-            "seed": int(St.cfg_get(cfg, "seed", 0)),
-            "bce_weight": float(St.cfg_get(cfg, "loss.bce_weight", 1.0)),
-            "dice_weight": float(St.cfg_get(cfg, "loss.dice_weight", 1.0)),
-            "js_weight": float(St.cfg_get(cfg, "loss.js_weight", 1.0))}
-    uses_js = St.cfg_get(cfg, "loss.kind", None) == "distance_js"
-    if St.cfg_get(cfg, "sweep.js_weight", None) and not uses_js:
-        raise St.TrainConfigError("sweep.js_weight needs loss.kind 'distance_js' (the only loss with a JS term)")
-    fields = [f for f in SWEEP_FIELDS if f != "js_weight" or uses_js]
+    """List of member dicts {lr, weight_decay, seed, <loss weights>} (Cartesian product of ``cfg.sweep``)."""
+    weights = swept_loss_weights(cfg)
+    for f in LOSS_WEIGHTS:
+        if f not in weights and cfg.sweep[f]:
+            raise St.TrainConfigError(f"sweep.{f} does not apply to this {cfg.task}'s loss {cfg.loss.kind!r} "
+                                      f"(its loss weights: {list(weights)})")
+    base = {"lr": float(cfg.optim.lr), "weight_decay": float(cfg.optim.weight_decay), "seed": int(cfg.seed)}
+    base.update({f: float(cfg.loss[f]) for f in weights})
+    fields = [f for f in SWEEP_FIELDS if f in base]
     axes = []
     for f in fields:
-        vals = St.cfg_get(cfg, f"sweep.{f}", None)
+        vals = cfg.sweep[f]
         vals = list(vals) if vals else [base[f]]
         axes.append([int(v) if f == "seed" else float(v) for v in vals])
     members = [dict(zip(fields, combo)) for combo in itertools.product(*axes)]
@@ -67,13 +73,10 @@ def member_config(cfg, member):
         c.optim.lr = float(member["lr"])
         c.optim.weight_decay = float(member["weight_decay"])
         c.seed = int(member["seed"])
-        if "loss" in c:
-            c.loss.bce_weight = float(member["bce_weight"])
-            c.loss.dice_weight = float(member["dice_weight"])
-            if "js_weight" in member:
-                c.loss.js_weight = float(member["js_weight"])
-        if "sweep" in c:
-            del c["sweep"]
+        for f in LOSS_WEIGHTS:
+            if f in member:
+                c.loss[f] = float(member[f])
+        del c["sweep"]
     return c
 
 
@@ -120,11 +123,9 @@ def sweep(cfg, data, out_dir, progress=True):
     St.check_arrays(task0, data["val"], "val split")
     St.check_arrays(task0, data["test"], "test split")
     task = St.make_task(cfg, n_train)
-    bs = int(St.cfg_get(cfg, "train.batch_size", 16))
-    ebs = int(St.cfg_get(cfg, "train.eval_batch_size", bs))
-    epochs = int(St.cfg_get(cfg, "train.epochs", 1))
-    data_seed = int(St.cfg_get(cfg, "train.data_seed", 0))
-    downscale = float(St.cfg_get(cfg, "data.downscale", 1.0) or 1.0)
+    settings = L.LoopSettings.from_config(cfg)
+    bs, ebs, epochs = settings.batch_size, settings.eval_batch_size, settings.epochs
+    data_seed, downscale = settings.data_seed, settings.downscale
     K = len(members)
     ts, es = make_sweep_steps(task)
     states = init_members(task, members)
