@@ -49,7 +49,7 @@ def fold(cfg, femur, work):
     train_ds = _dataset(work / "dataset", {"seed": d.seed, "n_sessions": d.n_sessions, "poses_per_session": d.poses_per_session,
                                            "workers": d.workers, "executor": d.executor, "anatomy.held_out": f"('{femur}',)"})
     test_ds = _dataset(work / "test_set", {"seed": t.seed, "n_sessions": t.n_sessions, "poses_per_session": t.poses_per_session,
-                                           "n_samples": 1, "workers": d.workers, "anatomy.femur": femur})
+                                           "workers": d.workers, "anatomy.femur": femur})
     trainings = []
     for task in ("segmenter", "localiser"):
         c = cfg[task]

@@ -1,26 +1,13 @@
-"""Dataset storage, splits, the fast augmenting loader, and `mreg make-dataset` (resume, skips)."""
+"""Dataset storage, splits, and `mreg make-dataset` (resume, skips)."""
 
 import json
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from mreg import cli
 from mreg.data import dataset as ds
 from mreg.data.make import capture_to_record
-
-
-def _fake_data(n=6, seed=0):
-    rng = np.random.default_rng(seed)
-    z = rng.uniform(400, 600, (n, 160, 160))
-    u = np.arange(160)[None, None, :] - 80.0
-    v = np.arange(160)[None, :, None] - 80.0
-    xyz = np.stack([u * z / 470, v * z / 470, z], -1)
-    valid = rng.random((n, 160, 160)) > 0.1
-    label = ((u**2 + v**2) < 900).astype(np.uint8) * valid
-    return {"xyz": ds.encode_xyz(xyz, valid), "valid": valid, "label": np.broadcast_to(label, valid.shape).astype(np.uint8),
-            "gt_label": np.broadcast_to(label, valid.shape).astype(np.uint8)}
 
 
 def test_xyz_encoding_round_trip_and_range():
@@ -58,59 +45,23 @@ def test_shard_round_trip_and_corruption(tmp_path):
         ds.load_dataset(tmp_path)
 
 
-def test_augmentation_table_and_splits():
-    t = ds.augmentation_table(20, 100, seed=0)
-    assert len(t["capture"]) == 100
-    assert np.all(t["capture"][:20] == np.arange(20)) and not t["hflip"][:20].any() and np.all(t["scale"][:20] == 1)
-    assert t["scale"].min() >= 0.9 and t["scale"].max() <= 1.1 and set(np.unique(t["rot_k"])) <= {-1, 0, 1}
+def test_splits():
     session = np.repeat(np.arange(5), 4)
     pose = np.tile(np.arange(4), 5)
-    sp = ds.split_samples(t, session, pose, mode="random")
-    assert [len(sp[k]) for k in ("train", "val", "test")] == [60, 20, 20]
-    assert len(np.unique(np.concatenate(list(sp.values())))) == 100
-    sp = ds.split_samples(t, session, pose, mode="session")
-    groups = {k: set(session[t["capture"][v]]) for k, v in sp.items()}
+    sp = ds.split_captures(session, pose, (0.6, 0.2, 0.2), mode="random")
+    assert [len(sp[k]) for k in ("train", "val", "test")] == [12, 4, 4]
+    assert sorted(np.concatenate(list(sp.values()))) == list(range(20))
+    sp = ds.split_captures(session, pose, (0.6, 0.2, 0.2), mode="session")
+    groups = {k: set(session[v]) for k, v in sp.items()}
     assert not (groups["train"] & groups["val"]) and not (groups["train"] & groups["test"]) and not (groups["val"] & groups["test"])
+    assert [len(groups[k]) for k in ("train", "val", "test")] == [3, 1, 1]
+    sp = ds.split_captures(session, pose, (0.5, 0.25, 0.25), mode="camera_pose", seed=2)
+    keys = {k: {(session[i], pose[i]) for i in v} for k, v in sp.items()}
+    assert sum(len(v) for v in keys.values()) == 20 and not (keys["train"] & keys["test"])
     with pytest.raises(ds.DatasetError, match="split mode"):
-        ds.split_samples(t, session, pose, mode="nope")
-
-
-@pytest.mark.parametrize("hf,vf,rk", [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, -1), (1, 1, 1), (1, 0, -1)])
-def test_fast_augmentation_equals_composed_transforms(hf, vf, rk):
-    d = _fake_data(1)
-    lab = np.stack([d["label"][0], d["gt_label"][0]], -1)
-    args = (jnp.bool_(hf), jnp.bool_(vf), jnp.int32(rk), jnp.float32(1.07))
-    origin = jnp.array([7, 21], jnp.int32)
-    fast = ds._augment_one(jnp.asarray(d["xyz"][0]), jnp.asarray(d["valid"][0]), jnp.asarray(lab), *args, origin, 128)
-
-    # the reference crops with a key; use a crop-free reference on the pre-cut window instead
-    from mreg.data import transforms as tf
-
-    win = {"xyz": jnp.asarray(ds.decode_xyz(d["xyz"][0][7:135, 21:149])), "valid": jnp.asarray(d["valid"][0][7:135, 21:149]),
-           "label": jnp.asarray(lab[7:135, 21:149])}
-    if hf:
-        win = tf.hflip(win)
-    if vf:
-        win = tf.vflip(win)
-    if rk:
-        win = tf.rot90(win, rk)
-    win = tf.scale_jitter(win, 1.07)
-    np.testing.assert_allclose(fast["xyz"], win["xyz"], atol=1e-4)
-    assert np.array_equal(fast["valid"], win["valid"]) and np.array_equal(fast["label"], win["label"])
-
-
-def test_loader_order_is_a_pure_function_of_seed_and_epoch_and_resumes():
-    d = _fake_data(6)
-    t = ds.augmentation_table(6, 24, seed=1)
-    ids = np.arange(24)
-    full = list(ds.segmenter_batches(d, t, ids, 4, seed=3, epoch=2))
-    again = list(ds.segmenter_batches(d, t, ids, 4, seed=3, epoch=2, start_step=4))
-    assert len(full) == 6 and len(again) == 2
-    for a, b in zip(full[4:], again):
-        np.testing.assert_array_equal(a["xyz"], b["xyz"])
-    other = next(ds.segmenter_batches(d, t, ids, 4, seed=3, epoch=3))
-    assert not np.array_equal(other["xyz"], full[0]["xyz"])
-    assert full[0]["xyz"].shape == (4, 128, 128, 3) and full[0]["label"].dtype == jnp.float32
+        ds.split_captures(session, pose, (0.6, 0.2, 0.2), mode="nope")
+    with pytest.raises(ds.DatasetError, match="summing to 1"):
+        ds.split_captures(session, pose, (0.6, 0.2, 0.3))
 
 
 def test_bad_captures_are_skipped_with_a_reason():
@@ -133,7 +84,7 @@ def test_bad_captures_are_skipped_with_a_reason():
 def test_make_dataset_small_run_resumes_without_duplicates(tmp_path):
     out = tmp_path / "ds"
     common = ["make-dataset", "--out", str(out), "--config.n_sessions=2", "--config.poses_per_session=2",
-              "--config.n_samples=10", "--config.workers=1", "--config.tracker.probe_points=600"]
+              "--config.workers=1", "--config.tracker.probe_points=600"]
     assert cli.main(common[:3] + ["--config.n_sessions=1"] + common[4:]) == 0  # "interrupted" after session 0
     first = json.loads((out / "results.json").read_text())
     assert cli.main(common) == 0
@@ -141,8 +92,10 @@ def test_make_dataset_small_run_resumes_without_duplicates(tmp_path):
     assert res["resumed_sessions"] == 1 and res["n_sessions"] == 2
     assert res["n_captures"] + res["skipped"]["total"] == 4
     assert res["n_captures"] >= first["n_captures"]
-    for k in ("n_captures", "n_samples", "auto_label_iou_mean", "skipped"):
+    for k in ("n_captures", "auto_label_iou_mean", "skipped"):
         assert k in res
+    index = json.loads((out / "index.json").read_text())
+    assert index["n_captures"] == res["n_captures"] and index["image_size"] == [640, 360]
     data = ds.load_dataset(out)
     assert len(data["xyz"]) == res["n_captures"]
     assert len({(int(s), int(p)) for s, p in zip(data["session"], data["camera_pose_id"])}) == res["n_captures"]
@@ -152,7 +105,7 @@ def test_make_dataset_small_run_resumes_without_duplicates(tmp_path):
 @pytest.mark.slow
 def test_make_dataset_on_ray_stores_the_same_shards_as_local_processes(tmp_path):
     pytest.importorskip("ray")
-    common = ["--config.n_sessions=2", "--config.poses_per_session=1", "--config.n_samples=2",
+    common = ["--config.n_sessions=2", "--config.poses_per_session=1",
               "--config.workers=2", "--config.tracker.probe_points=600", "--config.labelling.average_frames=2"]
     local, on_ray = tmp_path / "local", tmp_path / "ray"
     assert cli.main(["make-dataset", "--out", str(local), *common]) == 0

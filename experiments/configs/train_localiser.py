@@ -32,8 +32,10 @@ def get_config():
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
                    data_parallel=False, resume=True, progress=True, ema_decay=0.998,
                    init_from="")  # a trained checkpoint folder (e.g. models/localiser): fine-tune from its weights
-    c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
-                  crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256,
+    # split_fractions: train / val / test shares of the captures; split_mode: "random" (the paper's),
+    # "session" (leakage-free: a knee set-up's captures in one split) or "camera_pose"
+    c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", split_fractions=(0.6, 0.2, 0.2),
+                  seed=0, crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256,
                   labels="auto")  # or "ground_truth": the centre of the true femur pixels (an oracle)
     # flips, a random similarity warp (shift +-shift_px input px per axis, scale, roll +-rot_deg; the
     # target moves with it) and photometric jitter

@@ -29,8 +29,10 @@ def get_config():
                    ema_decay=0.0,  # > 0: validate and keep the best of a moving average of the weights
                    init_from="")  # a trained checkpoint folder (e.g. models/segmenter): fine-tune from its weights
     # downscale: full-resolution pixels per network pixel (1: the point map at its own resolution)
-    c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
-                  stored_size=160, n_synthetic=256, downscale=1.0,
+    # split_fractions: train / val / test shares of the captures; split_mode: "random" (the paper's),
+    # "session" (leakage-free: a knee set-up's captures in one split) or "camera_pose"
+    c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", split_fractions=(0.6, 0.2, 0.2),
+                  seed=0, stored_size=160, n_synthetic=256, downscale=1.0,
                   labels="auto")  # or "ground_truth": train and test on the simulator's labels (an oracle)
     # crop_size: random crops of this side (0: the whole stored crop); rot_ks: quarter turns drawn from
     c.augment = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),

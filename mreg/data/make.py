@@ -171,16 +171,13 @@ def run(cfg, out_dir, args=None):
     ious = np.array([v for st in sessions for v in st["auto_label_iou"]])
     if n_captures == 0:
         raise ds.DatasetError("no capture could be labelled; see the skipped counts in the session files")
-    n_samples = max(int(cfg.n_samples), n_captures)
-    index = {"shards": shards, "n_captures": n_captures, "n_samples": n_samples, "seed": int(cfg.seed),
-             "scale_range": list(cfg.scale_range), "split_fractions": list(cfg.split_fractions),
+    index = {"shards": shards, "n_captures": n_captures, "seed": int(cfg.seed),
              "image_size": [int(cfg.camera.width), int(cfg.camera.height)], "format_version": 1}
     (out_dir / "index.json").write_text(json.dumps(index, indent=2))
     if skipped:
         print(f"make-dataset: warning: skipped {sum(skipped.values())} captures: {dict(skipped)}")
     return {
         "n_captures": n_captures,
-        "n_samples": n_samples,
         "n_sessions": len(sessions),
         "auto_label_iou_mean": float(ious.mean()),
         "auto_label_iou_sd": float(ious.std(ddof=1)) if len(ious) > 1 else 0.0,

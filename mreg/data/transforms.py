@@ -386,7 +386,7 @@ def warp_rgb_target(rgb, centre_rc, scale, angle_rad, shift_rc):
 
 def _warp_planes_target(planes, centre_rc, scale, angle_rad, shift_rc):
     """``warp_rgb_target`` on channel-first planes (C, H, W): one flat gather per bilinear corner
-    serves every channel (about 30 ms for a batch of 16 177x313 images on this CPU)."""
+    serves every channel."""
     C, H, W = planes.shape
     m = jnp.array([(H - 1) / 2.0, (W - 1) / 2.0], jnp.float32)
     scale, angle_rad = jnp.asarray(scale, jnp.float32), jnp.asarray(angle_rad, jnp.float32)
@@ -480,16 +480,16 @@ def augment_localiser(rgb, centre_rc, key, cfg):
     """
     g = _settings(cfg, LOCALISER_AUG_KEYS, "augment_localiser").__getitem__
     kh, kv, kp = jax.random.split(key, 3)
-    kw = jax.random.fold_in(key, 3)  # the warp's own stream: flips and jitter draw as before
+    kw = jax.random.fold_in(key, 3)  # the warp's own stream: flips and jitter draw the same with the warp on or off
     planes = jnp.moveaxis(to_float_rgb(rgb), -1, 0)  # (3, H, W): see _warp_planes_target
     c = jnp.asarray(centre_rc, jnp.float32)
     do_h = jax.random.uniform(kh) < g("hflip_prob")
     do_v = jax.random.uniform(kv) < g("vflip_prob")
     planes, c = _where_tree(do_h, flip_rgb_target(planes, c, True, channel_axis=0), (planes, c))
     planes, c = _where_tree(do_v, flip_rgb_target(planes, c, False, channel_axis=0), (planes, c))
-    # the jitter before the warp: XLA fuses the warp's gathers into a jitter that follows them, and
-    # a batch's augmentation then takes ~130 ms instead of ~50; the two commute up to the clipping
-    # and the warp's replicated edges
+    # the jitter before the warp: XLA fuses the warp's gathers into a jitter that follows them (a
+    # batch's augmentation about 2.5 times slower); the two commute up to the clipping and the
+    # warp's replicated edges
     planes = photometric_jitter(planes, kp, g("brightness"), g("contrast"), g("saturation"), channel_axis=0)
     shift, rot = float(g("shift_px")), float(g("rot_deg"))
     s_lo, s_hi = float(g("scale_min")), float(g("scale_max"))

@@ -45,9 +45,8 @@ def param_count(params):
 def init_variables(model, key, input_shape):
     """Jitted ``model.init`` on zeros of ``input_shape``: {'params', 'batch_stats'}.
 
-    ``key`` an int seed or a PRNG key. An int seed makes an 'rbg' key: on this CPU, XLA compiles
-    the default threefry generator very slowly (~2 s per parameter tensor, ~17 s for a U-Net init);
-    'rbg' compiles in a fraction. Pass an explicit ``jax.random.PRNGKey`` where bit-exact
+    ``key`` an int seed or a PRNG key. An int seed makes an 'rbg' key: XLA's CPU backend compiles
+    the default threefry generator slowly (seconds per parameter tensor), 'rbg' in a fraction. Pass an explicit ``jax.random.PRNGKey`` where bit-exact
     threefry behaviour is wanted (e.g. initialising inside a vmapped sweep).
     """
     if isinstance(key, (int, np.integer)):

@@ -54,7 +54,7 @@ def sim_config():
     #                                                        streams are matched by timestamps: up to half a frame at 60 Hz)
     c.camera.motion.bands = 8  # row bands a rolling-shutter image is rendered in (1..H/4)
     c.camera.motion.blur_samples_max = 9  # most samples along a smear (2 .. ; one per pixel of smear below it)
-    c.camera.motion.depth_smear_edge_mm = 10.0  # a depth pixel is invalid where the depth along its smear spans more
+    c.camera.motion.depth_smear_edge_mm = 10.0  # a depth pixel is invalid where the depth along its smear spans more than this
 
     # A population of D415 units (mreg/sim/d415_device.py): each capture session draws its unit from
     # np.random.default_rng([seed, session, 183]); ranges (low, high) are drawn uniformly per unit.
@@ -88,7 +88,7 @@ def sim_config():
     c.scene.exposure = 0.7  # 0 small window .. 1 maximum exposure
     c.scene.n_retractors = -1  # retractors on the wound rim: -1 a number drawn per session in retractor_count_range, else this many
     c.scene.clutter = True  # the props of mreg/sim/props.py (hands, marker, sponges, suction, ...); False (with
-    #                         n_retractors = 2, view = "centred"): the tidy scene and views of before, bit for bit
+    #                         n_retractors = 2, view = "centred"): the tidy scene (TIDY_OVERRIDES)
     c.scene.retractor_count_range = (0, 4)  # (low, high) inclusive, when n_retractors = -1
     c.scene.retractor_shapes = ("hohmann", "rake", "rod")  # shapes drawn for each retractor (clutter on)
     c.scene.n_hands_max = 2  # gloved hands per session: 0 .. n_hands_max, uniform
@@ -108,14 +108,14 @@ def sim_config():
     c.scene.equipment_distance_mm = (1500.0, 4000.0)  # OR equipment's distance from the knee (mm, uniform)
     c.scene.floor_below_table_mm = (800.0, 1000.0)  # table-top height above the floor (mm, uniform)
     c.scene.view = "offset"  # capture poses: "offset" puts the distal femur centre at a random pixel of the central
-    #                          view_fraction of the image; "centred" aims at it (the views of before)
+    #                          view_fraction of the image; "centred" aims the camera at it (the tidy bench's views)
     c.scene.view_fraction = 0.6  # the central share of the image width and height the distal centre lands in ("offset")
     c.scene.view_distance_power = 4.0  # "offset": camera distance density ~ d**power on distance_mm (0 uniform, 2 uniform
     #                                    over the shell's volume); 4 gives the paper's femur share of the 128 crop (~0.075)
 
     # The colour camera's view of the wound (shading.py; drawn per capture session into shading.SessionColour).
     c.colour = ml_collections.ConfigDict()
-    c.colour.enabled = True  # False: today's fixed-colour shader with the light on the camera (bit-identical frames)
+    c.colour.enabled = True  # False: one fixed colour per material, lit from the camera (no per-session draw)
     c.colour.smooth_normals = True  # shade with vertex normals interpolated at the hit (False: faceted triangles)
     c.colour.embalmed_range = (0.0, 1.0)  # tissue state drawn uniformly: 0 fresh-frozen .. 1 embalmed (desaturated, brownish grey)
     c.colour.albedo_jitter = 0.08  # per-session relative std of each tissue's brightness (half of it per channel: hue), person to person

@@ -149,8 +149,8 @@ def restore(directory, template, which="best", step=None, expected_signature=Non
         try:
             out = load(abstract)
         except ValueError:
-            # checkpoints saved before TrainState had its 'ema' field have no such key on disk: a
-            # state without weight averaging (ema None) restores from them field by field
+            # a checkpoint whose state has no 'ema' item on disk (models/segmenter): a state
+            # without weight averaging (ema None) restores from it field by field
             if not (dataclasses.is_dataclass(abstract) and getattr(abstract, "ema", 0) is None):
                 raise
             out = load({f.name: getattr(abstract, f.name) for f in dataclasses.fields(abstract) if f.name != "ema"})

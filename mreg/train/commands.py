@@ -9,9 +9,9 @@ Data (``cfg.data.source``):
 - ``'synthetic'``: ``mreg.train.synthetic`` arrays (``data.n_synthetic`` samples, seeded by
   ``data.seed``), for smoke runs and timing;
 - ``'dataset'``: a ``mreg make-dataset`` folder ``data.dir`` read with ``mreg.data.dataset``,
-  split by ``split_samples`` (``data.split_mode`` 'random' = the paper's, 'session' =
-  leakage-free). Augmentation is applied online inside the train step, so the captures are used
-  directly. ``data.labels`` 'auto' (the default: the automatic labels, the paper's protocol) or
+  split by ``split_captures`` (``data.split_fractions``; ``data.split_mode`` 'random' = the
+  paper's, 'session' = leakage-free). Augmentation is applied online inside the train step, so
+  the captures are used directly. ``data.labels`` 'auto' (the default: the automatic labels, the paper's protocol) or
   'ground_truth' (every split labelled by the simulator, ``gt_arrays``: an oracle run that
   measures what the automatic labels' errors cost the network). Localiser images are
   centre-cropped to ``data.crop_hw`` (the paper's 355x627) and downscaled by ``data.downscale``
@@ -133,20 +133,19 @@ def training_data(cfg):
 
     src = cfg.data.source
     if src == "synthetic":
-        return S.split(_synthetic(cfg, int(cfg.data.n_synthetic), int(cfg.data.seed)))
+        arrays = _synthetic(cfg, int(cfg.data.n_synthetic), int(cfg.data.seed))
+        return S.split(arrays, tuple(cfg.data.split_fractions))
     if src == "dataset":
         from mreg.data import dataset as D
 
         ds = D.load_dataset(cfg.data.dir)
-        n = len(ds["session"])
-        table = D.augmentation_table(n, n, 0)  # identity table: one sample per capture
-        splits = D.split_samples(table, ds["session"], ds["camera_pose_id"],
-                                 mode=cfg.data.split_mode, seed=int(cfg.data.seed))
+        splits = D.split_captures(ds["session"], ds["camera_pose_id"], tuple(cfg.data.split_fractions),
+                                  mode=cfg.data.split_mode, seed=int(cfg.data.seed))
         labels = cfg.data.labels
         if labels not in ("auto", "ground_truth"):
             raise ConfigError(f"data.labels must be 'auto' or 'ground_truth', got {labels!r}")
         arrays = gt_arrays if labels == "ground_truth" else _task_arrays
-        return {k: arrays(cfg, ds, np.sort(table["capture"][v])) for k, v in splits.items()}
+        return {k: arrays(cfg, ds, np.sort(v)) for k, v in splits.items()}
     raise ConfigError(f"data.source must be 'synthetic' or 'dataset', got {src!r}")
 
 
@@ -174,7 +173,7 @@ def simulate_test_set(cfg, out_dir):
     from mreg.data import dataset as D, make
 
     dcfg = default_config("dataset", [f"seed={int(cfg.eval.seed)}", f"n_sessions={int(cfg.eval.sim_sessions)}",
-                                      f"poses_per_session={int(cfg.eval.sim_poses)}", "n_samples=1"])
+                                      f"poses_per_session={int(cfg.eval.sim_poses)}"])
     make.run(dcfg, out_dir)
     return D.load_dataset(out_dir)
 

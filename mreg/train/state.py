@@ -14,8 +14,8 @@ sweep, sharded and checkpointed as one pytree):
                   length in steps): traced values, so a sweep can vmap over them too
 - ``ema``         None, or ``{'params', 'batch_stats'}``: an exponential moving average of both
                   (``train.ema_decay``), the weights that validation, the checkpoints' users and
-                  ``mreg evaluate`` run (``averaged``); None adds no leaves, so states saved
-                  without it restore as before
+                  ``mreg evaluate`` run (``averaged``); None adds no leaves, so a state
+                  without averaging restores from a checkpoint that has no ``ema`` item
 """
 
 from __future__ import annotations

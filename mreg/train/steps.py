@@ -465,9 +465,9 @@ def eval_step(task, state, batch, tta="none"):
 
 def make_train_step(task, donate=True):
     """``train_step`` as two jitted calls, ``augment_step`` then ``update_step`` (the state
-    donated to the second). Same function as ``jit(train_step)``, but on this CPU a localiser
-    step runs in ~330 ms instead of ~450: compiled as one program, XLA schedules the random
-    warp's gathers badly against the network."""
+    donated to the second). Same function as ``jit(train_step)``; two programs because XLA's CPU
+    backend, compiling both as one, schedules the random warp's gathers badly against the
+    network (the localiser step's times: docs/results.md)."""
     aug = jax.jit(lambda state, batch: augment_step(task, state, batch))
     upd = jax.jit(lambda state, x, target, k: update_step(task, state, x, target, k),
                   donate_argnums=(0,) if donate else ())
