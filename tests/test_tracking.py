@@ -176,3 +176,39 @@ def test_nothing_compiles_after_the_warm_up(setup, caplog):
     assert sum(e.accepted for e in ests) >= 6 and any(e.mode == PL.LOST for e in ests)
     compiled = [r.getMessage()[:120] for r in caplog.records if "Compiling" in r.getMessage()]
     assert compiled == []
+
+
+def test_depth_correction_undoes_a_known_device_bias(setup):
+    """Frames read through a unit with a smooth 3 mm bias: with the unit's correction the pipeline's poses are
+    those of the unbiased frames; without it they move."""
+    from mreg.data import depth_correction as DC
+    from mreg.geometry import se3_np
+
+    cfg, pipe, frames = setup
+    T_depth_colour = se3_np.translation([-15.1, 0.1, 0.3])
+    gy, gx = 36, 64
+    xs, ys = np.linspace(-0.66, 0.66, gx), np.linspace(-0.38, 0.38, gy)
+    bias = (3.0 + 2.0 * np.sin(6.0 * xs[None, :]) * np.cos(4.0 * ys[:, None])).astype(np.float32)
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    corr = DC.DepthCorrection(bias_mm=bias, x_range=f32((-0.66, 0.66)), y_range=f32((-0.38, 0.38)),
+                              z_ref_mm=f32(500.0), T_depth_colour=f32(T_depth_colour))
+
+    def biased(frame):
+        p = se3_np.transform_points(T_depth_colour, frame.xyz.reshape(-1, 3).astype(np.float64))
+        z = np.where(p[:, 2] > 0, p[:, 2], 1.0)
+        e = np.asarray(DC.error_mm(corr, p.astype(np.float32)), np.float64)
+        p = p * ((z + e) / z)[:, None]
+        xyz = se3_np.transform_points(se3_np.inverse(T_depth_colour), p).reshape(frame.xyz.shape)
+        return dataclasses.replace(frame, xyz=np.where(frame.valid[..., None], xyz, 0.0).astype(np.float32))
+
+    few = frames[:3]
+    plain = _run(pipe, few)
+    read = [biased(f) for f in few]
+    corrected = _run(dataclasses.replace(pipe, depth_correction=corr), read)
+    uncorrected = _run(pipe, read)
+    for a, b, c in zip(plain, corrected, uncorrected):
+        assert a.accepted and b.accepted
+        moved = np.linalg.norm(b.T_cam_femur[:3, 3] - a.T_cam_femur[:3, 3])
+        assert moved < 0.3, moved
+        if c.T_cam_femur is not None:
+            assert np.linalg.norm(c.T_cam_femur[:3, 3] - a.T_cam_femur[:3, 3]) > 1.0

@@ -33,6 +33,9 @@ def get_config():
     c.models.localiser = "localiser"  # a checkpoint folder, or a name under $MREG_MODELS_DIR / models/
     c.models.segmenter = "segmenter"
     c.models.tta = "none"  # test-time flips: none | h | hv
+    # the camera's depth correction (.npz of mreg.data.depth_correction, e.g. experiments/depth_correction.py's),
+    # applied to every frame's point map; "" = none
+    c.depth_correction = ""
 
     # the registration's settings: the solvers' own defaults (one home each), overridable here
     c.field = ml_collections.ConfigDict(dict(voxel_mm=1.0, length_mm=120.0, margin_mm=15.0, cache_dir=""))

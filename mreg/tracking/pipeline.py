@@ -118,17 +118,21 @@ class Pipeline:
     model: object  # registration.bone_model.BoneModel
     localise: INF.Localise
     segment: INF.Segment
+    depth_correction: object = None  # data.depth_correction.DepthCorrection of the camera; None: none
 
     @classmethod
     def build(cls, cfg, model=None):
-        """Networks from ``cfg.models``, the bone model from ``cfg.anatomy`` (or the given one)."""
+        """Networks from ``cfg.models``, the bone model from ``cfg.anatomy`` (or the given one), the
+        camera's depth correction from ``cfg.depth_correction`` (a file; "" = none)."""
+        from mreg.data import depth_correction as DC
         from mreg.tracking.setup import load_model_for
 
         model = load_model_for(cfg) if model is None else model
         tta = cfg.models.tta
         return cls(cfg=cfg, model=model,
                    localise=INF.Localise(INF.load_network(cfg.models.localiser), tta=tta),
-                   segment=INF.Segment(INF.load_network(cfg.models.segmenter), tta=tta))
+                   segment=INF.Segment(INF.load_network(cfg.models.segmenter), tta=tta),
+                   depth_correction=DC.load(cfg.depth_correction) if cfg.depth_correction else None)
 
     # ------------------------------------------------------------------ pieces
 
@@ -152,6 +156,20 @@ class Pipeline:
     @functools.cached_property
     def global_cfg(self):
         return global_config(self.cfg)
+
+    @functools.cached_property
+    def _corrected_xyz(self):
+        import jax
+
+        from mreg.data import depth_correction as DC
+
+        return jax.jit(functools.partial(DC.apply, self.depth_correction))
+
+    def _corrected(self, frame):
+        """The frame with the camera's depth correction applied to its point map (if there is one)."""
+        if self.depth_correction is None:
+            return frame
+        return dataclasses.replace(frame, xyz=np.asarray(self._corrected_xyz(frame.xyz, frame.valid)))
 
     def _points(self, frame, prob, origin):
         s = self.segment.crop
@@ -223,6 +241,7 @@ class Pipeline:
         K = np.array([[600.0, 0, (W - 1) / 2], [0, 600.0, (H - 1) / 2], [0, 0, 1]])
         frame = SensorFrame(rgb=np.zeros((H, W, 3), np.uint8), xyz=np.zeros((H, W, 3), np.float32),
                             valid=np.zeros((H, W), bool), K=K, timestamp_s=0.0)
+        frame = self._corrected(frame)
         centre = np.asarray(self.localise(frame.rgb))
         prob, origin = self.segment(frame.xyz, frame.valid, frame.rgb, centre)
         # a camera-frame view of the model's distal vertices, as many as the tracked crop holds
@@ -253,6 +272,7 @@ class Pipeline:
         if int(np.count_nonzero(frame.valid)) < int(tc.min_valid_pixels):
             flags.append("no_depth")
             return None, None, None, None, None, None, None
+        frame = self._corrected(frame)
         roi_ok = T_pred is not None
         if roi_ok:
             roi, roi_ok = self._expected_roi(T_pred, state.centre_visible_femur, frame.K, frame.shape)
