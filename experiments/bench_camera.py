@@ -1,6 +1,6 @@
 """Timing of the D415 model (mreg/sim/camera.py) at 1280x720 and 640x360.
 
-    python experiments/bench_camera.py --out runs/bench_camera [--repeats 10]
+    python experiments/bench_camera.py --out runs/bench_camera [--config.repeats=10]
 
 Writes DIR/results.json: median wall (and process-CPU) milliseconds per call of apply_depth_noise, the invalid
 masks (without and with an Open3D visibility test from the right imager), flying pixels,
@@ -10,8 +10,6 @@ Target: align < 30 ms at 1280x720.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
 import sys
@@ -23,7 +21,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import numpy as np
 import open3d as o3d
 
-from mreg.sim import camera as C
+from mreg.cli import script_main  # noqa: E402
+from mreg.sim import camera as C  # noqa: E402
+
+CONFIG = Path(__file__).parent / "configs" / "bench_camera.py"
 
 
 def scene_plane_box():
@@ -65,14 +66,11 @@ def median_ms(fn, repeats):
     return float(np.median(wall)), float(np.median(cpu))
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--repeats", type=int, default=10)
-    args = ap.parse_args(argv)
+def main(cfg, out_dir):
+    repeats = int(cfg.repeats)
     scene = scene_plane_box()
     vis = visible_fn_of(scene)
-    results = {"platform": platform.platform(), "processor": platform.processor(), "repeats": args.repeats, "modes": {}}
+    results = {"platform": platform.platform(), "processor": platform.processor(), "repeats": repeats, "modes": {}}
     for w, h in ((1280, 720), (640, 360)):
         cam = C.d415(w, h)
         depth, normals = render(scene, cam)
@@ -81,15 +79,15 @@ def main(argv=None):
         spec = np.full(depth.shape, 0.8, np.float32)
         cfg = C.default_noise_config()
         r = {
-            "apply_depth_noise_ms": median_ms(lambda: C.apply_depth_noise(depth, cam, rng, cfg), args.repeats),
+            "apply_depth_noise_ms": median_ms(lambda: C.apply_depth_noise(depth, cam, rng, cfg), repeats),
             "invalid_masks_no_visibility_ms": median_ms(
-                lambda: C.invalid_masks(depth, normals, cam, None, rng, cfg, spec, light), args.repeats),
+                lambda: C.invalid_masks(depth, normals, cam, None, rng, cfg, spec, light), repeats),
             "invalid_masks_with_open3d_visibility_ms": median_ms(
-                lambda: C.invalid_masks(depth, normals, cam, vis, rng, cfg, spec, light), args.repeats),
-            "flying_pixels_ms": median_ms(lambda: C.flying_pixels(depth, rng, cfg), args.repeats),
-            "align_depth_to_colour_ms": median_ms(lambda: C.align_depth_to_colour(depth, cam), args.repeats),
+                lambda: C.invalid_masks(depth, normals, cam, vis, rng, cfg, spec, light), repeats),
+            "flying_pixels_ms": median_ms(lambda: C.flying_pixels(depth, rng, cfg), repeats),
+            "align_depth_to_colour_ms": median_ms(lambda: C.align_depth_to_colour(depth, cam), repeats),
             "capture_depth_with_open3d_visibility_ms": median_ms(
-                lambda: C.capture_depth(depth, normals, None, cam, vis, rng, cfg, light), args.repeats),
+                lambda: C.capture_depth(depth, normals, None, cam, vis, rng, cfg, light), repeats),
         }
         results["modes"][f"{w}x{h}"] = {k: round(v[0], 2) for k, v in r.items()}
         results["modes"][f"{w}x{h}"].update({k.replace("_ms", "_cpu_ms"): round(v[1], 2) for k, v in r.items()})
@@ -97,10 +95,8 @@ def main(argv=None):
     results["load_average"] = list(os.getloadavg())
     results["cpu_count"] = os.cpu_count()
     results["align_1280x720_under_30ms"] = results["modes"]["1280x720"]["align_depth_to_colour_ms"] < 30.0
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=2))
     return results
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(script_main(main, CONFIG, description=__doc__))

@@ -12,20 +12,24 @@ The headline figures take each library at its own best placement (JAX: one core,
 cross-core hand-offs cost more than they gain at this size; Open3D: all cores, its OpenMP
 correspondence search gains from them); ``by_cpus`` holds every measurement.
 
-    python experiments/bench_icp.py --out runs/bench_icp
+    python experiments/bench_icp.py --out runs/bench_icp [--config.points=3000 --config.cpus="(1,'all')" ...]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from mreg.cli import script_main
+
+CONFIG = Path(__file__).parent / "configs" / "bench_icp.py"
 
 
 def median_ms(fn, repeats):
@@ -37,25 +41,92 @@ def median_ms(fn, repeats):
     return 1e3 * float(np.median(ts))
 
 
-def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--points", type=int, default=3000)
-    ap.add_argument("--noise-mm", type=float, default=0.5)
-    ap.add_argument("--iterations", type=int, default=30)
-    ap.add_argument("--voxel-mm", type=float, default=1.0)
-    ap.add_argument("--offset-deg", type=float, default=5.0)
-    ap.add_argument("--offset-mm", type=float, default=5.0)
-    ap.add_argument("--gate-mm", type=float, default=10.0)
-    ap.add_argument("--starts", type=int, default=8, help="distinct initial poses timed per method")
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--cache-dir", default=None)
-    ap.add_argument("--cpus", default="1,all", help="CPU placements to measure, e.g. '1,all'")
-    return ap.parse_args(argv)
+def jax_timings(cfg, field, P, W, inits):
+    """JAX ICP from each initial pose: (results, median ms, median ms with all iterations forced)."""
+    import jax
+    import jax.numpy as jnp
+
+    from mreg.registration import icp as I
+
+    icp_cfg = I.ICPConfig(max_iterations=cfg.iterations, max_distance_mm=cfg.gate_mm)
+    cfg_fixed = icp_cfg._replace(step_tol_mm=0.0, step_tol_rad=0.0)
+    T0s = [jnp.asarray(T, jnp.float32) for T in inits]
+    run = lambda T0, cf=icp_cfg: jax.block_until_ready(I.icp(field, P, W, T0, cfg=cf))  # noqa: E731
+    jres = [run(T0) for T0 in T0s]  # warm-up + results
+    run(T0s[0], cfg_fixed)
+    jax_ms = float(np.median([median_ms(lambda: run(T0), cfg.repeats) for T0 in T0s]))
+    jax_fixed_ms = float(np.median([median_ms(lambda: run(T0, cfg_fixed), cfg.repeats) for T0 in T0s[:3]]))
+    return jres, jax_ms, jax_fixed_ms
 
 
-def measure(args, n_cpus):
+def open3d_setup(mesh, pts):
+    """(source cloud, target cloud of the model's vertices with vertex normals, the legacy mesh) for Open3D's ICP."""
+    import open3d as o3d
+
+    from mreg.sim.anatomy import to_open3d
+
+    om = to_open3d(mesh)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))
+    tgt.normals = om.vertex_normals
+    return src, tgt, om
+
+
+def open3d_timings(cfg, src, tgt, inits):
+    """Open3D legacy point-to-plane ICP from each initial pose (same gate and maximum iterations):
+    (results, median ms, median ms with all iterations forced)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    crit = reg.ICPConvergenceCriteria(max_iteration=cfg.iterations)  # default relative 1e-6 criteria
+    est = reg.TransformationEstimationPointToPlane()
+    o3d_run = lambda T0: reg.registration_icp(src, tgt, cfg.gate_mm, T0, est, crit)  # noqa: E731
+    ores = [o3d_run(T0) for T0 in inits]
+    open3d_ms = float(np.median([median_ms(lambda: o3d_run(T0), cfg.repeats) for T0 in inits]))
+    crit_all = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=cfg.iterations)
+    open3d_fixed_ms = float(np.median([median_ms(lambda: reg.registration_icp(src, tgt, cfg.gate_mm, T0, est, crit_all),
+                                                 cfg.repeats) for T0 in inits[:3]]))
+    return ores, open3d_ms, open3d_fixed_ms
+
+
+def exact_nn_mode_diffs(cfg, mesh, om, src, tgt, P, W, inits, c):
+    """(mm, deg) between JAX and Open3D in the oracle mode (exact NN to the same vertices, no damping, all
+    iterations on both sides), from the first two initial poses."""
+    import jax.numpy as jnp
+    import open3d as o3d
+
+    from mreg.registration import correspondences as C
+    from mreg.registration import icp as I
+    from mreg.registration import synthetic as S
+
+    reg = o3d.pipelines.registration
+    est = reg.TransformationEstimationPointToPlane()
+    crit_all = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=cfg.iterations)
+    vm = C.VertexModel(jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(np.asarray(om.vertex_normals), jnp.float32))
+    cfg_nn = I.ICPConfig(correspondence="vertex_nn", max_iterations=cfg.iterations, step_tol_mm=0.0, step_tol_rad=0.0,
+                         damping=0.0, max_distance_mm=cfg.gate_mm)
+    nn_diffs = []
+    for T0 in inits[:2]:
+        o = reg.registration_icp(src, tgt, cfg.gate_mm, T0, est, crit_all)
+        j = I.icp(vm, P, W, jnp.asarray(T0, jnp.float32), cfg=cfg_nn)
+        nn_diffs.append(S.pose_error(np.asarray(j.pose), o.transformation, c))
+    return np.array(nn_diffs)
+
+
+def batch_timing(cfg, field, P, W, Tb):
+    """(median ms of one vmapped ICP over the initial poses Tb, its results)."""
+    import jax
+
+    from mreg.registration import icp as I
+
+    icp_cfg = I.ICPConfig(max_iterations=cfg.iterations, max_distance_mm=cfg.gate_mm)
+    batch = jax.jit(lambda T: I.icp_batch(field, P, W, T, cfg=icp_cfg))
+    jax.block_until_ready(batch(Tb))
+    batch_ms = median_ms(lambda: jax.block_until_ready(batch(Tb)), 3)
+    return batch_ms, batch(Tb)
+
+
+def measure(cfg, n_cpus):
     """All timings and results with this process pinned to ``n_cpus`` CPUs (run in a fresh child)."""
     from mreg.cpu import pin_to_cpus
 
@@ -65,71 +136,30 @@ def measure(args, n_cpus):
     import open3d as o3d
 
     from mreg.registration import field as F
-    from mreg.registration import icp as I
     from mreg.registration import synthetic as S
-    from mreg.sim.anatomy import load_bone, to_open3d
+    from mreg.sim.anatomy import load_bone
 
     mesh = load_bone("femur")
     t = time.perf_counter()
-    field, fpath = F.cached_field(mesh, voxel_mm=args.voxel_mm, cache_dir=args.cache_dir)
+    field, fpath = F.cached_field(mesh, voxel_mm=cfg.voxel_mm, cache_dir=cfg.cache_dir or None)
     field_s = time.perf_counter() - t
-    pts, T_cam_femur = S.partial_view(mesh, n_points=args.points, noise_mm=args.noise_mm, seed=0)
+    pts, T_cam_femur = S.partial_view(mesh, n_points=cfg.points, noise_mm=cfg.noise_mm, seed=0)
     T_true = np.linalg.inv(T_cam_femur)
     c = S.distal_centre(mesh.vertices)
     rng = np.random.default_rng(0)
-    inits = [S.perturb(T_true, np.radians(args.offset_deg), args.offset_mm, c, rng) for _ in range(args.starts)]
-
-    # ---- JAX
-    cfg = I.ICPConfig(max_iterations=args.iterations, max_distance_mm=args.gate_mm)
-    cfg_fixed = cfg._replace(step_tol_mm=0.0, step_tol_rad=0.0)
+    inits = [S.perturb(T_true, np.radians(cfg.offset_deg), cfg.offset_mm, c, rng) for _ in range(cfg.starts)]
     P = jnp.asarray(pts, jnp.float32)
     W = jnp.ones(len(pts), jnp.float32)
-    T0s = [jnp.asarray(T, jnp.float32) for T in inits]
-    run = lambda T0, cf=cfg: jax.block_until_ready(I.icp(field, P, W, T0, cfg=cf))
-    jres = [run(T0) for T0 in T0s]  # warm-up + results
-    run(T0s[0], cfg_fixed)
-    jax_ms = float(np.median([median_ms(lambda: run(T0), args.repeats) for T0 in T0s]))
-    jax_fixed_ms = float(np.median([median_ms(lambda: run(T0, cfg_fixed), args.repeats) for T0 in T0s[:3]]))
 
-    # ---- Open3D legacy, same points, model vertices + vertex normals, same gate and max iterations
-    om = to_open3d(mesh)
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))
-    tgt.normals = om.vertex_normals
-    reg = o3d.pipelines.registration
-    crit = reg.ICPConvergenceCriteria(max_iteration=args.iterations)  # default relative 1e-6 criteria
-    est = reg.TransformationEstimationPointToPlane()
-    o3d_run = lambda T0: reg.registration_icp(src, tgt, args.gate_mm, T0, est, crit)
-    ores = [o3d_run(T0) for T0 in inits]
-    open3d_ms = float(np.median([median_ms(lambda: o3d_run(T0), args.repeats) for T0 in inits]))
-
-    crit_all = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=args.iterations)
-    open3d_fixed_ms = float(np.median([median_ms(lambda: reg.registration_icp(src, tgt, args.gate_mm, T0, est, crit_all),
-                                                 args.repeats) for T0 in inits[:3]]))
-
+    jres, jax_ms, jax_fixed_ms = jax_timings(cfg, field, P, W, inits)
+    src, tgt, om = open3d_setup(mesh, pts)
+    ores, open3d_ms, open3d_fixed_ms = open3d_timings(cfg, src, tgt, inits)
     diffs = np.array([S.pose_error(np.asarray(j.pose), o.transformation, c) for j, o in zip(jres, ores)])
     err_jax = np.array([S.pose_error(np.asarray(j.pose), T_true, c) for j in jres])
     err_o3d = np.array([S.pose_error(o.transformation, T_true, c) for o in ores])
-
-    # ---- oracle mode: exact NN to the same vertices, no damping, all iterations on both sides
-    from mreg.registration import correspondences as C
-
-    vm = C.VertexModel(jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(np.asarray(om.vertex_normals), jnp.float32))
-    cfg_nn = I.ICPConfig(correspondence="vertex_nn", max_iterations=args.iterations, step_tol_mm=0.0, step_tol_rad=0.0,
-                         damping=0.0, max_distance_mm=args.gate_mm)
-    nn_diffs = []
-    for T0 in inits[:2]:
-        o = reg.registration_icp(src, tgt, args.gate_mm, T0, est, crit_all)
-        j = I.icp(vm, P, W, jnp.asarray(T0, jnp.float32), cfg=cfg_nn)
-        nn_diffs.append(S.pose_error(np.asarray(j.pose), o.transformation, c))
-    nn_diffs = np.array(nn_diffs)
-
-    # ---- batch: many initial poses vmapped
-    Tb = jnp.asarray(np.stack([S.perturb(T_true, np.radians(15), 15, c, rng) for _ in range(args.batch)]), jnp.float32)
-    batch = jax.jit(lambda T: I.icp_batch(field, P, W, T, cfg=cfg))
-    jax.block_until_ready(batch(Tb))
-    batch_ms = median_ms(lambda: jax.block_until_ready(batch(Tb)), 3)
-    bres = batch(Tb)
+    nn_diffs = exact_nn_mode_diffs(cfg, mesh, om, src, tgt, P, W, inits, c)
+    Tb = jnp.asarray(np.stack([S.perturb(T_true, np.radians(15), 15, c, rng) for _ in range(cfg.batch)]), jnp.float32)
+    batch_ms, bres = batch_timing(cfg, field, P, W, Tb)
 
     return {
         "cpus": cpus,
@@ -138,7 +168,7 @@ def measure(args, n_cpus):
         "jax_ms_fixed_iterations": jax_fixed_ms,  # all max_iterations, no early stop (both sides)
         "open3d_ms_fixed_iterations": open3d_fixed_ms,
         "batch_ms": batch_ms,
-        "batch_registrations_per_s": args.batch / (batch_ms / 1e3),
+        "batch_registrations_per_s": cfg.batch / (batch_ms / 1e3),
         "batch_converged_fraction": float(np.mean(np.asarray(bres.converged))),
         "pose_diff_mm": float(np.median(diffs[:, 0])),
         "pose_diff_deg": float(np.median(diffs[:, 1])),
@@ -157,27 +187,30 @@ def measure(args, n_cpus):
     }
 
 
-def _child(args, n_cpus, queue):
-    queue.put(measure(args, n_cpus))
+def _child(cfg, n_cpus, queue):
+    queue.put(measure(cfg, n_cpus))
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    from mreg.cpu import allowed_cpus
-
-    n_all = len(allowed_cpus())
-    placements = sorted({n_all if c.strip() == "all" else min(int(c), n_all) for c in args.cpus.split(",")})
+def measure_placements(cfg, n_all):
+    """{str(n_cpus): measure(cfg, n_cpus)} for each placement in ``cfg.cpus``, each in a fresh child process."""
+    placements = sorted({n_all if c == "all" else min(int(c), n_all) for c in cfg.cpus})
     ctx = mp.get_context("spawn")  # a fresh interpreter per placement: XLA's thread pool follows the affinity
     by_cpus = {}
     for n in placements:
         q = ctx.Queue()
-        proc = ctx.Process(target=_child, args=(args, n, q))
+        proc = ctx.Process(target=_child, args=(cfg, n, q))
         proc.start()
         by_cpus[str(n)] = q.get()
         proc.join()
         print(f"{n} CPU(s): JAX {by_cpus[str(n)]['jax_ms']:.3f} ms, Open3D {by_cpus[str(n)]['open3d_ms']:.3f} ms")
+    return by_cpus
+
+
+def main(cfg, out_dir):
+    from mreg.cpu import allowed_cpus
+
+    n_all = len(allowed_cpus())
+    by_cpus = measure_placements(cfg, n_all)
     best_jax = min(by_cpus, key=lambda k: by_cpus[k]["jax_ms"])
     best_o3d = min(by_cpus, key=lambda k: by_cpus[k]["open3d_ms"])
     J, O = by_cpus[best_jax], by_cpus[best_o3d]
@@ -199,12 +232,12 @@ def main(argv=None):
         "jax_error_deg_median": J["jax_error_deg_median"],
         "open3d_error_mm_median": O["open3d_error_mm_median"],
         "open3d_error_deg_median": O["open3d_error_deg_median"],
-        "batch_size": args.batch,
+        "batch_size": cfg.batch,
         "n_points": J["n_points"],
-        "noise_mm": args.noise_mm,
-        "max_iterations": args.iterations,
-        "initial_offset_deg_mm": [args.offset_deg, args.offset_mm],
-        "voxel_mm": args.voxel_mm,
+        "noise_mm": cfg.noise_mm,
+        "max_iterations": cfg.iterations,
+        "initial_offset_deg_mm": [cfg.offset_deg, cfg.offset_mm],
+        "voxel_mm": cfg.voxel_mm,
         "field_shape": J["field_shape"],
         "field_path": J["field_path"],
         "by_cpus": by_cpus,
@@ -217,9 +250,9 @@ def main(argv=None):
         "machine": {"cpus": n_all, "platform": platform.platform(), **J["versions"],
                     "load_avg_1min_after": os.getloadavg()[0]},
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2))
     print(json.dumps({k: results[k] for k in list(results)[:10]}, indent=2))
+    return results
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(script_main(main, CONFIG, description=__doc__))

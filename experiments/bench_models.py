@@ -1,6 +1,6 @@
 """Inference speed of the networks: one jitted forward pass, median ms after warm-up.
 
-    python experiments/bench_models.py --out DIR [--repeats N] [--batch B]
+    python experiments/bench_models.py --out DIR [--config.repeats=N] [--config.batch=B]
 
 Times one 128x128 U-Net pass and one 355x627 localiser pass (batch 1 by default, eval mode) for
 the default (CPU) and the paper-size widths (4-channel U-Net input, the paper's), and the shipped
@@ -11,10 +11,10 @@ localiser at its half-resolution input), and writes DIR/results.json with ``unet
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from mreg import models as Mo
+from mreg.cli import script_main
 
 WIDTHS = {
     "unet": {"default": Mo.DEFAULT_UNET, "paper": Mo.PAPER_UNET},
@@ -31,6 +32,7 @@ WIDTHS = {
 INPUT_HW = {"unet": (128, 128), "localiser": Mo.LOCALISER_INPUT_HW}
 CHANNELS = {"unet": 4, "localiser": 3}
 MODELS = Path(__file__).resolve().parents[1] / "models"
+CONFIG = Path(__file__).parent / "configs" / "bench_models.py"
 
 
 def variants(arch, batch):
@@ -66,30 +68,23 @@ def time_pass(model, shape, repeats, warmup=2):
     return statistics.median(times), Mo.param_count(variables["params"])
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, help="output directory (results.json)")
-    p.add_argument("--repeats", type=int, default=7)
-    p.add_argument("--batch", type=int, default=1)
-    args = p.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = {"batch": args.batch, "repeats": args.repeats, "device": str(jax.devices()[0]),
+def main(cfg, out_dir):
+    batch, repeats = int(cfg.batch), int(cfg.repeats)
+    results = {"batch": batch, "repeats": repeats, "device": str(jax.devices()[0]),
                "platform": platform.processor() or platform.machine(), "params": {}}
     results["input_shape"] = {}
     for arch in ("unet", "localiser"):
         results[f"{arch}_ms"] = {}
         results["params"][arch] = {}
         results["input_shape"][arch] = {}
-        for name, (model, shape) in variants(arch, args.batch).items():
-            ms, n = time_pass(model, shape, args.repeats)
+        for name, (model, shape) in variants(arch, batch).items():
+            ms, n = time_pass(model, shape, repeats)
             results[f"{arch}_ms"][name] = round(ms, 3)
             results["params"][arch][name] = n
             results["input_shape"][arch][name] = list(shape)
             print(f"{arch:9s} {name:7s} {n:>10,d} params  {ms:8.2f} ms/pass  input {shape}", flush=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
     return results
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(script_main(main, CONFIG, description=__doc__))

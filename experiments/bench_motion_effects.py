@@ -1,8 +1,8 @@
 """Benchmark: the hand-held protocol's motion effects (rolling shutter, exposure blur, depth-colour offset).
 
-    python experiments/bench_motion_effects.py --out runs/bench_motion_effects [--frames 10] [--track_s 4]
+    python experiments/bench_motion_effects.py --out runs/bench_motion_effects [--config.frames=10] [--config.track_s=4]
 
-Writes DIR/results.json:
+Writes DIR/results.json (and DIR/config.json):
 
 - ``speed_mm_s``: median / peak speed of the distal femur centre over the default 45 s hand-held
   motion, ``as_before`` (leg not lifted: the motion of the twin before the leg was lifted off the
@@ -17,7 +17,7 @@ Writes DIR/results.json:
 - ``flexion_grid_setup_s``: the knee assemblies on the flexion grid (once per bench, before the timings);
 - ``depth_colour_offset_ms`` (the capture session's draw) and ``depth_colour_misalignment_mm_at_47_mm_s``
   (47 mm/s times the offset; the offset range's bound too);
-- with ``--track_s S``: ``tracking``: the pipeline (as bench_tracking runs it, real-time pacing,
+- with ``track_s = S``: ``tracking``: the pipeline (as bench_tracking runs it, real-time pacing,
   the shipped models) on an S-second hand-held sequence of bench_tracking's dynamic seed,
   rendered ``before`` (motion effects off, the whole scene moving with the femur, no lift or
   flexion: the twin before) and ``now`` (the defaults): delivered errors and accepted frames.
@@ -25,15 +25,18 @@ Writes DIR/results.json:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from mreg.cli import script_main
+
 ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "experiments" / "configs" / "bench_motion_effects.py"
 
 
 def _speed(traj):
@@ -44,8 +47,6 @@ def _speed(traj):
 
 def tracking(seconds, out):
     """bench_tracking's pipeline on a short hand-held sequence rendered before / now (see the module docstring)."""
-    import sys
-
     sys.path.insert(0, str(ROOT / "experiments"))
     import bench_tracking as bt
 
@@ -73,69 +74,90 @@ def tracking(seconds, out):
     return res
 
 
-def main(argv=None):
-    from mreg.config import load_config
-    from mreg.sim import capture, motion, motion_effects as mfx, scene
-    from mreg.sim.run import protocol_frames
+def hand_held_speeds(cfg, b, specs):
+    """({"as_before", "now"}: distal-centre speed summaries, per-frame distal speed (mm/s) of the motion now)."""
+    from mreg.sim import motion
 
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--frames", type=int, default=10)
-    ap.add_argument("--track_s", type=float, default=0.0)
-    args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = load_config(ROOT / "experiments" / "configs" / "simulate.py", ["protocol=hand_held"])
-    b = capture.make_bench(cfg, 0)
     fr = b.knee.femur_frame
     h = cfg.hand_held
-    specs = protocol_frames(b, cfg)
     traj_now = specs[0]["motion"].pose_at.leg_motion
     ts = np.arange(len(specs)) / float(h.fps)
-    distal = lambda T: T[:, :3, :3] @ fr.distal_centre + T[:, :3, 3]
+    distal = lambda T: T[:, :3, :3] @ fr.distal_centre + T[:, :3, 3]  # noqa: E731
     now = {"distal_centre_world": distal(traj_now.poses(ts)), "fps": float(h.fps)}
     before = motion.hand_held_motion(fr.head_centre, np.eye(4), distal_centre_femur=fr.distal_centre,
                                      duration_s=float(h.duration_s), fps=float(h.fps), amplitude_deg=tuple(h.amplitude_deg),
                                      frequency_range_hz=tuple(h.frequency_range_hz), max_speed_mm_s=float(h.max_speed_mm_s),
                                      flexion_range_deg=(b.knee.flexion_deg, b.knee.flexion_deg), seed=int(cfg.seed))
-    res = {"speed_mm_s": {"as_before": _speed(before), "now": _speed(now)}}
     speeds = np.linalg.norm(np.gradient(now["distal_centre_world"], axis=0), axis=1) * float(h.fps)
+    return {"as_before": _speed(before), "now": _speed(now)}, speeds
 
-    b_off = dataclasses.replace(b, motion_effects=dataclasses.replace(b.motion_effects, enabled=False))
-    rc = capture.raycaster_for(b, np.eye(4))
-    picks = np.linspace(30, len(specs) - 30, args.frames).astype(int)
+
+def leg_rig_on_grid(b, specs):
+    """(the bench's leg rig, seconds to build it and assemble the knee on the flexion grid: once per bench)."""
+    from mreg.sim import motion_effects as mfx
+
     t0 = time.perf_counter()
     rig = mfx.leg_rig(b)
-    for s in specs[::10]:  # the knee assemblies on the flexion grid: once per bench
+    for s in specs[::10]:
         rig.T_femur_bone(s["motion"].pose_at(s["timestamp_s"])[2])
-    res["flexion_grid_setup_s"] = time.perf_counter() - t0
+    return rig, time.perf_counter() - t0
+
+
+def frame_seconds(b, b_off, rc, spec, seed):
+    """{"today", "motion_off", "motion_on"}: seconds of one frame captured each way (same frame, same seed)."""
+    from mreg.sim import capture
+
+    rng = lambda: np.random.default_rng(int(seed))  # noqa: E731
+    t0 = time.perf_counter()
+    capture.capture_frame(b, spec["T_world_cam"], spec["T_world_femur"], timestamp_s=spec["timestamp_s"], rng=rng(),
+                          raycaster=rc.posed(spec["T_world_femur"]))
+    today = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    capture.capture_frame(b_off, None, None, timestamp_s=spec["timestamp_s"], rng=rng(), motion=spec["motion"])
+    motion_off = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    capture.capture_frame(b, None, None, timestamp_s=spec["timestamp_s"], rng=rng(), motion=spec["motion"])
+    return {"today": today, "motion_off": motion_off, "motion_on": time.perf_counter() - t0}
+
+
+def colour_smear(b, rig, spec):
+    """Median colour exposure smear (px) of the femur's pixels in a frame, or None without femur pixels."""
+    from mreg.sim import motion_effects as mfx
+
+    me = b.motion_effects
+    eye = np.eye(4)
+    flex = spec["motion"].pose_at(spec["timestamp_s"])[2]
+    grc = rig.raycaster(flex)
+    col_times = lambda rows: mfx.row_times(spec["timestamp_s"], me.colour_readout_s, b.cam.colour.height, rows)  # noqa: E731
+    cv = mfx.render_rolling(rig, grc, spec["motion"], col_times, b.cam.K_colour, eye, b.cam.colour.width,
+                            b.cam.colour.height, ("label", "geometry_id"), me.bands, True)
+    su, sv = mfx.smear_px(rig, grc, spec["motion"], cv, eye, me.colour_exposure_s)
+    fem = cv["label"] == 1
+    return float(np.median(np.hypot(su, sv)[fem])) if fem.any() else None
+
+
+def main(cfg, out_dir):
+    from mreg.config import load_config
+    from mreg.sim import capture
+    from mreg.sim.run import protocol_frames
+
+    out = Path(out_dir)
+    sim = load_config(CONFIG.parent / "simulate.py", ["protocol=hand_held"])
+    b = capture.make_bench(sim, 0)
+    specs = protocol_frames(b, sim)
+    res = {}
+    res["speed_mm_s"], speeds = hand_held_speeds(sim, b, specs)
+    b_off = dataclasses.replace(b, motion_effects=dataclasses.replace(b.motion_effects, enabled=False))
+    rc = capture.raycaster_for(b, np.eye(4))
+    picks = np.linspace(30, len(specs) - 30, int(cfg.frames)).astype(int)
+    rig, res["flexion_grid_setup_s"] = leg_rig_on_grid(b, specs)
     times = {"today": [], "motion_off": [], "motion_on": []}
     smear, per_speed = [], []
-    eye = np.eye(4)
     for k in picks:
-        s = specs[k]
-        rng = lambda: np.random.default_rng(int(k))
-        t0 = time.perf_counter()
-        capture.capture_frame(b, s["T_world_cam"], s["T_world_femur"], timestamp_s=s["timestamp_s"], rng=rng(),
-                              raycaster=rc.posed(s["T_world_femur"]))
-        times["today"].append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        capture.capture_frame(b_off, None, None, timestamp_s=s["timestamp_s"], rng=rng(), motion=s["motion"])
-        times["motion_off"].append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        capture.capture_frame(b, None, None, timestamp_s=s["timestamp_s"], rng=rng(), motion=s["motion"])
-        times["motion_on"].append(time.perf_counter() - t0)
-        # the colour exposure smear of the femur's pixels in this frame
-        me = b.motion_effects
-        flex = s["motion"].pose_at(s["timestamp_s"])[2]
-        grc = rig.raycaster(flex)
-        col_times = lambda rows: mfx.row_times(s["timestamp_s"], me.colour_readout_s, b.cam.colour.height, rows)
-        cv = mfx.render_rolling(rig, grc, s["motion"], col_times, b.cam.K_colour, eye, b.cam.colour.width,
-                                b.cam.colour.height, ("label", "geometry_id"), me.bands, True)
-        su, sv = mfx.smear_px(rig, grc, s["motion"], cv, eye, me.colour_exposure_s)
-        fem = cv["label"] == 1
-        if fem.any():
-            m = float(np.median(np.hypot(su, sv)[fem]))
+        for name, seconds in frame_seconds(b, b_off, rc, specs[k], k).items():
+            times[name].append(seconds)
+        m = colour_smear(b, rig, specs[k])
+        if m is not None:
             smear.append(m)
             per_speed.append(m / max(speeds[k], 1e-6))
     med_speed = res["speed_mm_s"]["now"]["median"]
@@ -147,13 +169,13 @@ def main(argv=None):
     off_ms = b.motion_effects.depth_colour_offset_s * 1e3
     res["depth_colour_offset_ms"] = off_ms
     res["depth_colour_misalignment_mm_at_47_mm_s"] = abs(off_ms) * 47.0 / 1e3
-    res["depth_colour_misalignment_mm_at_47_mm_s_range_bound"] = max(abs(x) for x in cfg.camera.motion.depth_colour_offset_ms) * 47.0 / 1e3
+    res["depth_colour_misalignment_mm_at_47_mm_s_range_bound"] = max(abs(x) for x in sim.camera.motion.depth_colour_offset_ms) * 47.0 / 1e3
     res["frames"] = int(len(picks))
-    if args.track_s > 0:
-        res["tracking"] = tracking(float(args.track_s), out)
-    (out / "results.json").write_text(json.dumps(res, indent=2))
+    if cfg.track_s > 0:
+        res["tracking"] = tracking(float(cfg.track_s), out)
     print(json.dumps(res, indent=2))
+    return res
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(script_main(main, CONFIG, description=__doc__))

@@ -1,15 +1,15 @@
 """Benchmark: seconds per simulated frame (render + D415 noise + RGB) at 1280x720 and 640x360.
 
-    python experiments/bench_simulate.py --out DIR     -> DIR/results.json
+    python experiments/bench_simulate.py --out DIR [--config.repeats=9 ...]    -> DIR/results.json
 
 One frame at a time (latency), after warm-up, median and minimum of the repeats, with the
 1-minute load average before and after (the machine is shared: compare runs at similar load):
 ``1280x720`` / ``640x360`` with capture_frame's colour branch on a worker thread (the default),
 ``1280x720_colour_process`` with it in a child process (``camera.colour_worker="process"``).
 Target (issue 2): <= 0.25 s per 1280x720 frame on the 2-core machine (``meets_target``: the
-faster of the two). ``--cast exact`` measures one ray per pixel instead of the adaptive cast.
+faster of the two). ``cast = "exact"`` measures one ray per pixel instead of the adaptive cast.
 
-Also the generation throughput (``--processes``, default one per CPU): that many fresh
+Also the generation throughput (``processes``, default one per CPU): that many fresh
 processes, each pinned to its own core, capture frames side by side (`mreg simulate` and
 `mreg make-dataset` run such workers, unpinned); ``throughput_seconds_per_frame_*`` is the wall
 time over all their frames divided by the frame count.
@@ -17,21 +17,26 @@ time over all their frames divided by the frame count.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from mreg.cli import script_main
+from mreg.config import ConfigError
+
+CONFIG = Path(__file__).parent / "configs" / "bench_simulate.py"
 
 
 def _setup(width, height, n_poses, cast="adaptive", colour_worker="thread"):
     from mreg.config import load_config
     from mreg.sim import capture, motion, scene
 
-    cfg = load_config(Path(__file__).parent / "configs" / "simulate.py",
+    cfg = load_config(CONFIG.parent / "simulate.py",
                       [f"camera.width={width}", f"camera.height={height}", "tracker.probe_points=300", f"camera.cast={cast}",
                       f"camera.colour_worker={colour_worker}"])
     b = capture.make_bench(cfg, 0)
@@ -85,33 +90,26 @@ def bench_throughput(width, height, n_frames, processes, cast):
             "wall_s": wall}
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--repeats", type=int, default=9)
-    ap.add_argument("--processes", type=int, default=len(os.sched_getaffinity(0)))
-    ap.add_argument("--throughput-frames", type=int, default=12, help="frames per worker process")
-    ap.add_argument("--cast", default="adaptive", choices=("adaptive", "exact"),
-                    help="camera.cast: the simulator's adaptive cast (default) or one ray per pixel")
-    args = ap.parse_args()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    res = {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0], "cast": args.cast}
+def main(cfg, out_dir):
+    if cfg.cast not in ("adaptive", "exact"):
+        raise ConfigError(f"cast is 'adaptive' or 'exact'; got {cfg.cast!r}")
+    repeats, processes, frames, cast = int(cfg.repeats), int(cfg.processes), int(cfg.throughput_frames), str(cfg.cast)
+    res = {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0], "cast": cast}
     for w, h in ((1280, 720), (640, 360)):
-        res[f"{w}x{h}"] = bench_mode(w, h, args.repeats, args.cast)
-        if args.processes > 0:
-            res[f"throughput_{w}x{h}"] = bench_throughput(w, h, args.throughput_frames, args.processes, args.cast)
+        res[f"{w}x{h}"] = bench_mode(w, h, repeats, cast)
+        if processes > 0:
+            res[f"throughput_{w}x{h}"] = bench_throughput(w, h, frames, processes, cast)
             res[f"throughput_seconds_per_frame_{w}x{h}"] = res[f"throughput_{w}x{h}"]["seconds_per_frame"]
     res["load_avg_1min_after"] = os.getloadavg()[0]
     # one frame at a time with the colour camera in a child process (camera.colour_worker="process")
-    res["1280x720_colour_process"] = bench_mode(1280, 720, args.repeats, args.cast, "process")
+    res["1280x720_colour_process"] = bench_mode(1280, 720, repeats, cast, "process")
     res["seconds_per_frame_1280x720"] = res["1280x720"]["median_s"]
     res["seconds_per_frame_1280x720_colour_process"] = res["1280x720_colour_process"]["median_s"]
     res["target_s_1280x720"] = 0.25
     res["meets_target"] = min(res["seconds_per_frame_1280x720"], res["seconds_per_frame_1280x720_colour_process"]) <= 0.25
-    (out / "results.json").write_text(json.dumps(res, indent=2))
     print(json.dumps(res, indent=2))
+    return res
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(script_main(main, CONFIG, description=__doc__))
