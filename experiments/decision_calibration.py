@@ -1,6 +1,6 @@
 """Calibration of the accept/reject decision on simulated good and bad registrations.
 
-    python experiments/decision_calibration.py --out DIR [--set KEY=VALUE ...]
+    python experiments/decision_calibration.py --out DIR [--config.KEY=VALUE ...] [--config.rows_path=DIR0/rows.json]
 
 Registrations (``experiments/configs/decision_calibration.py``):
 
@@ -18,17 +18,22 @@ Registrations (``experiments/configs/decision_calibration.py``):
 A registration is good when the pose is within success_mm (at the distal centre) and
 success_deg of the truth. Each is judged by ``decision.decide`` with the config's thresholds;
 the curves sweep one threshold with the others fixed. Writes DIR/results.json (counts per
-kind, false accepts, good-accept rate, the sweeps, times) and DIR/decision_calibration.png.
+kind, false accepts, good-accept rate, the sweeps, times), DIR/config.json, DIR/rows.json (every
+registration's figures; ``rows_path`` judges such a file again) and DIR/decision_calibration.png.
 """
 
 from __future__ import annotations
 
-import argparse
+import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from mreg.cli import script_main
+
+CONFIG = Path(__file__).parent / "configs" / "decision_calibration.py"
 RMS_RATIOS = np.round(np.arange(1.0, 4.01, 0.05), 3)
 FITNESSES = np.round(np.arange(0.5, 1.001, 0.01), 3)
 
@@ -44,7 +49,7 @@ def twin_frames(cfg):
     from mreg.sim import run as RUN
     from mreg.sim.capture import capture_frame, make_bench, raycaster_for
 
-    sim = load_config(Path(__file__).parent / "configs" / "simulate.py")
+    sim = load_config(CONFIG.parent / "simulate.py")
     sim.seed = int(cfg.seed)
     sim.anatomy.dir, sim.anatomy.population = str(cfg.anatomy.dir), (str(cfg.model),)
     sim.static.n_poses, sim.static.frames_per_pose = int(cfg.static_poses), 1
@@ -203,37 +208,27 @@ def analyse(rows, dcfg):
     return results
 
 
-def main():
-    import json
-
-    from mreg.config import load_config, write_run_files
+def main(cfg, out_dir):
     from mreg.registration import decision as DEC
     from mreg.registration import global_init as G
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--set", action="append", default=[], help="config override KEY=VALUE")
-    ap.add_argument("--rows", default=None, help="rows.json of an earlier run: judge those again, simulate nothing")
-    args = ap.parse_args()
-    cfg = load_config(Path(__file__).parent / "configs" / "decision_calibration.py", args.set)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(out_dir)
     gcfg = G.GlobalConfig()._replace(**dict(cfg.global_init))
     gcfg = gcfg._replace(decision=DEC.DecisionConfig()._replace(**dict(cfg.decision)))
-    if args.rows:
-        rows = json.loads(Path(args.rows).read_text())
+    if cfg.rows_path:
+        rows = json.loads(Path(cfg.rows_path).read_text())
     else:
         t0 = time.perf_counter()
         rows = simulate(cfg, gcfg)
         print(f"{len(rows)} registrations in {time.perf_counter() - t0:.0f} s")
         (out / "rows.json").write_text(json.dumps(rows))
     results = analyse(rows, gcfg.decision)
-    write_run_files(out, cfg, results)
     plot(out / "decision_calibration.png", results, rows, gcfg.decision)
     o = results["overall"]
     print(f"init success twin {results['init_success_twin']}, synthetic {results['init_success_synthetic']}; "
           f"good accepted {o['good_accepted']}/{o['good']} ({o['good_accept_rate']:.4f}), bad accepted {o['bad_accepted']}/{o['bad']}; "
           f"global registration {results['global_seconds']}")
+    return results
 
 
 FIGURES = ("n_valid", "n_inliers", "fitness", "rmse_mm", "condition", "radius_mm", "thickness_mm")
@@ -361,4 +356,4 @@ def plot(path, results, rows, dcfg):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(script_main(main, CONFIG, description=__doc__))

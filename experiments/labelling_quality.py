@@ -1,7 +1,7 @@
 """Quality of the automatic labels against the simulator's ground truth (paper section II-A).
 
-    python experiments/labelling_quality.py --out DIR [--sessions 10 --poses 20] [--no-sweep] [--no-ceilings]
-        [--set labelling.KEY=VALUE ...]
+    python experiments/labelling_quality.py --out DIR [--config.n_sessions=10 --config.poses_per_session=20]
+        [--config.sweep=False] [--config.ceilings=False] [--config.labelling.KEY=VALUE ...]
 
 Renders sessions x poses frames (default 200) once, then labels every frame with the
 hand-eye calibration perturbed by increasing errors, with and without the ICP
@@ -10,8 +10,8 @@ correction. Each frame is the first of a still burst of ``labelling.average_fram
 mean point map, every IoU is the first frame's (its valid pixels, its ground truth); the
 previous single-frame labeller (``SINGLE_FRAME`` gates on the first frame alone) is reported
 on the same frames. The labeller's settings are the dataset config's ``labelling`` block (the ICP
-prior, the calibration's expected error, is each level's, not below the default; ``--set``
-overrides config keys); at the default calibration every frame is also labelled with the
+prior, the calibration's expected error, is each level's, not below the default;
+``--config.labelling.KEY=VALUE`` overrides them); at the default calibration every frame is also labelled with the
 earlier fixed-gate test (``PLAIN_TEST``: 0.5 mm gate, 5 px window, no detrending, clean-up
 or colour refinement) for a comparison on the same frames, and the depth test's label is
 reported before and after the colour refinement (``refine_with_colour`` with the config's
@@ -24,19 +24,23 @@ alignment error, so what it misses is the depth noise's doing; also after the co
 refinement), both labellers again on the frame rendered without depth noise (same scene,
 pose and seed), and on that noise-free frame the pixels within 0.2 mm of the model
 (``GEOMETRIC_ORACLE``: how far the ground truth itself is a matter of geometry). Writes
-DIR/results.json, DIR/table.md and DIR/labelling_quality.png. ``--no-sweep`` skips the
-calibration-error sweep, ``--no-ceilings`` the ceilings (quicker runs while iterating).
+DIR/results.json, DIR/config.json, DIR/table.md and DIR/labelling_quality.png. ``sweep = False``
+skips the calibration-error sweep, ``ceilings = False`` the ceilings (quicker runs while iterating).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from mreg.cli import script_main
+
+CONFIG = Path(__file__).parent / "configs" / "labelling_quality.py"
 
 ERRORS = [(0.0, 0.0), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0)]  # (deg, mm)
 GEOMETRIC_ORACLE = dict(outside_mm=0.2, inside_mm=0.2, min_normal_cos=0.0, smooth_px=1, noise_mm_at_500=0.0, detrend=False,
@@ -46,135 +50,144 @@ PLAIN_TEST = dict(smooth_px=5, noise_mm_at_500=0.0, detrend=False, fill_outside_
 SINGLE_FRAME = dict(outside_mm=0.5, noise_mm_at_500=0.45, smooth_px=7)  # the previous default gates, for one frame
 
 
-def main():
-    from tqdm import tqdm
+def labeller_settings(cfg):
+    """(auto_label keywords without ``icp``, refine_with_colour keywords, the per-pixel gates) of the config's labelling block."""
+    from mreg.data.labelling import COLOUR_KEYS, GATE_KEYS, label_kwargs
 
-    from mreg.config import load_config
-    from mreg.data.labelling import (COLOUR_KEYS, GATE_KEYS, LabellingError, auto_label, averaged_frame, label_from_mesh,
-                                     label_kwargs, mask_iou, refine_with_colour)
+    lab = {k: v for k, v in label_kwargs(cfg.labelling).items() if k != "icp"}
+    # the colour refinement's keywords (refine_with_colour's names), applied to the depth-only label
+    colour = {k[len("colour_"):]: lab[k] for k in COLOUR_KEYS[1:] if k in lab}
+    gates = {k: lab[k] for k in GATE_KEYS if k in lab}
+    return lab, colour, gates
+
+
+def empty_tallies():
+    """The per-frame IoU lists (and sweep failure counts) that ``label_frame`` appends to."""
+    iou = {(e, icp): [] for e in range(len(ERRORS)) for icp in (False, True)}
+    return {"depth_only_iou": [], "refined_iou": [], "refine_s": [], "default_iou": [], "plain_iou": [], "single_iou": [],
+            "iou": iou, "failures": {k: 0 for k in iou},
+            "ceiling": {"model_true_pose": [], "model_true_pose_colour_refined": [], "noise_free_depth": [],
+                        "noise_free_model_true_pose": [], "noise_free_geometric_oracle": []}}
+
+
+def session_setup(cfg, s):
+    """(bench, camera poses, raycaster, noise-free bench, the perturbed calibrations of ERRORS) of session s."""
     from mreg.data.make import session_plan
     from mreg.sim import capture, motion, scene, tracker
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--sessions", type=int, default=10)
-    ap.add_argument("--poses", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--no-sweep", action="store_true", help="skip the calibration-error sweep")
-    ap.add_argument("--no-ceilings", action="store_true", help="skip the ceilings")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. labelling.smooth_px=5")
-    args = ap.parse_args()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = load_config(Path(__file__).parent / "configs" / "dataset.py", [f"seed={args.seed}", *args.set])
-    lab = {k: v for k, v in label_kwargs(cfg.labelling).items() if k != "icp"}
-    n_avg = int(cfg.labelling.get("average_frames", 1))
-    # the colour refinement's keywords (refine_with_colour's names), applied to the depth-only label
-    colour = {k[len("colour_"):]: lab[k] for k in COLOUR_KEYS[1:] if k in lab}
-    depth_only_iou, refined_iou, refine_s = [], [], []
-    iou = {(e, icp): [] for e in range(len(ERRORS)) for icp in (False, True)}
-    failures = {k: 0 for k in iou}
-    default_iou, plain_iou, single_iou = [], [], []
-    gates = {k: lab[k] for k in GATE_KEYS if k in lab}
-    ceiling = {"model_true_pose": [], "model_true_pose_colour_refined": [], "noise_free_depth": [],
-               "noise_free_model_true_pose": [], "noise_free_geometric_oracle": []}
-    bar = tqdm(total=args.sessions * args.poses, desc="labelling quality", unit="frame")
-    for s in range(args.sessions):
-        flexion, exposure = session_plan(cfg, s)
-        b = capture.make_bench(cfg, s, flexion_deg=flexion, exposure=exposure)
-        axes = scene.leg_axes(b.knee)
-        rng = np.random.default_rng([args.seed, s])
-        poses = motion.static_protocol(args.poses, 1, b.knee.femur_frame.distal_centre, rng=rng,
-                                       distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
-                                       up_world=axes.up, image_up_world=axes.thigh_up)
-        rc = capture.raycaster_for(b, np.eye(4))
-        clean_noise = b.noise_cfg.copy_and_resolve_references()
-        clean_noise.enabled = False
-        b_clean = dataclasses.replace(b, noise_cfg=clean_noise)
-        fem = b.knee.meshes["femur"]
-        # one error direction per session, scaled to each level
-        calibs = [tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([args.seed, s, 5]))
-                  for d, t in ERRORS]
-        for i, p in enumerate(poses):
-            # the camera held still for n_avg frames; the labeller runs on their mean point map, and
-            # every IoU is the first frame's (its valid pixels, its ground truth)
-            frames = capture.capture_burst(b, p["T_world_cam"], np.eye(4), n_avg, rng=np.random.default_rng([args.seed, s, i]),
-                                           raycaster=rc)
-            f, fl = frames[0], averaged_frame(frames, float(cfg.labelling.get("average_min_fraction", 0.5)))
-            gt = f["label"] == 1
-            f_clean = capture.capture_frame(b_clean, p["T_world_cam"], np.eye(4), rng=np.random.default_rng([args.seed, s, i]),
-                                            raycaster=rc)
-            try:  # the depth test's label and the colour refinement of it, same frame
-                depth = auto_label(fl, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated,
-                                   **dict(lab, colour_refine=False))
-                m = depth.mask & f["valid"]
-                t0 = time.perf_counter()
-                m_colour = refine_with_colour(f["rgb"], fl["valid"], m, depth_vote=depth.depth_vote, **colour) & f["valid"]
-                refine_s.append(time.perf_counter() - t0)
-                depth_only_iou.append(mask_iou(m, gt, f["valid"]))
-                refined_iou.append(mask_iou(m_colour, gt, f["valid"]))
-                # the labeller as configured is one of the two (auto_label refuses an empty mask)
-                m_default = m_colour if lab.get("colour_refine") else m
-                if m_default.any():
-                    default_iou.append(mask_iou(m_default, gt, f["valid"]))
+    seed = int(cfg.seed)
+    flexion, exposure = session_plan(cfg, s)
+    b = capture.make_bench(cfg, s, flexion_deg=flexion, exposure=exposure)
+    axes = scene.leg_axes(b.knee)
+    rng = np.random.default_rng([seed, s])
+    poses = motion.static_protocol(int(cfg.poses_per_session), 1, b.knee.femur_frame.distal_centre, rng=rng,
+                                   distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
+                                   up_world=axes.up, image_up_world=axes.thigh_up)
+    rc = capture.raycaster_for(b, np.eye(4))
+    clean_noise = b.noise_cfg.copy_and_resolve_references()
+    clean_noise.enabled = False
+    b_clean = dataclasses.replace(b, noise_cfg=clean_noise)
+    # one error direction per session, scaled to each level
+    calibs = [tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([seed, s, 5])) for d, t in ERRORS]
+    return b, poses, rc, b_clean, calibs
+
+
+def label_frame(cfg, settings, s, i, pose, b, rc, b_clean, calibs, tallies):
+    """Label one view's burst every way the config asks for; append each IoU to ``tallies``."""
+    from mreg.data.labelling import LabellingError, auto_label, averaged_frame, label_from_mesh, mask_iou, refine_with_colour
+    from mreg.sim import capture
+
+    lab, colour, gates = settings
+    seed, n_avg = int(cfg.seed), int(cfg.labelling.get("average_frames", 1))
+    ceiling = tallies["ceiling"]
+    # the camera held still for n_avg frames; the labeller runs on their mean point map, and
+    # every IoU is the first frame's (its valid pixels, its ground truth)
+    frames = capture.capture_burst(b, pose["T_world_cam"], np.eye(4), n_avg, rng=np.random.default_rng([seed, s, i]),
+                                   raycaster=rc)
+    f, fl = frames[0], averaged_frame(frames, float(cfg.labelling.get("average_min_fraction", 0.5)))
+    gt = f["label"] == 1
+    f_clean = capture.capture_frame(b_clean, pose["T_world_cam"], np.eye(4), rng=np.random.default_rng([seed, s, i]),
+                                    raycaster=rc)
+    try:  # the depth test's label and the colour refinement of it, same frame
+        depth = auto_label(fl, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated, **dict(lab, colour_refine=False))
+        m = depth.mask & f["valid"]
+        t0 = time.perf_counter()
+        m_colour = refine_with_colour(f["rgb"], fl["valid"], m, depth_vote=depth.depth_vote, **colour) & f["valid"]
+        tallies["refine_s"].append(time.perf_counter() - t0)
+        tallies["depth_only_iou"].append(mask_iou(m, gt, f["valid"]))
+        tallies["refined_iou"].append(mask_iou(m_colour, gt, f["valid"]))
+        # the labeller as configured is one of the two (auto_label refuses an empty mask)
+        m_default = m_colour if lab.get("colour_refine") else m
+        if m_default.any():
+            tallies["default_iou"].append(mask_iou(m_default, gt, f["valid"]))
+    except LabellingError:
+        pass
+    fem = b.knee.meshes["femur"]
+    for name, fr, g in (() if not cfg.ceilings else
+                        (("model_true_pose", fl, gates), ("noise_free_model_true_pose", f_clean, gates),
+                         ("noise_free_geometric_oracle", f_clean, GEOMETRIC_ORACLE))):
+        m, vote = label_from_mesh(fr["xyz"], fr["valid"], fem.vertices, fem.triangles, fr["T_cam_femur"],
+                                  float(lab["label_distance_mm"]), return_vote=True, **g)
+        ceiling[name].append(mask_iou(m, f["label"] == 1, fr["valid"] & f["valid"]))
+        if name == "model_true_pose":
+            m_colour = refine_with_colour(fr["rgb"], fr["valid"], m, depth_vote=vote, **colour)
+            ceiling["model_true_pose_colour_refined"].append(mask_iou(m_colour, gt, f["valid"]))
+    # single-frame baselines (the sample's own frame): the earlier fixed-gate test and the
+    # previous default gates
+    runs = [(tallies["plain_iou"], dict(lab, **PLAIN_TEST), f), (tallies["single_iou"], dict(lab, **SINGLE_FRAME), f)]
+    if cfg.ceilings:
+        runs.append((ceiling["noise_free_depth"], lab, f_clean))
+    for out_list, kw, fr in runs:
+        try:
+            out_list.append(mask_iou(auto_label(fr, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated, **kw).mask,
+                                     fr["label"] == 1, fr["valid"]))
+        except LabellingError:
+            pass
+    for e, T_cal in enumerate(calibs if cfg.sweep else []):
+        for icp in (False, True):
+            try:
+                # the lab knows its calibration's expected error: the ICP prior is the level's (not below the default)
+                kw = dict(lab, prior_rot_deg=max(ERRORS[e][0], lab["prior_rot_deg"]),
+                          prior_trans_mm=max(ERRORS[e][1], lab["prior_trans_mm"]))
+                m = auto_label(fl, b.probe_points_femurMarker, T_cal, icp=icp, **kw).mask & f["valid"]
+                tallies["iou"][(e, icp)].append(mask_iou(m, gt, f["valid"]))
             except LabellingError:
-                pass
-            for name, fr, g in (() if args.no_ceilings else
-                                (("model_true_pose", fl, gates), ("noise_free_model_true_pose", f_clean, gates),
-                                 ("noise_free_geometric_oracle", f_clean, GEOMETRIC_ORACLE))):
-                m, vote = label_from_mesh(fr["xyz"], fr["valid"], fem.vertices, fem.triangles, fr["T_cam_femur"],
-                                          float(lab["label_distance_mm"]), return_vote=True, **g)
-                ceiling[name].append(mask_iou(m, f["label"] == 1, fr["valid"] & f["valid"]))
-                if name == "model_true_pose":
-                    m_colour = refine_with_colour(fr["rgb"], fr["valid"], m, depth_vote=vote, **colour)
-                    ceiling["model_true_pose_colour_refined"].append(mask_iou(m_colour, gt, f["valid"]))
-            # single-frame baselines (the sample's own frame): the earlier fixed-gate test and the
-            # previous default gates
-            runs = [(plain_iou, dict(lab, **PLAIN_TEST), f), (single_iou, dict(lab, **SINGLE_FRAME), f)]
-            if not args.no_ceilings:
-                runs.append((ceiling["noise_free_depth"], lab, f_clean))
-            for out_list, kw, fr in runs:
-                try:
-                    out_list.append(mask_iou(auto_label(fr, b.probe_points_femurMarker, b.T_camMarker_cam_calibrated, **kw).mask,
-                                             fr["label"] == 1, fr["valid"]))
-                except LabellingError:
-                    pass
-            for e, T_cal in enumerate([] if args.no_sweep else calibs):
-                for icp in (False, True):
-                    try:
-                        # the lab knows its calibration's expected error: the ICP prior is the level's (not below the default)
-                        kw = dict(lab, prior_rot_deg=max(ERRORS[e][0], lab["prior_rot_deg"]),
-                                  prior_trans_mm=max(ERRORS[e][1], lab["prior_trans_mm"]))
-                        m = auto_label(fl, b.probe_points_femurMarker, T_cal, icp=icp, **kw).mask & f["valid"]
-                        iou[(e, icp)].append(mask_iou(m, gt, f["valid"]))
-                    except LabellingError:
-                        failures[(e, icp)] += 1
-                        iou[(e, icp)].append(0.0)
-            bar.update(1)
-    bar.close()
-    ceiling = {k: v for k, v in ceiling.items() if v}
+                tallies["failures"][(e, icp)] += 1
+                tallies["iou"][(e, icp)].append(0.0)
+
+
+def summarise(cfg, settings, tallies):
+    """The results dict (see the module docstring)."""
+    lab, colour, _ = settings
+    t = tallies
+    ceiling = {k: v for k, v in t["ceiling"].items() if v}
     rows = []
-    for e, (deg, mm) in enumerate([] if args.no_sweep else ERRORS):
+    for e, (deg, mm) in enumerate(ERRORS if cfg.sweep else []):
         rows.append({"calib_rot_err_deg": deg, "calib_trans_err_mm": mm,
-                     "iou_without_icp": float(np.mean(iou[(e, False)])), "iou_with_icp": float(np.mean(iou[(e, True)])),
-                     "failures_without_icp": failures[(e, False)], "failures_with_icp": failures[(e, True)]})
-    res = {"n_frames": len(default_iou), "auto_label_iou_mean_default_calibration": float(np.mean(default_iou)),
-           "auto_label_iou_sd_default_calibration": float(np.std(default_iou, ddof=1)), "target": 0.95,
-           "geometric_oracle": GEOMETRIC_ORACLE,
-           "default_calibration_error": [float(cfg.tracker.calib_rot_err_deg), float(cfg.tracker.calib_trans_err_mm)],
-           "labelling": lab, "plain_test": PLAIN_TEST, "n_frames_plain_test": len(plain_iou),
-           "plain_test_iou_mean_default_calibration": float(np.mean(plain_iou)),
-           "plain_test_iou_sd_default_calibration": float(np.std(plain_iou, ddof=1)),
-           "average_frames": n_avg, "single_frame_gates": SINGLE_FRAME, "n_frames_single_frame": len(single_iou),
-           "single_frame_iou_mean_default_calibration": float(np.mean(single_iou)) if single_iou else None,
-           "single_frame_iou_sd_default_calibration": float(np.std(single_iou, ddof=1)) if len(single_iou) > 1 else None,
-           "per_frame_iou_default_calibration": [float(x) for x in default_iou],
-           "colour_refinement": _paired(depth_only_iou, refined_iou, refine_s, colour),
-           "ceilings": {k: {"iou_mean": float(np.mean(v)), "iou_sd": float(np.std(v, ddof=1)), "n_frames": len(v)}
-                        for k, v in ceiling.items()},
-           "by_calibration_error": rows}
-    (out / "results.json").write_text(json.dumps(res, indent=2))
-    cr = res["colour_refinement"]
+                     "iou_without_icp": float(np.mean(t["iou"][(e, False)])), "iou_with_icp": float(np.mean(t["iou"][(e, True)])),
+                     "failures_without_icp": t["failures"][(e, False)], "failures_with_icp": t["failures"][(e, True)]})
+    default_iou, plain_iou, single_iou = t["default_iou"], t["plain_iou"], t["single_iou"]
+    return {"n_frames": len(default_iou), "auto_label_iou_mean_default_calibration": float(np.mean(default_iou)),
+            "auto_label_iou_sd_default_calibration": float(np.std(default_iou, ddof=1)), "target": 0.95,
+            "geometric_oracle": GEOMETRIC_ORACLE,
+            "default_calibration_error": [float(cfg.tracker.calib_rot_err_deg), float(cfg.tracker.calib_trans_err_mm)],
+            "labelling": lab, "plain_test": PLAIN_TEST, "n_frames_plain_test": len(plain_iou),
+            "plain_test_iou_mean_default_calibration": float(np.mean(plain_iou)),
+            "plain_test_iou_sd_default_calibration": float(np.std(plain_iou, ddof=1)),
+            "average_frames": int(cfg.labelling.get("average_frames", 1)), "single_frame_gates": SINGLE_FRAME,
+            "n_frames_single_frame": len(single_iou),
+            "single_frame_iou_mean_default_calibration": float(np.mean(single_iou)) if single_iou else None,
+            "single_frame_iou_sd_default_calibration": float(np.std(single_iou, ddof=1)) if len(single_iou) > 1 else None,
+            "per_frame_iou_default_calibration": [float(x) for x in default_iou],
+            "colour_refinement": _paired(t["depth_only_iou"], t["refined_iou"], t["refine_s"], colour),
+            "ceilings": {k: {"iou_mean": float(np.mean(v)), "iou_sd": float(np.std(v, ddof=1)), "n_frames": len(v)}
+                         for k, v in ceiling.items()},
+            "by_calibration_error": rows}
+
+
+def table(res):
+    """DIR/table.md: the colour refinement, the calibration-error sweep and the ceilings."""
+    cr, rows, n_avg = res["colour_refinement"], res["by_calibration_error"], res["average_frames"]
     lines = [f"default calibration, {cr['n_frames']} frames (same frames): depth test only "
              f"{cr['depth_only_iou_mean']:.3f} ± {cr['depth_only_iou_sd']:.3f}, after the colour refinement "
              f"{cr['refined_iou_mean']:.3f} ± {cr['refined_iou_sd']:.3f} (paired gain {cr['gain_mean']:+.3f} ± "
@@ -200,10 +213,11 @@ def main():
              "noise_free_model_true_pose": "femur model at its true pose, noise-free depth",
              "noise_free_geometric_oracle": "noise-free depth, pixels within 0.2 mm of the true model"}
     lines += [f"| {names[k]} | {v['iou_mean']:.3f} ± {v['iou_sd']:.3f} |" for k, v in res["ceilings"].items()]
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    if not rows:
-        print(json.dumps(res, indent=2))
-        return
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows, path):
+    """IoU against the hand-eye calibration error, with and without the ICP correction."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -219,8 +233,29 @@ def main():
     plt.grid(alpha=0.3)
     plt.legend()
     plt.tight_layout()
-    plt.savefig(out / "labelling_quality.png", dpi=120)
+    plt.savefig(path, dpi=120)
+    plt.close()
+
+
+def main(cfg, out_dir):
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    settings = labeller_settings(cfg)
+    tallies = empty_tallies()
+    bar = tqdm(total=int(cfg.n_sessions) * int(cfg.poses_per_session), desc="labelling quality", unit="frame")
+    for s in range(int(cfg.n_sessions)):
+        b, poses, rc, b_clean, calibs = session_setup(cfg, s)
+        for i, pose in enumerate(poses):
+            label_frame(cfg, settings, s, i, pose, b, rc, b_clean, calibs, tallies)
+            bar.update(1)
+    bar.close()
+    res = summarise(cfg, settings, tallies)
+    (out / "table.md").write_text(table(res))
+    if res["by_calibration_error"]:
+        plot(res["by_calibration_error"], out / "labelling_quality.png")
     print(json.dumps(res, indent=2))
+    return res
 
 
 def _paired(depth_only, refined, seconds, colour):
@@ -237,4 +272,4 @@ def _paired(depth_only, refined, seconds, colour):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(script_main(main, CONFIG, description=__doc__))

@@ -40,6 +40,7 @@ def get_config():
     c.success_deg = 5.0
     c.field_cache_dir = ""            # "" = $MREG_CACHE_DIR or ~/.cache/mreg
     c.seed = 0
+    c.rows_path = ""                  # rows.json of an earlier run: judge those rows again, simulate nothing ("" = simulate)
     c.global_init = ml_collections.ConfigDict(
         {k: v for k, v in GlobalConfig()._asdict().items() if k not in ("icp", "decision")})
     c.decision = ml_collections.ConfigDict(DecisionConfig()._asdict())
