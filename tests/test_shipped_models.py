@@ -53,3 +53,23 @@ def test_shipped_checkpoint_refuses_another_width():
     template = jax.eval_shape(lambda: St.init_state(task, 0))
     with pytest.raises(ModelMismatchError, match="base_width"):
         C.restore(MODELS / "segmenter", template, "best", expected_signature=C.model_cfg_signature(cfg.model))
+
+
+def _flat(d, prefix=""):
+    return {f"{prefix}{k}": v for key, val in d.items()
+            for k, v in (_flat(val, f"{key}.").items() if isinstance(val, dict) else [(key, val)])}
+
+
+@pytest.mark.parametrize("name", ["segmenter", "localiser", "tidy/segmenter", "tidy/localiser"])
+def test_shipped_configs_read_complete_with_their_saved_values(name):
+    """read_config gives every key of the current default config; each saved value stays as saved."""
+    import json
+
+    from mreg.config import default_config
+
+    saved = _flat(json.loads((MODELS / name / "config.json").read_text()))
+    cfg = _flat(C.read_config(MODELS / name).to_dict())
+    default = _flat(default_config(f"train_{cfg['task']}").to_dict())
+    assert set(default) <= set(cfg)
+    for key, value in saved.items():
+        assert (list(cfg[key]) if isinstance(cfg[key], tuple) else cfg[key]) == value, key
