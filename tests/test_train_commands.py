@@ -118,7 +118,7 @@ def test_train_then_evaluate_segmenter(tmp_path):
     assert saved == to_dict(cfg)
     assert saved["model"]["base_width"] == 4 and saved["augment"]["crop_size"] == 16
     assert json.loads((ckpt / "signature.json").read_text()) == model_signature(cfg.model.to_dict())
-    assert C.read_config(ckpt).to_dict() == cfg.to_dict()
+    assert to_dict(C.read_config(ckpt)) == to_dict(cfg)
     # restore round trip: the best state, evaluated on the test split again, gives the reported metrics
     task, state, _ = L.load_trained(ckpt)
     assert int(state.step) == r["best_step"] and task.model.base_width == 4
