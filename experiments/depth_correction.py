@@ -19,7 +19,8 @@ Test captures: new sessions of the same unit, and sessions of another unit (what
 costs on the wrong device). Each capture's visible femur pixels (the simulator's mask) are registered
 by the tracking ICP from the true pose, before and after the correction; the table gives the mean
 registration error at the distal centre and the depth error's RMS over the femur pixels.
-Writes DIR/results.json, DIR/correction_<poses>.npz and DIR/depth_correction.png.
+Writes DIR/results.json, DIR/correction_<poses>.npz, DIR/depth_correction.png and DIR/table.md
+(also to ``docs_path`` when set).
 """
 
 from __future__ import annotations
@@ -113,15 +114,6 @@ def corrected(frame, correction):
     return out
 
 
-def samples_of(captures, poses, mesh, max_abs_mm):
-    """Depth samples (N, 4) of the captures' femur pixels at the given poses."""
-    from mreg.data import depth_correction as DC
-
-    out = [DC.depth_samples(fr["xyz"], (fr["label"] == 1) & fr["valid"], T, mesh, T_dc, max_abs_mm=max_abs_mm)
-           for (fr, T_dc), T in zip(captures, poses)]
-    return np.concatenate(out, 0)
-
-
 def evaluate(captures, correction, ctx):
     """Per capture: registration error before / after, depth-error RMS before / after (over the femur pixels)."""
     from mreg.data import depth_correction as DC
@@ -140,27 +132,38 @@ def evaluate(captures, correction, ctx):
     return rows
 
 
-def fit_correction(captures, ctx, poses_from, cc, rounds):
-    """The correction fitted with the training poses of ``poses_from`` ("truth" | "tracker" | "self")."""
+def fit_correction(captures, ctx, poses_from, cfg):
+    """The correction calibrated with the training poses of ``poses_from`` ("truth" | "tracker" | "self")."""
     from mreg.data import depth_correction as DC
 
+    cc = cfg.correction
     T_dc = captures[0][1]
     kw = dict(grid_shape=tuple(cc.grid_shape), x_range=tuple(cc.x_range), y_range=tuple(cc.y_range),
-              z_ref_mm=float(cc.z_ref_mm), smoothness=float(cc.smoothness), prior=float(cc.prior))
+              z_ref_mm=float(cc.z_ref_mm), smoothness=float(cc.smoothness), prior=float(cc.prior),
+              max_abs_mm=ctx["max_abs_mm"])
+    maps = [(fr["xyz"], (fr["label"] == 1) & fr["valid"]) for fr, _ in captures]
     truth = [fr["T_cam_femur"] for fr, _ in captures]
     if poses_from in ("truth", "tracker"):
         poses = truth if poses_from == "truth" else [fr["T_cam_femur_tracker"] for fr, _ in captures]
-        return DC.fit(samples_of(captures, poses, ctx["mesh"], ctx["max_abs_mm"]), T_dc, **kw)
+        return DC.calibrate(maps, poses, ctx["mesh"], T_dc, rounds=int(cfg.rounds), extrinsics=bool(cfg.extrinsics), **kw)
     if poses_from != "self":
         raise ValueError(f"poses_from must be 'truth', 'tracker' or 'self', got {poses_from!r}")
-    correction = None
-    for _ in range(int(rounds)):
+    correction = None  # each pose absorbs a rigid error of its capture: the extrinsics cannot be found
+    for _ in range(int(cfg.self_rounds)):
         poses = []
         for (fr, _), T0 in zip(captures, truth):
             f = fr if correction is None else corrected(fr, correction)
             poses.append(register(ctx["model"], ctx["icp_cfg"], *femur_points(f, ctx["stride"], ctx["max_points"]), T0))
-        correction = DC.fit(samples_of(captures, poses, ctx["mesh"], ctx["max_abs_mm"]), T_dc, **kw)
+        correction = DC.calibrate(maps, poses, ctx["mesh"], T_dc, extrinsics=False, **kw)
     return correction
+
+
+def extrinsics_change(correction):
+    """How far the correction moved the reported depth-to-colour extrinsics: {mm, deg}."""
+    from mreg.geometry import se3_np
+
+    D = np.asarray(correction.T_colour_depth, np.float64) @ np.asarray(correction.T_depth_colour, np.float64)
+    return {"mm": float(np.linalg.norm(D[:3, 3])), "deg": float(se3_np.rotation_angle_deg(D[:3, :3]))}
 
 
 def _mean(rows, when, key):
@@ -194,6 +197,24 @@ def plot(results, path):
     plt.close(fig)
 
 
+POSES = {"truth": "the simulator's (an upper bound)", "tracker": "the tracker chain's (eq. 1)",
+         "self": "the registrations' (no tracker)"}
+TESTS = {"train": "training captures", "same_unit": "new sessions, same unit", "other_unit": "another unit"}
+
+
+def table(results):
+    """The markdown table of a run's results."""
+    lines = ["| training poses | test captures | n | registration error (mm) | rotation (deg) | depth error RMS (mm) |",
+             "|---|---|---|---|---|---|"]
+    for src, v in results["corrections"].items():
+        for test in ("same_unit", "other_unit", "train"):
+            r = v[test]
+            cell = lambda k: f"{r['before'][k]:.2f} -> **{r['after'][k]:.2f}**"  # noqa: E731
+            lines.append(f"| {POSES.get(src, src)} | {TESTS[test]} | {r['n']} | {cell('translation_mm')} | "
+                         f"{cell('rotation_deg')} | {cell('depth_rms_mm') if test != 'train' else '-'} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(cfg, out_dir):
     from mreg.data import depth_correction as DC
     from mreg.tracking.pipeline import icp_config
@@ -221,14 +242,19 @@ def main(cfg, out_dir):
                stride=int(cfg.point_stride), max_points=int(cfg.max_points), max_abs_mm=float(cfg.sample_max_abs_mm))
     results = {"unit": unit, "other_unit": other, "sessions": plan, "corrections": {}}
     for src in tqdm(tuple(cfg.poses_from), desc="fit"):
-        corr = fit_correction(captures["train"], ctx, src, cfg.correction, cfg.self_rounds)
+        corr = fit_correction(captures["train"], ctx, src, cfg)
         DC.save(corr, Path(out_dir) / f"correction_{src}.npz")
         results["corrections"][src] = {
             "train": summary(evaluate(captures["train"], corr, ctx)),
             "same_unit": summary(evaluate(captures["same_unit"], corr, ctx)),
             "other_unit": summary(evaluate(captures["other_unit"], corr, ctx)),
-            "bias_rms_mm": float(np.sqrt(np.mean(np.square(corr.bias_mm))))}
+            "bias_rms_mm": float(np.sqrt(np.mean(np.square(corr.bias_mm)))),
+            "extrinsics_change": extrinsics_change(corr)}
     plot(results, Path(out_dir) / "depth_correction.png")
+    md = table(results)
+    (Path(out_dir) / "table.md").write_text(md)
+    if cfg.docs_path:
+        Path(cfg.docs_path).write_text(md)
     results["seconds"] = round(time.perf_counter() - t0, 1)
     return results
 

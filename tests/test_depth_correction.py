@@ -21,7 +21,7 @@ def correction_of(bias_fn, grid_shape=(36, 64)):
     b = bias_fn(xs[None, :], ys[:, None]).astype(np.float32)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
     return DC.DepthCorrection(bias_mm=b, x_range=f32((-0.66, 0.66)), y_range=f32((-0.38, 0.38)), z_ref_mm=f32(500.0),
-                              T_depth_colour=f32(T_DEPTH_COLOUR))
+                              T_depth_colour=f32(T_DEPTH_COLOUR), T_colour_depth=f32(se3_np.inverse(T_DEPTH_COLOUR)))
 
 
 def distorted(points_colour, bias_fn):
@@ -142,3 +142,50 @@ def test_save_load_round_trip_and_clear_errors(tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(DC.DepthCorrectionError, match="not a depth correction"):
         DC.load(tmp_path / "other.npz")
+
+
+def _sphere_views(T_error, n_views=12, seed=4):
+    """Point maps of a 40 mm sphere from several poses, read through extrinsics off by T_error."""
+    import open3d as o3d
+
+    sphere = o3d.geometry.TriangleMesh.create_sphere(40.0, resolution=60)
+    mesh = _Mesh(np.asarray(sphere.vertices), np.asarray(sphere.triangles))
+    scene = DC._scene(mesh)
+    rng = np.random.default_rng(seed)
+    H, W = 72, 128
+    K = np.array([[120.0, 0, (W - 1) / 2], [0, 120.0, (H - 1) / 2], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1).reshape(-1, 3)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    captures, poses = [], []
+    for _ in range(n_views):
+        z = rng.uniform(400.0, 900.0)
+        T_cam_obj = se3_np.translation([rng.uniform(-0.3, 0.3) * z, rng.uniform(-0.15, 0.15) * z, z])
+        T_obj_cam = se3_np.inverse(T_cam_obj)
+        o = np.broadcast_to(T_obj_cam[:3, 3], dirs.shape)
+        rays = np.concatenate([o, dirs @ T_obj_cam[:3, :3].T], 1).astype(np.float32)
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        mask = np.isfinite(t)
+        xyz = np.zeros((H * W, 3))
+        xyz[mask] = se3_np.transform_points(T_error, dirs[mask] * t[mask, None])
+        captures.append((xyz.reshape(H, W, 3), mask.reshape(H, W)))
+        poses.append(T_cam_obj)
+    return captures, poses, mesh
+
+
+def test_fit_extrinsics_recovers_a_rigid_error_of_the_point_cloud():
+    T_error = se3_np.exp(np.array([0.8, -0.5, 0.6, 0.002, -0.004, 0.003]))  # ~1 mm, ~0.3 deg
+    captures, poses, mesh = _sphere_views(T_error)
+    points = [xyz[mask] for xyz, mask in captures]  # the depth frame = the colour frame here
+    T = DC.fit_extrinsics(points, poses, mesh, np.eye(4))
+    D = T @ T_error  # T undoes the error: identity
+    assert np.linalg.norm(D[:3, 3]) < 0.1 and se3_np.rotation_angle_deg(D[:3, :3]) < 0.02
+
+
+def test_calibrate_finds_the_extrinsic_error_with_no_bias():
+    T_error = se3_np.exp(np.array([0.6, 0.4, -0.5, -0.003, 0.002, 0.002]))
+    captures, poses, mesh = _sphere_views(T_error)
+    corr = DC.calibrate(captures, poses, mesh, np.eye(4), rounds=2, grid_shape=(9, 16))
+    assert np.abs(np.asarray(corr.bias_mm)).max() < 0.3
+    D = np.asarray(corr.T_colour_depth, np.float64) @ T_error
+    assert np.linalg.norm(D[:3, 3]) < 0.3 and se3_np.rotation_angle_deg(D[:3, :3]) < 0.05

@@ -9,17 +9,21 @@ The correction models the error of a point read at depth-imager coordinates ``p_
 
 with ``b`` a bilinear grid over the depth imager's normalised image coordinates. (A constant term,
 for light scattered below the surface, would be nearly collinear with the grid's mean over the
-range of working distances; what of it there is, the grid absorbs.) Point maps
-live in the colour frame (depth aligned to colour), so a point is taken to the depth imager with the
-device's depth-from-colour extrinsics ``T_depth_colour``, moved along its depth ray by ``-e`` and
-brought back.
+range of working distances; what of it there is, the grid absorbs.) Point maps live in the colour
+frame (depth aligned to colour with the extrinsics the device reports), so a point is taken to the
+depth imager with the reported depth-from-colour extrinsics ``T_depth_colour``, moved along its
+depth ray to the depth it should have read, and brought back to colour with the depth-to-colour
+extrinsics ``T_colour_depth`` the correction found: a unit's reported extrinsics are off by a
+fraction of a degree and a millimetre, which moves the whole point cloud rigidly.
 
-``fit`` learns ``b`` from captures whose femur pose is known: every femur pixel gives one
-sample, the depth it reads minus the depth of the femur model's surface along its ray
-(``depth_samples``), and the grid solves a least-squares problem with a second-difference smoothness
-penalty and a small pull towards zero where no sample falls. ``apply`` is pure JAX (jit / vmap).
-Which poses to trust for the training captures (the simulator's, the tracker chain's, the
-labeller's) is the caller's choice (``experiments/depth_correction.py`` compares them).
+``calibrate`` learns both from captures whose femur pose is known, alternating ``fit`` (the grid:
+every femur pixel gives one sample, the depth it reads minus the depth of the femur model's surface
+along its ray (``depth_samples``); least squares with a second-difference smoothness penalty and a
+small pull towards zero where no sample falls) and ``fit_extrinsics`` (one rigid transform for all
+captures, point-to-plane Gauss-Newton against the model placed at each capture's pose). ``apply`` is
+pure JAX (jit / vmap). Which poses to trust for the training captures (the simulator's, the tracker
+chain's, the registrations') is the caller's choice (``experiments/depth_correction.py`` compares
+them).
 """
 
 from __future__ import annotations
@@ -42,8 +46,9 @@ class DepthCorrection(NamedTuple):
 
     bias_mm: (Gy, Gx) float32 grid of b at ``z_ref_mm`` (mm; positive: the unit reads too deep);
     x_range / y_range: (2,) float32 normalised depth-imager coordinates of the grid's first and last
-    nodes; z_ref_mm: () float32; T_depth_colour: (4, 4) float32
-    colour-frame points -> depth-imager points.
+    nodes; z_ref_mm: () float32; T_depth_colour: (4, 4) float32 colour-frame points -> depth-imager
+    points, as the device reports it (how the point map was aligned); T_colour_depth: (4, 4) float32
+    depth-imager points -> colour-frame points, as the correction found it.
     """
 
     bias_mm: np.ndarray
@@ -51,6 +56,7 @@ class DepthCorrection(NamedTuple):
     y_range: np.ndarray
     z_ref_mm: np.ndarray
     T_depth_colour: np.ndarray
+    T_colour_depth: np.ndarray
 
 
 def _depth_frame(xyz_colour, T_depth_colour, xp):
@@ -94,19 +100,32 @@ def apply(correction, xyz, valid):
     z_true = 2.0 * z / (1.0 + root)
     scale = jnp.where(valid & (z > 1e-6), z_true / jnp.where(z > 1e-6, z, 1.0), 1.0)
     p_corrected = p * scale[..., None]
-    T_colour_depth = jnp.linalg.inv(T)
+    T_colour_depth = jnp.asarray(correction.T_colour_depth, jnp.float32)
     out = p_corrected @ T_colour_depth[:3, :3].T + T_colour_depth[:3, 3]
     return jnp.where(valid[..., None], out, xyz)
 
 
-def depth_samples(xyz, mask, T_cam_femur, mesh, T_depth_colour, max_abs_mm=10.0, min_cos=0.3):
+def _scene(mesh):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.triangles, np.uint32)))
+    return scene
+
+
+def depth_samples(xyz, mask, T_cam_femur, mesh, T_depth_colour, max_abs_mm=10.0, min_cos=0.3, T_colour_depth=None,
+                  scene=None):
     """Samples (N, 4) float64 ``(x_d, y_d, z_d, dz)`` of the depth error at the pixels of ``mask``:
     the ray's normalised depth-imager coordinates, the depth of the model's surface along it (mm)
     and the error read there (mm).
 
     ``xyz`` (H, W, 3) colour-frame point map (mm), ``mask`` (H, W) bool (the femur's pixels with
     valid depth), ``T_cam_femur`` the femur's pose in the colour frame, ``mesh`` an
-    ``mreg.io``/``sim`` mesh (``vertices`` mm, ``triangles``) in femur coordinates. ``dz`` is the
+    ``mreg.io``/``sim`` mesh (``vertices`` mm, ``triangles``) in femur coordinates (``scene``: its
+    Open3D ray-casting scene, when the caller keeps one). The points go to the depth imager with
+    ``T_depth_colour``, the femur with the inverse of ``T_colour_depth`` (default: the inverse of
+    ``T_depth_colour``). ``dz`` is the
     depth read minus the depth of the mesh along the pixel's depth-imager ray; rays that miss, hit
     the surface at a grazing angle (|cos| < ``min_cos``) or disagree by more than ``max_abs_mm``
     (a pixel that is not the femur's) give no sample.
@@ -120,13 +139,12 @@ def depth_samples(xyz, mask, T_cam_femur, mesh, T_depth_colour, max_abs_mm=10.0,
     p_depth = p_depth[p_depth[:, 2] > 1e-6]
     if len(p_depth) == 0:
         return np.zeros((0, 4))
-    T_femur_depth = se3_np.inverse(np.asarray(T_depth_colour, np.float64) @ np.asarray(T_cam_femur, np.float64))
+    T_cd = se3_np.inverse(np.asarray(T_depth_colour, np.float64)) if T_colour_depth is None else T_colour_depth
+    T_femur_depth = se3_np.inverse(se3_np.inverse(np.asarray(T_cd, np.float64)) @ np.asarray(T_cam_femur, np.float64))
     dirs_depth = p_depth / np.linalg.norm(p_depth, axis=1, keepdims=True)
     origin = T_femur_depth[:3, 3]
     dirs = dirs_depth @ T_femur_depth[:3, :3].T
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.triangles, np.uint32)))
+    scene = _scene(mesh) if scene is None else scene
     rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], 1).astype(np.float32)
     hit = scene.cast_rays(o3d.core.Tensor(rays))
     t_hit = hit["t_hit"].numpy().astype(np.float64)
@@ -140,11 +158,12 @@ def depth_samples(xyz, mask, T_cam_femur, mesh, T_depth_colour, max_abs_mm=10.0,
 
 
 def fit(samples, T_depth_colour, grid_shape=(36, 64), x_range=(-0.66, 0.66), y_range=(-0.38, 0.38),
-        z_ref_mm=500.0, smoothness=30.0, prior=1e-3):
+        z_ref_mm=500.0, smoothness=30.0, prior=1e-3, T_colour_depth=None):
     """The least-squares correction of ``samples`` (N, 4) from ``depth_samples`` (see the module
     docstring): minimises sum (b(x, y) (z / z_ref)^2 - dz)^2 + smoothness * N / G * |D2 b|^2 +
     prior * N / G * |b|^2 over the grid b (``grid_shape`` (Gy, Gx) nodes spanning ``x_range`` x
-    ``y_range``), with D2 the grid's second differences along rows and columns."""
+    ``y_range``), with D2 the grid's second differences along rows and columns. The correction
+    keeps ``T_colour_depth`` (default: the inverse of ``T_depth_colour``)."""
     s = np.asarray(samples, np.float64)
     if s.ndim != 2 or s.shape[1] != 4:
         raise DepthCorrectionError(f"samples must be (N, 4) (x_d, y_d, z_d, dz), got {s.shape}")
@@ -171,8 +190,9 @@ def fit(samples, T_depth_colour, grid_shape=(36, 64), x_range=(-0.66, 0.66), y_r
     A += smoothness * lam * (D.T @ D) + prior * lam * np.eye(G)
     bias = np.linalg.solve(A, rhs)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    T_cd = se3_np.inverse(np.asarray(T_depth_colour, np.float64)) if T_colour_depth is None else T_colour_depth
     return DepthCorrection(bias_mm=f32(bias.reshape(Gy, Gx)), x_range=f32(x_range), y_range=f32(y_range),
-                           z_ref_mm=f32(z_ref_mm), T_depth_colour=f32(T_depth_colour))
+                           z_ref_mm=f32(z_ref_mm), T_depth_colour=f32(T_depth_colour), T_colour_depth=f32(T_cd))
 
 
 def _second_differences(Gy, Gx):
@@ -207,3 +227,71 @@ def load(path):
     except (KeyError, ValueError, OSError) as e:
         raise DepthCorrectionError(f"{path} is not a depth correction written by mreg ({e})") from None
     return DepthCorrection(**fields)
+
+
+def fit_extrinsics(points_depth, poses, mesh, T_colour_depth, iterations=8, huber_mm=1.0, max_dist_mm=8.0,
+                   max_points=3000, scene=None):
+    """The depth-to-colour extrinsics (4, 4) that put the captures' depth-imager points onto the femur.
+
+    ``points_depth``: per capture, its femur points (N_i, 3) in the depth imager's frame (corrected for
+    the bias); ``poses``: per capture, T_cam_femur in the colour frame; ``T_colour_depth``: the start.
+    Gauss-Newton on one rigid transform, left-multiplied (``T <- exp(xi) T``, xi = (v mm, w rad) as in
+    ``mreg.geometry.se3_np``), point-to-plane against the model's closest points (Open3D), Huber
+    weights at ``huber_mm``, pairs beyond ``max_dist_mm`` left out.
+    """
+    import open3d as o3d
+
+    scene = _scene(mesh) if scene is None else scene
+    T = np.asarray(T_colour_depth, np.float64)
+    rng = np.random.default_rng(0)
+    subsets = [q if len(q) <= max_points else q[rng.choice(len(q), max_points, replace=False)]
+               for q in (np.asarray(q, np.float64) for q in points_depth)]
+    for _ in range(int(iterations)):
+        H, g = np.zeros((6, 6)), np.zeros(6)
+        for q, T_cam_femur in zip(subsets, poses):
+            if len(q) == 0:
+                continue
+            p = se3_np.transform_points(T, q)  # colour frame
+            T_femur_cam = se3_np.inverse(np.asarray(T_cam_femur, np.float64))
+            hit = scene.compute_closest_points(o3d.core.Tensor(se3_np.transform_points(T_femur_cam, p).astype(np.float32)))
+            c = se3_np.transform_points(np.asarray(T_cam_femur, np.float64), hit["points"].numpy().astype(np.float64))
+            n = hit["primitive_normals"].numpy().astype(np.float64) @ np.asarray(T_cam_femur, np.float64)[:3, :3].T
+            r = np.sum(n * (p - c), 1)
+            keep = np.linalg.norm(p - c, axis=1) <= max_dist_mm
+            w = np.where(np.abs(r) <= huber_mm, 1.0, huber_mm / np.maximum(np.abs(r), 1e-9)) * keep
+            J = np.concatenate([n, np.cross(p, n)], 1)
+            H += (J * w[:, None]).T @ J
+            g += (J * w[:, None]).T @ r
+        if not np.any(H):
+            raise DepthCorrectionError("no capture has femur points near the model: cannot fit the extrinsics")
+        xi = -np.linalg.solve(H + 1e-6 * np.diag(np.diag(H)), g)
+        T = se3_np.exp(xi) @ T
+    return T
+
+
+def calibrate(captures, poses, mesh, T_depth_colour, rounds=3, max_abs_mm=10.0, extrinsics=True, **fit_kw):
+    """A device's DepthCorrection from its captures with known femur poses (see the module docstring).
+
+    ``captures``: [(xyz (H, W, 3) colour-frame point map, mask (H, W) bool femur pixels)]; ``poses``:
+    their T_cam_femur; ``T_depth_colour``: the device's reported extrinsics. With ``extrinsics`` the
+    extrinsics are fitted first (the rigid part of the error), then ``rounds`` times the grid and the
+    extrinsics in turn; without, the grid alone. ``fit_kw`` go to ``fit``.
+    """
+    scene = _scene(mesh)
+    T_dc = np.asarray(T_depth_colour, np.float64)
+    T_cd = se3_np.inverse(T_dc)
+    read = [se3_np.transform_points(T_dc, np.asarray(xyz, np.float64)[mask]) for xyz, mask in captures]  # depth frame
+    if extrinsics:
+        T_cd = fit_extrinsics(read, poses, mesh, T_cd, scene=scene)
+    correction = None
+    for _ in range(max(int(rounds), 1) if extrinsics else 1):
+        samples = np.concatenate([depth_samples(xyz, mask, T, mesh, T_dc, max_abs_mm=max_abs_mm, T_colour_depth=T_cd,
+                                                scene=scene) for (xyz, mask), T in zip(captures, poses)], 0)
+        correction = fit(samples, T_dc, T_colour_depth=T_cd, **fit_kw)
+        if extrinsics:
+            in_depth = correction._replace(T_colour_depth=np.eye(4, dtype=np.float32))  # corrected, left in the depth frame
+            points = [np.asarray(apply(in_depth, np.asarray(xyz, np.float32)[mask], np.ones(int(mask.sum()), bool)),
+                                 np.float64) for xyz, mask in captures]
+            T_cd = fit_extrinsics(points, poses, mesh, T_cd, scene=scene)
+            correction = correction._replace(T_colour_depth=T_cd.astype(np.float32))
+    return correction
