@@ -191,7 +191,8 @@ def test_depth_correction_undoes_a_known_device_bias(setup):
     bias = (3.0 + 2.0 * np.sin(6.0 * xs[None, :]) * np.cos(4.0 * ys[:, None])).astype(np.float32)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
     corr = DC.DepthCorrection(bias_mm=bias, x_range=f32((-0.66, 0.66)), y_range=f32((-0.38, 0.38)),
-                              z_ref_mm=f32(500.0), T_depth_colour=f32(T_depth_colour))
+                              z_ref_mm=f32(500.0), T_depth_colour=f32(T_depth_colour),
+                              T_colour_depth=f32(se3_np.inverse(T_depth_colour)))
 
     def biased(frame):
         p = se3_np.transform_points(T_depth_colour, frame.xyz.reshape(-1, 3).astype(np.float64))
