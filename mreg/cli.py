@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from mreg.config import ConfigError, load_config, write_run_files
+from mreg.config import ConfigError, UserError, load_config, write_run_files
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIGS = REPO_ROOT / "experiments" / "configs"
@@ -23,10 +23,6 @@ DEFAULT_CONFIGS = REPO_ROOT / "experiments" / "configs"
 
 def _no_args(sp):
     pass
-
-
-def _positional(name, choices):
-    return lambda sp: sp.add_argument(name, choices=choices)
 
 
 def _track_args(sp):
@@ -72,10 +68,6 @@ COMMANDS = {
 
 
 RUN_FOLDER_COMMANDS = ("report",)  # commands that take a run folder (``dir``) instead of --config / --out
-
-
-class UserError(Exception):
-    """An error the user can fix; printed without a traceback."""
 
 
 def _split_overrides(argv):

@@ -19,6 +19,11 @@ class ConfigError(ValueError):
     """A config file or an override that cannot be used."""
 
 
+class UserError(Exception):
+    """An error the user can fix (an unusable input file, source or checkpoint); the ``mreg`` command
+    prints it without a traceback."""
+
+
 def load_config(path, overrides=()):
     """Load ``get_config()`` from ``path`` and apply ``["a.b=v", ...]`` overrides."""
     path = Path(path)

@@ -126,7 +126,7 @@ def test_register_command(mesh, field, tmp_path, request):
     out = register_cli.run(cfg, tmp_path, args)
     assert out["ok"] and S.pose_error(np.asarray(out["T_model_points"]), T_true)[1] < 0.1
     assert (tmp_path / "T_model_points.txt").is_file()
-    from mreg.cli import UserError
+    from mreg.config import UserError
 
     bad = ap.parse_args(["--model", mesh.source, "--points", str(tmp_path / "missing.npz")])
     with pytest.raises(UserError, match="not found"):

@@ -606,7 +606,7 @@ def _z16(frame, unit):
 
 def record_cmd(cfg, out_dir, args):
     """``mreg record``: the camera of ``cfg.camera`` into OUT/recording.db3 for cfg.seconds or cfg.n_frames."""
-    from mreg.cli import UserError
+    from mreg.config import UserError
 
     cam = cfg.camera
     source_kwargs = dict(serial=cam.serial or None, width=cam.width, height=cam.height, fps=cam.fps,
@@ -626,7 +626,7 @@ def add_export_args(sp):
 
 def export_cmd(cfg, out_dir, args):
     """``mreg export-recording``: the frame records of --frames into a librealsense .db3 (default OUT/recording.db3)."""
-    from mreg.cli import UserError
+    from mreg.config import UserError
 
     path = Path(args.recording) if args.recording else Path(out_dir) / "recording.db3"
     try:

@@ -97,7 +97,7 @@ def run(cfg, out_dir, args):
     """Register ``args.points`` to ``args.model``; returns the results dict (the CLI writes it)."""
     import jax.numpy as jnp
 
-    from mreg.cli import UserError
+    from mreg.config import UserError
     from mreg.registration import bone_model as B
     from mreg.registration import decision as DEC
     from mreg.registration import global_init as G

@@ -271,15 +271,6 @@ def _colour_view_then_shade(rc, cam, T_world_cam, shade_seed, adaptive, colour=N
     return cv, _worker().submit(shade_session, cv, T_world_cam, colour, raycaster=rc, frame_seed=shade_seed)
 
 
-def colour_image(rc, K, T_world_cam, width, height, shade_seed, adaptive, colour=None, nthreads=0):
-    """(colour view dict, RGB (H, W, 3) uint8) of the colour camera ``K``, in this thread (the colour process's path)."""
-    cv = render_view(rc, K, T_world_cam, width, height, fields=render_fields(colour), adaptive=adaptive,
-                     nthreads=nthreads)
-    if colour is None:
-        return cv, shade_rgb(cv, T_world_cam, seed=shade_seed)
-    return cv, shade_session(cv, T_world_cam, colour, raycaster=rc, frame_seed=shade_seed)
-
-
 def _wait_all(jobs):
     """Wait for futures and for the shading future a finished colour job returned (no worker outlives a frame)."""
     concurrent.futures.wait(jobs)

@@ -24,8 +24,20 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
+from mreg.sim.render import render_view
+from mreg.sim.shading import render_fields, shade_rgb, shade_session
+
 OUTPUTS = {"rgb": (3, np.uint8), "label": (None, np.uint8), "hit": (None, np.bool_), "depth_mm": (None, np.float32)}
 """The colour view's outputs a frame needs: name -> (channels or None, dtype)."""
+
+
+def colour_image(rc, K, T_world_cam, width, height, shade_seed, adaptive, colour=None, nthreads=0):
+    """(colour view dict, RGB (H, W, 3) uint8) of the colour camera ``K``, in this thread (the child's job)."""
+    cv = render_view(rc, K, T_world_cam, width, height, fields=render_fields(colour), adaptive=adaptive,
+                     nthreads=nthreads)
+    if colour is None:
+        return cv, shade_rgb(cv, T_world_cam, seed=shade_seed)
+    return cv, shade_session(cv, T_world_cam, colour, raycaster=rc, frame_seed=shade_seed)
 
 
 class ColourProcessError(RuntimeError):
@@ -45,7 +57,6 @@ def _child(conn, parts, width, height, names):
     shms = {}
     try:
         from mreg.sim.render import SceneRaycaster
-        from mreg.sim.capture import colour_image
 
         shms = {k: shared_memory.SharedMemory(name=n) for k, n in names.items()}
         out = _arrays(shms, height, width)

@@ -312,6 +312,6 @@ def run(cfg, out_dir, args=None):
     try:
         return track(cfg, out_dir)
     except (TrackError, SourceError, FrameError, MeshError, InferenceError, RegistrationError, ViewerError) as e:
-        from mreg.cli import UserError  # an unusable source, femur model or checkpoint: say which, no traceback
+        from mreg.config import UserError  # an unusable source, femur model or checkpoint: say which, no traceback
 
         raise UserError(str(e)) from e
