@@ -34,7 +34,7 @@ def main(argv=None):
     over = [f"static.n_poses={a.frames}", "static.frames_per_pose=1", "tracker.probe_points=200"] + list(a.set)
     if a.off:
         over.append("camera.device.population=False")
-    cfg = load_config("experiments/configs/simulate.py", over)
+    cfg = load_config("mreg/configs/simulate.py", over)
     has_device = "device" in cfg.camera
     bias, ids, fractions, times, offsets = [], [], [], [], []
     for s in range(a.sessions):

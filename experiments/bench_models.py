@@ -4,7 +4,7 @@
 
 Times one 128x128 U-Net pass and one 355x627 localiser pass (batch 1 by default, eval mode) for
 the default (CPU) and the paper-size widths (4-channel U-Net input, the paper's), and the shipped
-models as configured in models/*/config.json ("shipped": the 7-channel U-Net of width 12, the
+models as configured in mreg/shipped_models/*/config.json ("shipped": the 7-channel U-Net of width 12, the
 localiser at its half-resolution input), and writes DIR/results.json with ``unet_ms`` and
 ``localiser_ms`` = {width_name: median ms}, the parameter counts, input shapes and the device.
 """
@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from mreg import models as Mo
+from mreg.train.checkpoint import SHIPPED_MODELS_DIR
 
 WIDTHS = {
     "unet": {"default": Mo.DEFAULT_UNET, "paper": Mo.PAPER_UNET},
@@ -30,7 +31,6 @@ WIDTHS = {
 }
 INPUT_HW = {"unet": (128, 128), "localiser": Mo.LOCALISER_INPUT_HW}
 CHANNELS = {"unet": 4, "localiser": 3}
-MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
 def variants(arch, batch):
@@ -39,7 +39,7 @@ def variants(arch, batch):
     for name, kw in WIDTHS[arch].items():
         out[name] = (Mo.build_model(dict(kw, architecture=arch)),
                      (batch,) + tuple(INPUT_HW[arch]) + (CHANNELS[arch],))
-    shipped = MODELS / ("segmenter" if arch == "unet" else "localiser") / "config.json"
+    shipped = SHIPPED_MODELS_DIR / ("segmenter" if arch == "unet" else "localiser") / "config.json"
     if shipped.is_file():
         cfg = json.loads(shipped.read_text())
         model = Mo.build_model(cfg["model"])

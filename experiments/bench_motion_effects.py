@@ -60,7 +60,7 @@ def tracking(seconds, out):
     pipeline = PL.Pipeline.build(bcfg.track, load_model_for(bcfg.track))
     res = {}
     for name, over in (("before", before), ("now", [])):
-        s = load_config(ROOT / "experiments" / "configs" / "simulate.py",
+        s = load_config(ROOT / "mreg" / "configs" / "simulate.py",
                         ["protocol=hand_held", f"seed={int(bcfg.dynamic.seed)}", f"hand_held.duration_s={seconds}",
                          "previews=False", "workers=2"] + over)
         frames = out / f"frames_{name}"
@@ -85,7 +85,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = load_config(ROOT / "experiments" / "configs" / "simulate.py", ["protocol=hand_held"])
+    cfg = load_config(ROOT / "mreg" / "configs" / "simulate.py", ["protocol=hand_held"])
     b = capture.make_bench(cfg, 0)
     fr = b.knee.femur_frame
     h = cfg.hand_held

@@ -31,7 +31,7 @@ def _setup(width, height, n_poses, cast="adaptive", colour_worker="thread"):
     from mreg.config import load_config
     from mreg.sim import capture, motion, scene
 
-    cfg = load_config(Path(__file__).parent / "configs" / "simulate.py",
+    cfg = load_config(Path(__file__).parents[1] / "mreg" / "configs" / "simulate.py",
                       [f"camera.width={width}", f"camera.height={height}", "tracker.probe_points=300", f"camera.cast={cast}",
                       f"camera.colour_worker={colour_worker}"])
     b = capture.make_bench(cfg, 0)

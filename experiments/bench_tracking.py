@@ -44,7 +44,7 @@ def _sequence_config(cfg, name):
     """The simulate config of one sequence."""
     from mreg.config import load_config
 
-    s = load_config(ROOT / "experiments" / "configs" / "simulate.py")
+    s = load_config(ROOT / "mreg" / "configs" / "simulate.py")
     s.previews, s.workers = False, 2
     if name == "static":
         s.seed, s.protocol = cfg.static.seed, "static"

@@ -36,7 +36,7 @@ FITNESSES = np.round(np.arange(0.5, 1.001, 0.01), 3)
 def twin_frames(cfg):
     """Frame dicts (points (N, 3) float32, T_model_points (4, 4), protocol, flexion, knee) of the twin.
 
-    The twin as ``mreg simulate`` configures it (experiments/configs/simulate.py), with this
+    The twin as ``mreg simulate`` configures it (mreg/configs/simulate.py), with this
     config's protocol sizes, anatomy folder and ``model`` as its only population femur (deformed per
     session); ``knee`` is the session's knee (its femur mesh is the frames' true model).
     """
@@ -44,7 +44,7 @@ def twin_frames(cfg):
     from mreg.sim import run as RUN
     from mreg.sim.capture import capture_frame, make_bench, raycaster_for
 
-    sim = load_config(Path(__file__).parent / "configs" / "simulate.py")
+    sim = load_config(Path(__file__).parents[1] / "mreg" / "configs" / "simulate.py")
     sim.seed = int(cfg.seed)
     sim.anatomy.dir, sim.anatomy.population = str(cfg.anatomy.dir), (str(cfg.model),)
     sim.static.n_poses, sim.static.frames_per_pose = int(cfg.static_poses), 1

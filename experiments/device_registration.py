@@ -52,7 +52,7 @@ def main(argv=None):
     for population in (False, True):
         over = [f"static.n_poses={a.frames}", "static.frames_per_pose=1", "tracker.probe_points=200",
                 f"camera.device.population={population}"] + (list(a.set) if population else [])
-        cfg = load_config("experiments/configs/simulate.py", over)
+        cfg = load_config("mreg/configs/simulate.py", over)
         errs = []
         for s in range(a.sessions):
             b = capture.make_bench(cfg, s)

@@ -66,7 +66,7 @@ def main():
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = load_config(Path(__file__).parent / "configs" / "dataset.py", [f"seed={args.seed}", *args.set])
+    cfg = load_config(Path(__file__).parents[1] / "mreg" / "configs" / "dataset.py", [f"seed={args.seed}", *args.set])
     lab = {k: v for k, v in label_kwargs(cfg.labelling).items() if k != "icp"}
     n_avg = int(cfg.labelling.get("average_frames", 1))
     # the colour refinement's keywords (refine_with_colour's names), applied to the depth-only label

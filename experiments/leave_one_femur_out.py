@@ -55,7 +55,7 @@ def fold(cfg, femur, work):
         c = cfg[task]
         out = work / f"train_{task}"
         if not (out / "results.json").is_file():
-            trainings.append(_mreg("train", task, "--config", ROOT / "experiments" / "configs" / f"train_{task}.py",
+            trainings.append(_mreg("train", task, "--config", ROOT / "mreg" / "configs" / f"train_{task}.py",
                                    "--out", out, f"--config.data.dir={work / 'dataset'}",
                                    f"--config.train.epochs={c.epochs}", f"--config.train.patience={c.patience}",
                                    f"--config.train.init_from={c.init_from}", f"--config.data.labels={cfg.labels}",
@@ -71,7 +71,7 @@ def fold(cfg, femur, work):
                 continue
             out = work / f"evaluate_{task}_{name}"
             if not (out / "results.json").is_file():
-                _wait(_mreg("evaluate", task, "--config", ROOT / "experiments" / "configs" / f"train_{task}.py",
+                _wait(_mreg("evaluate", task, "--config", ROOT / "mreg" / "configs" / f"train_{task}.py",
                             "--out", out, f"--config.eval.checkpoint={ckpt}", f"--config.eval.data_dir={work / 'test_set'}"))
             res[task][name] = _results(out)
     return res

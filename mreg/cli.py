@@ -1,8 +1,9 @@
 """The ``mreg`` command.
 
-Every subcommand takes ``--config PATH`` (an experiments/configs/*.py with
-``get_config()``), any number of ``--config.a.b=value`` overrides and
-``--out DIR``; it writes the resolved config and a results.json to DIR.
+Every subcommand takes ``--config PATH`` (a file with ``get_config()``; by
+default the command's own in ``mreg/configs``, shipped with the package), any
+number of ``--config.a.b=value`` overrides and ``--out DIR``; it writes the
+resolved config and a results.json to DIR.
 Subcommands are plain functions ``run(cfg, out_dir, args) -> results dict``
 registered in ``COMMANDS``; their modules are imported only when called.
 """
@@ -16,9 +17,7 @@ import sys
 from pathlib import Path
 
 from mreg.config import ConfigError, UserError, load_config, write_run_files
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIGS = REPO_ROOT / "experiments" / "configs"
+from mreg.configs import CONFIGS_DIR
 
 
 def _no_args(sp):
@@ -96,8 +95,8 @@ def build_parser():
     for name, (_, cfg_file, help_, add_args) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_)
         if name not in RUN_FOLDER_COMMANDS:
-            sp.add_argument("--config", default=str(DEFAULT_CONFIGS / cfg_file) if cfg_file else None,
-                            help=f"experiment config (default experiments/configs/{cfg_file})")
+            sp.add_argument("--config", default=str(CONFIGS_DIR / cfg_file) if cfg_file else None,
+                            help=f"config file (default: mreg/configs/{cfg_file} of the package)")
             sp.add_argument("--out", default=f"runs/{name}", help="output directory")
         add_args(sp)
     return p

@@ -1,6 +1,6 @@
 """`mreg demo`: the paper's static and dynamic experiments, shortened, end to end, and their report.
 
-Renders the two sequences of one bench (experiments/configs/demo.py), tracks each with the shipped
+Renders the two sequences of one bench (mreg/configs/demo.py), tracks each with the shipped
 models as `mreg track` does (every static frame; the motion offered in real time, the newest frame
 waiting in a slot of one, as from a live camera), and writes DIR/results.json (``static``, ``dynamic``: error summaries;
 ``update_ms``; ``seconds``), DIR/report.md with the paper's tables beside mreg's figures, and the

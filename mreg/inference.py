@@ -23,8 +23,6 @@ Shapes are fixed by the image size, so each compiles once per camera mode and ne
 from __future__ import annotations
 
 import dataclasses
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -33,28 +31,8 @@ import numpy as np
 from mreg import models as Mo
 from mreg.data import transforms as T
 
-REPO_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
-
-
 class InferenceError(ValueError):
     """A checkpoint or an input that inference cannot use."""
-
-
-def default_models_dir():
-    """$MREG_MODELS_DIR, else the shipped checkpoints (``models/`` beside the package)."""
-    return Path(os.environ.get("MREG_MODELS_DIR") or REPO_MODELS_DIR)
-
-
-def resolve_checkpoint(path_or_name):
-    """A checkpoint folder: an existing path, else a name under ``default_models_dir()``."""
-    p = Path(path_or_name)
-    if (p / "signature.json").is_file():
-        return p
-    q = default_models_dir() / str(path_or_name)
-    if (q / "signature.json").is_file():
-        return q
-    raise InferenceError(f"no trained network at {p} (nor {q}): a checkpoint folder holds signature.json, "
-                         f"config.json and best/<step>/ (made by mreg train)")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -73,11 +51,15 @@ class Network:
 
 
 def load_network(path_or_name, which="best"):
-    """The trained network in a checkpoint folder (see the module docstring)."""
-    from mreg.train.checkpoint import CheckpointError
+    """The trained network in a checkpoint folder or of that name under the models folder
+    (``mreg.train.checkpoint.resolve_checkpoint``; see the module docstring)."""
+    from mreg.train.checkpoint import CheckpointError, resolve_checkpoint
     from mreg.train.loop import load_trained
 
-    ckpt = resolve_checkpoint(path_or_name)
+    try:
+        ckpt = resolve_checkpoint(path_or_name)
+    except CheckpointError as e:
+        raise InferenceError(str(e)) from e
     try:
         task, state, cfg = load_trained(ckpt, which)
     except (CheckpointError, Mo.ModelMismatchError) as e:

@@ -4,6 +4,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+from mreg.train.checkpoint import SHIPPED_MODELS_DIR
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -18,8 +20,8 @@ def test_variants_hold_the_shipped_models_input_shapes():
     b = _bench()
     unet, loc = b.variants("unet", 2), b.variants("localiser", 1)
     assert set(unet) == set(loc) == {"default", "paper", "shipped"}
-    seg_cfg = json.loads((ROOT / "models" / "segmenter" / "config.json").read_text())
-    loc_cfg = json.loads((ROOT / "models" / "localiser" / "config.json").read_text())
+    seg_cfg = json.loads((SHIPPED_MODELS_DIR / "segmenter" / "config.json").read_text())
+    loc_cfg = json.loads((SHIPPED_MODELS_DIR / "localiser" / "config.json").read_text())
     assert unet["shipped"][1] == (2, 128, 128, seg_cfg["model"]["in_channels"])
     assert unet["shipped"][0].base_width == seg_cfg["model"]["base_width"]
     assert unet["default"][1] == (2, 128, 128, 4) and unet["paper"][0].base_width == 64

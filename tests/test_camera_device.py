@@ -16,7 +16,7 @@ from mreg.sim.scene import SceneMesh
 
 CAM = C.d415()
 H, W = CAM.depth.height, CAM.depth.width
-CFG = "experiments/configs/simulate.py"
+CFG = "mreg/configs/simulate.py"
 
 
 def _unit(**kw):

@@ -116,7 +116,7 @@ def test_loader_order_is_a_pure_function_of_seed_and_epoch_and_resumes():
 def test_bad_captures_are_skipped_with_a_reason():
     from mreg.config import load_config
 
-    cfg = load_config("experiments/configs/dataset.py")
+    cfg = load_config("mreg/configs/dataset.py")
     frame = {"rgb": np.zeros((360, 640, 3), np.uint8), "xyz": np.zeros((360, 640, 3), np.float32),
              "valid": np.zeros((360, 640), bool), "label": np.zeros((360, 640), np.uint8), "K": np.eye(3),
              "T_cam_femur": np.eye(4), "timestamp_s": np.float64(0), "T_tracker_camMarker": np.eye(4),

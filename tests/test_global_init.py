@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import pytest
 from scipy.spatial.transform import Rotation
 
+from mreg.configs import CONFIGS_DIR
 from mreg.registration import bone_model as B
 from mreg.registration import field as F
 from mreg.registration import global_init as G
@@ -145,7 +146,7 @@ def test_register_config_values_are_the_code_defaults():
     from mreg.config import load_config
     from mreg.registration import decision as DEC
 
-    cfg = load_config(register_cli.__file__.replace("mreg/registration/register_cli.py", "experiments/configs/register.py"))
+    cfg = load_config(CONFIGS_DIR / "register.py")
     for block, defaults in (("icp", I.ICPConfig()), ("global_init", G.GlobalConfig()), ("decision", DEC.DecisionConfig())):
         for k in cfg[block].keys():
             assert cfg[block][k] == getattr(defaults, k), (block, k)
@@ -164,7 +165,7 @@ def test_register_command_from_scratch_in_another_file_frame(moved_model, cache,
     np.savez(tmp_path / "p.npz", points=pts)
     rng = np.random.default_rng(0)
     np.savez(tmp_path / "blob.npz", points=(np.array([0.0, 0.0, 500.0]) + rng.uniform(-1, 1, (40, 3))).astype(np.float32))
-    cfg = load_config(register_cli.__file__.replace("mreg/registration/register_cli.py", "experiments/configs/register.py"),
+    cfg = load_config(CONFIGS_DIR / "register.py",
                       [f"field.cache_dir={cache}"])
     ap = argparse.ArgumentParser()
     register_cli.add_args(ap)

@@ -14,7 +14,7 @@ def frame():
     from mreg.sim.capture import capture_frame, make_bench, raycaster_for
     from mreg.sim.run import protocol_frames
 
-    cfg = load_config("experiments/configs/simulate.py", ["seed=4242", "static.n_poses=1", "static.frames_per_pose=1"])
+    cfg = load_config("mreg/configs/simulate.py", ["seed=4242", "static.n_poses=1", "static.frames_per_pose=1"])
     bench = make_bench(cfg, 0)
     spec = protocol_frames(bench, cfg)[0]
     return capture_frame(bench, spec["T_world_cam"], spec["T_world_femur"], rng=np.random.default_rng(0),
@@ -31,7 +31,7 @@ def test_segment_equals_the_training_evaluation(frame):
     r0, c0 = origin
     assert (r0, c0) == tuple(np.clip(np.round(centre).astype(int) - 64, 0, [360 - 128, 640 - 128]))
     win = np.s_[r0:r0 + 128, c0:c0 + 128]
-    task, state, _ = L.load_trained(INF.resolve_checkpoint("segmenter"))
+    task, state, _ = L.load_trained("segmenter")
     batch = {k: frame[k][win][None] for k in ("xyz", "valid", "label", "rgb")}
     ref = np.asarray(St.make_predict(task)(state, batch))[0] * frame["valid"][win]
     np.testing.assert_allclose(np.asarray(prob), ref, atol=2e-4)
@@ -44,7 +44,7 @@ def test_segment_equals_the_training_evaluation(frame):
 def test_localise_equals_the_training_evaluation_in_full_resolution_pixels(frame):
     net = INF.load_network("localiser")
     centre = np.asarray(INF.Localise(net)(frame["rgb"]))
-    task, state, cfg = L.load_trained(INF.resolve_checkpoint("localiser"))
+    task, state, cfg = L.load_trained("localiser")
     arrays = prepare_localiser_arrays(frame["rgb"][None], np.zeros((1, 2)), tuple(cfg.data.crop_hw),
                                       int(cfg.data.downscale))
     c_net = np.asarray(St.make_predict(task)(state, {"rgb": arrays["rgb"], "centre_rc": arrays["centre_rc"]}))[0]

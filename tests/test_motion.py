@@ -257,7 +257,7 @@ def test_hand_held_protocol_flexion_varies_within_the_configured_range():
     from mreg.sim import capture
     from mreg.sim.run import protocol_frames
 
-    cfg = load_config("experiments/configs/simulate.py", ["protocol=hand_held", "hand_held.duration_s=45.0",
+    cfg = load_config("mreg/configs/simulate.py", ["protocol=hand_held", "hand_held.duration_s=45.0",
                                                          "tracker.probe_points=300", "hand_held.flexion_amplitude_deg=12.0"])
     b = capture.make_bench(cfg, 0)
     specs = protocol_frames(b, cfg)

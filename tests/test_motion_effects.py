@@ -13,7 +13,7 @@ from mreg.sim.render import GroupedRaycaster, SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames
 from mreg.sim.scene import SceneMesh
 
-CFG = "experiments/configs/simulate.py"
+CFG = "mreg/configs/simulate.py"
 
 
 def _translation(t):

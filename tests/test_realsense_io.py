@@ -493,7 +493,7 @@ def test_twin_frames_survive_export_and_playback(tmp_path):
     from mreg.sim.defaults import tidy_overrides
 
     # the tidy bench: its colour-frame points' small offsets from their pixels' rays set the tolerances below
-    cfg = load_config("experiments/configs/simulate.py", ["static.n_poses=1", "static.frames_per_pose=3", *tidy_overrides()])
+    cfg = load_config("mreg/configs/simulate.py", ["static.n_poses=1", "static.frames_per_pose=3", *tidy_overrides()])
     bench = capture.make_bench(cfg, 0)
     rc = capture.raycaster_for(bench, np.eye(4))
     records = [capture.capture_frame(bench, s["T_world_cam"], s["T_world_femur"], timestamp_s=s["timestamp_s"],

@@ -6,6 +6,7 @@ import numpy as np
 import jax.numpy as jnp
 import pytest
 
+from mreg.configs import CONFIGS_DIR
 from mreg.geometry import se3
 from mreg.registration import field as F
 from mreg.registration import hip as HIP
@@ -117,8 +118,7 @@ def test_register_command(mesh, field, tmp_path, request):
     import importlib.util
     from mreg.config import load_config
 
-    cfg = load_config(register_cli.__file__.replace("mreg/registration/register_cli.py",
-                                                    "experiments/configs/register.py"),
+    cfg = load_config(CONFIGS_DIR / "register.py",
                       [f"field.cache_dir={request.config.cache.mkdir('mreg_fields')}"])
     ap = argparse.ArgumentParser()
     register_cli.add_args(ap)

@@ -15,7 +15,7 @@ from mreg.sim.scene import MATERIALS, SceneMesh
 from mreg.sim.shading import (ShadingError, SessionColour, SurgicalLight, colour_edge_ratio, draw_session_colour,
                               render_fields, shade_rgb, shade_session, yuyv_round_trip)
 
-CFG = "experiments/configs/simulate.py"
+CFG = "mreg/configs/simulate.py"
 K320 = intrinsics_matrix(300.0, 300.0, 159.5, 89.5)
 
 

@@ -1,7 +1,5 @@
 """The shipped checkpoints load without training and work on a freshly simulated capture."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -12,12 +10,9 @@ from mreg.sim import capture, motion, scene
 from mreg.train import checkpoint as C, loop as L, steps as St
 from mreg.train.commands import gt_arrays
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
-
-
 @pytest.fixture(scope="module")
 def fresh_capture():
-    cfg = load_config("experiments/configs/dataset.py", ["seed=777", "tracker.probe_points=800"])
+    cfg = load_config("mreg/configs/dataset.py", ["seed=777", "tracker.probe_points=800"])
     b = capture.make_bench(cfg, 0, flexion_deg=45.0, exposure=0.8)
     axes = scene.leg_axes(b.knee)
     poses = motion.static_protocol(2, 1, b.knee.femur_frame.distal_centre, rng=np.random.default_rng(777),
@@ -35,7 +30,7 @@ def fresh_capture():
 @pytest.mark.slow
 @pytest.mark.parametrize("network", ["segmenter", "localiser"])
 def test_shipped_checkpoint_works_on_a_fresh_capture(network, fresh_capture):
-    task, state, cfg = L.load_trained(MODELS / network, "best")
+    task, state, cfg = L.load_trained(C.SHIPPED_MODELS_DIR / network, "best")
     arrays = gt_arrays(cfg, fresh_capture, np.arange(len(fresh_capture["session"])))
     per = L.evaluate_arrays(task, St.make_eval_step(task), state, arrays, 2)
     if network == "segmenter":
@@ -47,9 +42,9 @@ def test_shipped_checkpoint_works_on_a_fresh_capture(network, fresh_capture):
 def test_shipped_checkpoint_refuses_another_width():
     import jax
 
-    cfg = C.read_config(MODELS / "segmenter")
+    cfg = C.read_config(C.SHIPPED_MODELS_DIR / "segmenter")
     cfg.model.base_width = int(cfg.model.base_width) * 2
     task = St.make_task(cfg)
     template = jax.eval_shape(lambda: St.init_state(task, 0))
     with pytest.raises(ModelMismatchError, match="base_width"):
-        C.restore(MODELS / "segmenter", template, "best", expected_signature=C.model_cfg_signature(cfg.model))
+        C.restore(C.SHIPPED_MODELS_DIR / "segmenter", template, "best", expected_signature=C.model_cfg_signature(cfg.model))

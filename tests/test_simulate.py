@@ -13,7 +13,7 @@ from mreg.sim import capture, motion, scene, tracker
 from mreg.sim.anatomy import to_open3d
 from mreg.sim.run import protocol_frames
 
-CFG = "experiments/configs/simulate.py"
+CFG = "mreg/configs/simulate.py"
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,7 @@ def setup():
     # twin the decision (calibrated on the tidy bench) refuses most registrations and acquisition fails
     from mreg.sim.defaults import tidy_overrides
 
-    cfg = load_config("experiments/configs/track.py", ["sim.seed=31337", "sim.static.n_poses=2",
+    cfg = load_config("mreg/configs/track.py", ["sim.seed=31337", "sim.static.n_poses=2",
                                                         "sim.static.frames_per_pose=4", "pace=fast",
                                                         "models.localiser=tidy/localiser", "models.segmenter=tidy/segmenter",
                                                         *tidy_overrides("sim.")])
@@ -153,7 +153,7 @@ def test_overlay_and_rerun_recording(setup, tmp_path):
     assert img.shape == frames[0].rgb.shape and img.dtype == np.uint8
     assert np.any(np.all(img == (40, 220, 60), -1))  # the registered model's outline is drawn
     pytest.importorskip("rerun")
-    cfg2 = load_config("experiments/configs/track.py", ["pace=fast", "output.viewer=rerun", "output.overlay_every=2"])
+    cfg2 = load_config("mreg/configs/track.py", ["pace=fast", "output.viewer=rerun", "output.overlay_every=2"])
     track(cfg2, tmp_path, pipeline=pipe, source=_FailingSource(frames, 3), progress=False)
     assert (tmp_path / "track.rrd").stat().st_size > 10_000
     assert sorted(p.name for p in (tmp_path / "overlays").iterdir()) == ["000000.png", "000002.png"]

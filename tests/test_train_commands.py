@@ -8,21 +8,20 @@ import numpy as np
 import pytest
 
 from mreg.config import ConfigError, load_config
+from mreg.configs import CONFIGS_DIR
 from mreg.train import commands as Cm
-
-CONFIGS = Path(__file__).resolve().parent.parent / "experiments" / "configs"
 
 
 def _parser():
     p = argparse.ArgumentParser()
-    p.add_argument("--config", default=str(CONFIGS / "train_segmenter.py"))
+    p.add_argument("--config", default=str(CONFIGS_DIR / "train_segmenter.py"))
     Cm.add_network_arg(p)
     return p
 
 
 def test_network_positional_picks_the_default_config():
-    assert _parser().parse_args(["localiser"]).config == str(CONFIGS / "train_localiser.py")
-    assert _parser().parse_args(["segmenter"]).config == str(CONFIGS / "train_segmenter.py")
+    assert _parser().parse_args(["localiser"]).config == str(CONFIGS_DIR / "train_localiser.py")
+    assert _parser().parse_args(["segmenter"]).config == str(CONFIGS_DIR / "train_segmenter.py")
     assert _parser().parse_args(["localiser", "--config", "x.py"]).config == "x.py"
     assert _parser().parse_args(["--config", "x.py", "localiser"]).config == "x.py"
 
@@ -31,7 +30,7 @@ def test_network_positional_picks_the_default_config():
 def test_configs_build_tasks(name):
     from mreg.train import steps as St
 
-    cfg = load_config(CONFIGS / name)
+    cfg = load_config(CONFIGS_DIR / name)
     task = St.make_task(cfg, 1000)
     assert task.kind == cfg.task
 
@@ -48,7 +47,7 @@ def test_prepare_localiser_arrays_moves_the_centre_with_the_pixels():
 
 
 def test_network_must_match_config():
-    cfg = load_config(CONFIGS / "train_localiser.py")
+    cfg = load_config(CONFIGS_DIR / "train_localiser.py")
     with pytest.raises(ConfigError, match="task 'localiser' but the command asks for 'segmenter'"):
         Cm.train_cmd(cfg, Path("/nonexistent"), argparse.Namespace(network="segmenter"))
 
@@ -61,12 +60,12 @@ TINY_SEG = ["model.base_width=4", "model.depth=1", "train.batch_size=4", "train.
 
 @pytest.mark.slow
 def test_train_then_evaluate_segmenter(tmp_path):
-    cfg = load_config(CONFIGS / "train_segmenter.py", TINY_SEG)
+    cfg = load_config(CONFIGS_DIR / "train_segmenter.py", TINY_SEG)
     args = argparse.Namespace(network="segmenter")
     r = Cm.train_cmd(cfg, tmp_path / "run", args)
     assert {"weighted_iou", "weighted_pa", "iou", "pa", "precision", "recall"} <= set(r)
     assert (tmp_path / "run" / "checkpoints" / "signature.json").is_file()
-    ev_cfg = load_config(CONFIGS / "train_segmenter.py", TINY_SEG + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
+    ev_cfg = load_config(CONFIGS_DIR / "train_segmenter.py", TINY_SEG + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
     e = Cm.evaluate_cmd(ev_cfg, tmp_path / "ev", args)
     assert e["n_images"] == 6 and 0 <= e["weighted_iou"] <= 1 and e["step"] == r["best_step"]
     assert set(json.loads((tmp_path / "run" / "results.json").read_text())) >= set(r) - {"history"}
@@ -77,10 +76,10 @@ def test_evaluate_localiser_reports_full_resolution_pixels(tmp_path):
     over = ["model.widths=(4, 8, 8, 8, 4)", "train.batch_size=4", "train.eval_batch_size=4", "train.epochs=1",
             "data.source='synthetic'", "data.n_synthetic=16", "data.input_hw=(48, 80)", "data.downscale=2",
             "train.progress=False", "train.ckpt_every_steps=0", "eval.n_images=4", "eval.source=synthetic"]
-    cfg = load_config(CONFIGS / "train_localiser.py", over)
+    cfg = load_config(CONFIGS_DIR / "train_localiser.py", over)
     r = Cm.train_cmd(cfg, tmp_path / "run", argparse.Namespace(network="localiser"))
     assert r["loc_error_px_mean"] == pytest.approx(2 * r["loc_error_input_px_mean"])
-    ev = load_config(CONFIGS / "train_localiser.py", over + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
+    ev = load_config(CONFIGS_DIR / "train_localiser.py", over + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
     e = Cm.evaluate_cmd(ev, tmp_path / "ev", argparse.Namespace(network="localiser"))
     assert {"loc_error_px_mean", "loc_error_px_sd"} <= set(e) and e["n_images"] == 4
 
@@ -110,8 +109,8 @@ def _tiny_dataset(directory, n=10):
 def test_training_data_labels_auto_or_ground_truth(tmp_path):
     _tiny_dataset(tmp_path / "ds")
     over = [f"data.dir='{tmp_path / 'ds'}'"]
-    auto = Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over))
-    gt = Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='ground_truth'"]))
+    auto = Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over))
+    gt = Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='ground_truth'"]))
     from mreg.data import dataset as D
 
     ds = D.load_dataset(tmp_path / "ds")
@@ -127,4 +126,4 @@ def test_training_data_labels_auto_or_ground_truth(tmp_path):
                     for c in a["rgb"]]
             assert all(sum(h) == 1 for h in hits)
     with pytest.raises(ConfigError, match="data.labels must be 'auto' or 'ground_truth'"):
-        Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='oracle'"]))
+        Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='oracle'"]))

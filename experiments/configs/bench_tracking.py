@@ -5,18 +5,15 @@ static (the camera at ``static.n_poses`` positions, ``frames_per_pose`` frames e
 hand-held motion, and a fast hand-held motion (larger, quicker swings).
 """
 
-from pathlib import Path
-
 import ml_collections
 
 from mreg.config import load_config
-
-CONFIGS = Path(__file__).parent
+from mreg.configs import CONFIGS_DIR
 
 
 def get_config():
     c = ml_collections.ConfigDict()
-    c.track = load_config(CONFIGS / "track.py")  # the pipeline as `mreg track` runs it
+    c.track = load_config(CONFIGS_DIR / "track.py")  # the pipeline as `mreg track` runs it
     c.track.sim.workers = 2
     c.cache_dir = "runs/bench_tracking_frames"
     c.static = ml_collections.ConfigDict(dict(seed=9001, n_poses=10, frames_per_pose=10))

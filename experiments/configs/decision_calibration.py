@@ -1,6 +1,6 @@
 """Config of experiments/decision_calibration.py: which good and bad registrations to simulate.
 
-Twin frames (the twin as experiments/configs/simulate.py sets it up): ``sessions`` benches (one knee flexion and wound exposure each, from ``flexions_deg`` and ``exposures``), each with
+Twin frames (the twin as mreg/configs/simulate.py sets it up): ``sessions`` benches (one knee flexion and wound exposure each, from ``flexions_deg`` and ``exposures``), each with
 ``static_poses`` camera poses of the static protocol and every ``hand_held_stride``-th frame of
 ``hand_held_s`` seconds of the hand-held protocol. Synthetic views: ``synthetic_views`` ray-cast
 views (``registration.synthetic``) per model file, the model in ``file_frames`` random rigid

@@ -18,8 +18,8 @@ def get_config():
     c.dataset = ml_collections.ConfigDict(dict(seed=0, n_sessions=80, poses_per_session=12, workers=2,
                                                executor="local"))
     c.test = ml_collections.ConfigDict(dict(seed=12345, n_sessions=6, poses_per_session=10))
-    c.segmenter = ml_collections.ConfigDict(dict(init_from="models/segmenter", epochs=12, patience=4))
-    c.localiser = ml_collections.ConfigDict(dict(init_from="models/localiser", epochs=30, patience=8))
+    c.segmenter = ml_collections.ConfigDict(dict(init_from="segmenter", epochs=12, patience=4))
+    c.localiser = ml_collections.ConfigDict(dict(init_from="localiser", epochs=30, patience=8))
     c.labels = "auto"  # the networks' training labels: "auto" (the labeller's) | "ground_truth" (the simulator's, an oracle)
     c.docs_path = ""  # also write the markdown table here (a docs/ page)
     return c

@@ -425,7 +425,7 @@ def _warp_planes_target(planes, centre_rc, scale, angle_rad, shift_rc):
 DEFAULT_SEGMENTER_AUG = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),
                              scale_min=0.9, scale_max=1.1)
 # geometry beyond the flips is off by default (shift_px = rot_deg = 0, scale 1): configs written
-# before it existed resume and re-run unchanged; experiments/configs/train_localiser.py turns it on
+# before it existed resume and re-run unchanged; mreg/configs/train_localiser.py turns it on
 DEFAULT_LOCALISER_AUG = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2,
                              saturation=0.3, shift_px=0.0, scale_min=1.0, scale_max=1.0, rot_deg=0.0)
 

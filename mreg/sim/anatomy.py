@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mreg.config import UserError
+
 # The repository's sibling ``shared/data/anatomy``; override with MREG_ANATOMY_DIR
 # or the ``anatomy.dir`` config key.
 DEFAULT_ANATOMY_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "anatomy"
@@ -26,8 +28,9 @@ EXTENT_RANGE_MM = {"femur": (300.0, 600.0), "tibia": (250.0, 500.0), "fibula": (
                    "patella": (25.0, 80.0), None: (10.0, 1000.0)}
 
 
-class MeshError(ValueError):
-    """A mesh file that is missing, unreadable, empty or of implausible size."""
+class MeshError(UserError, ValueError):
+    """A mesh file that is missing, unreadable, empty or of implausible size (a UserError: the ``mreg``
+    command prints it without a traceback)."""
 
 
 @dataclasses.dataclass(frozen=True)

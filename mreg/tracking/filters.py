@@ -46,7 +46,7 @@ def check_filter(name):
 
 
 class KalmanConfig(NamedTuple):
-    """The filter's settings (values: the ``kalman`` block of experiments/configs/track.py)."""
+    """The filter's settings (values: the ``kalman`` block of mreg/configs/track.py)."""
 
     accel_mm_s2: float  # white-noise linear acceleration of the distal femur (sigma, mm/s^2 per sqrt(Hz))
     accel_deg_s2: float  # angular acceleration (deg/s^2 per sqrt(Hz))

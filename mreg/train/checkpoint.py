@@ -13,12 +13,17 @@ bookkeeping — epochs validated, history, best value, epochs without improvemen
 Restoring checks ``signature.json`` against the expected model first, so a checkpoint of another
 architecture or width fails with ``ModelMismatchError`` naming the differing fields instead of
 an orbax shape error.
+
+A checkpoint is named by its folder or by its name under the models folder (``models_dir()``:
+``$MREG_MODELS_DIR``, else the checkpoints shipped in the package, ``mreg/shipped_models``:
+``segmenter``, ``localiser``, ``tidy/segmenter``, ``tidy/localiser``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import jax
@@ -28,8 +33,28 @@ from mreg import models as Mo
 from mreg.config import to_dict
 
 
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parents[1] / "shipped_models"
+
+
 class CheckpointError(ValueError):
     """A checkpoint folder that is missing or incomplete."""
+
+
+def models_dir():
+    """The folder of named checkpoints: $MREG_MODELS_DIR, else the shipped ones (``SHIPPED_MODELS_DIR``)."""
+    return Path(os.environ.get("MREG_MODELS_DIR") or SHIPPED_MODELS_DIR)
+
+
+def resolve_checkpoint(path_or_name):
+    """A checkpoint folder: an existing path, else a name under ``models_dir()``."""
+    p = Path(path_or_name)
+    if (p / "signature.json").is_file():
+        return p
+    q = models_dir() / str(path_or_name)
+    if (q / "signature.json").is_file():
+        return q
+    raise CheckpointError(f"no trained network at {p} (nor {q}): a checkpoint folder holds signature.json, "
+                          f"config.json and best/<step>/ (made by mreg train)")
 
 
 def _manager(path, keep):

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mreg.config import ConfigError
+from mreg.config import ConfigError, UserError
 
 # jax-heavy modules are imported inside the functions, so the CLI can import add_network_arg
 # when it builds its parser without loading jax.
@@ -59,7 +59,7 @@ def _check_network(cfg, args):
     net = getattr(args, "network", None)
     if net is not None and cfg.task != net:
         raise ConfigError(f"config is for task {cfg.task!r} but the command asks for {net!r} "
-                          f"(use --config experiments/configs/train_{net}.py)")
+                          f"(use --config mreg/configs/train_{net}.py)")
 
 
 # ----------------------------------------------------------------------------- data
@@ -174,12 +174,12 @@ def simulate_test_set(cfg, out_dir):
     """Simulate a fresh, seeded test dataset (``eval.sim_sessions`` x ``eval.sim_poses`` captures,
     seed ``eval.seed``: never the training data's seed) into ``out_dir``; returns the dataset dict."""
     from mreg.config import load_config
+    from mreg.configs import CONFIGS_DIR
     from mreg.data import dataset as D, make
     from mreg.train import steps as St
 
-    repo = Path(__file__).resolve().parents[2]
     seed = int(St.cfg_get(cfg, "eval.seed", 12345))
-    dcfg = load_config(repo / "experiments" / "configs" / "dataset.py",
+    dcfg = load_config(CONFIGS_DIR / "dataset.py",
                        [f"seed={seed}", f"n_sessions={int(St.cfg_get(cfg, 'eval.sim_sessions', 4))}",
                         f"poses_per_session={int(St.cfg_get(cfg, 'eval.sim_poses', 10))}", "n_samples=1"])
     make.run(dcfg, out_dir)
@@ -232,11 +232,13 @@ def sweep_cmd(cfg, out_dir, args):
 def evaluate_cmd(cfg, out_dir, args):
     """``mreg evaluate segmenter|localiser``: metrics of ``eval.checkpoint`` on fresh test data."""
     from mreg.train import loop as L, steps as St
+    from mreg.train.checkpoint import CheckpointError, resolve_checkpoint
 
     _check_network(cfg, args)
-    ckpt = Path(St.cfg_get(cfg, "eval.checkpoint", ""))
-    if not ckpt.is_absolute():
-        ckpt = Path(__file__).resolve().parents[2] / ckpt
+    try:
+        ckpt = resolve_checkpoint(St.cfg_get(cfg, "eval.checkpoint", ""))
+    except CheckpointError as e:
+        raise UserError(str(e)) from e
     task, state, saved = L.load_trained(ckpt, St.cfg_get(cfg, "eval.which", "best"))
     if saved.task != cfg.task:
         raise ConfigError(f"checkpoint {ckpt} holds a {saved.task}, not a {cfg.task}")

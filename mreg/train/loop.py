@@ -276,7 +276,9 @@ def init_from_trained(state, ckpt_dir):
 
 def load_trained(ckpt_dir, which="best"):
     """(task, state, cfg) of a trained checkpoint folder, the model rebuilt from its saved config;
-    a state trained with ``train.ema_decay`` comes with its moving-average weights in place."""
+    a state trained with ``train.ema_decay`` comes with its moving-average weights in place.
+    ``ckpt_dir``: a folder or a name under the models folder (``C.resolve_checkpoint``)."""
+    ckpt_dir = C.resolve_checkpoint(ckpt_dir)
     cfg = C.read_config(ckpt_dir)
     task = St.make_task(cfg)
     template = jax.eval_shape(lambda: St.init_state(task, 0))

@@ -195,7 +195,7 @@ class Task:
 
 
 def make_task(cfg, n_train=None):
-    """Task from a training config (see experiments/configs/train_*.py); ``n_train`` training
+    """Task from a training config (see mreg/configs/train_*.py); ``n_train`` training
     samples set the steps per epoch (for the schedule and the ReLU pre-training length)."""
     kind = cfg_get(cfg, "task")
     if kind not in ("segmenter", "localiser"):

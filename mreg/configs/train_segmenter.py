@@ -5,7 +5,7 @@ Sized for <= 60 min on the 2-core CPU: base width 12, depth 3 (12-24-48-96), 7 i
 depth-only network is ``in_channels=4``), batch 16 of 128x128 crops (random crops of the stored
 160x160 windows, flips, +-90 deg rotations, scale 0.9-1.1, photometric jitter of the colour,
 online in the step), BCE + soft Dice, 30 epochs, early stopping on validation weighted IoU
-(patience 6). The shipped model (models/segmenter) is this config on the 2,100-capture dataset
+(patience 6). The shipped model (mreg/shipped_models/segmenter) is this config on the 2,100-capture dataset
 ``runs/dataset_v3b`` (49 min here; README for its figures and the depth-only one's). The paper
 size is ``--config.model.base_width=64 --config.model.depth=4`` (a GPU job). Loss: the paper's
 eq. 2 MSE with ReLU-head pre-training (``loss.kind='paper_mse'``, ``relu_pretrain_epochs``) or
@@ -29,14 +29,15 @@ def get_config():
     c.train = dict(batch_size=16, eval_batch_size=32, epochs=30, patience=6, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="weighted_iou", monitor_mode="max",
                    data_parallel=False, resume=True, progress=True,
-                   init_from="")  # a trained checkpoint folder (e.g. models/segmenter): fine-tune from its weights
+                   init_from="")  # a trained checkpoint (folder or name, e.g. segmenter): fine-tune from its weights
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
                   stored_size=160, n_synthetic=256, downscale=1.0,
                   labels="auto")  # or "ground_truth": train and test on the simulator's labels (an oracle)
     c.augment = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),
                      scale_min=0.9, scale_max=1.1,
                      photometric=True, brightness=0.15, contrast=0.2, saturation=0.3)  # colour crop only
-    c.eval = dict(checkpoint="models/segmenter", which="best", source="simulate", data_dir="", sim_sessions=4,
+    # eval.checkpoint: a checkpoint folder, or a name under $MREG_MODELS_DIR, else mreg/shipped_models
+    c.eval = dict(checkpoint="segmenter", which="best", source="simulate", data_dir="", sim_sessions=4,
                   sim_poses=10, n_images=64, seed=12345,
                   tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' probabilities (2 / 4 passes)
     return c

@@ -12,7 +12,7 @@ moves with it). Validation,
 the best checkpoint and ``mreg evaluate`` use a moving average of the weights (``train.ema_decay``).
 Measured: ~330 ms a train step (batch 16 at 177x313, default widths), 28 s an epoch of 1,260
 images with its validation (2,772 s / 100) on this 2-core machine.
-The shipped model (models/localiser) is this config on ``runs/dataset_v3b`` (2,100 captures):
+The shipped model (mreg/shipped_models/localiser) is this config on ``runs/dataset_v3b`` (2,100 captures):
 100 epochs, 46 min here (best epoch 100); test split 2.92 px, 2.58 px with the four-pass flips
 (``mreg evaluate --config.eval.tta=hv``); 3.02 px on 50 fresh captures. The raw weights of the same
 step score 2.95 px on the test split. The 90-epoch run before it (no averaging, the jitter after
@@ -38,7 +38,7 @@ def get_config():
     c.train = dict(batch_size=16, eval_batch_size=32, epochs=100, patience=15, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
                    data_parallel=False, resume=True, progress=True, ema_decay=0.998,
-                   init_from="")  # a trained checkpoint folder (e.g. models/localiser): fine-tune from its weights
+                   init_from="")  # a trained checkpoint (folder or name, e.g. localiser): fine-tune from its weights
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", seed=0,
                   crop_hw=(355, 627), downscale=2, input_hw=(177, 313), n_synthetic=256,
                   labels="auto")  # or "ground_truth": the centre of the true femur pixels (an oracle)
@@ -46,7 +46,8 @@ def get_config():
     # target moves with it) and photometric jitter
     c.augment = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2, saturation=0.3,
                      shift_px=12.0, scale_min=0.9, scale_max=1.1, rot_deg=10.0)
-    c.eval = dict(checkpoint="models/localiser", which="best", source="simulate", data_dir="", sim_sessions=4,
+    # eval.checkpoint: a checkpoint folder, or a name under $MREG_MODELS_DIR, else mreg/shipped_models
+    c.eval = dict(checkpoint="localiser", which="best", source="simulate", data_dir="", sim_sessions=4,
                   sim_poses=10, n_images=64, seed=12345,
                   tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' predictions (2 / 4 passes)
     return c

@@ -1,6 +1,6 @@
 """`mreg track`: the online pipeline (localise -> crop -> segment -> register -> filter) on a frame source.
 
-Sources: "sim" (the digital twin, the ``sim`` block: experiments/configs/simulate.py's protocol),
+Sources: "sim" (the digital twin, the ``sim`` block: mreg/configs/simulate.py's protocol),
 "realsense[:SERIAL]" (a live D400), a .bag/.db3 recording, or a folder of frame records.
 """
 
@@ -30,7 +30,7 @@ def get_config():
     c.anatomy.side = "right"
 
     c.models = ml_collections.ConfigDict()
-    c.models.localiser = "localiser"  # a checkpoint folder, or a name under $MREG_MODELS_DIR / models/
+    c.models.localiser = "localiser"  # a checkpoint folder, or a name under $MREG_MODELS_DIR, else mreg/shipped_models
     c.models.segmenter = "segmenter"
     c.models.tta = "none"  # test-time flips: none | h | hv
 

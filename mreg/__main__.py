@@ -1,0 +1,7 @@
+"""``python -m mreg``: the ``mreg`` command (``mreg.cli``)."""
+
+import sys
+
+from mreg.cli import main
+
+sys.exit(main())
