@@ -22,8 +22,8 @@ from its own layer or any layer below):
 11. ``models``, ``metrics``, ``config``, ``cpu``: leaves
 
 ``REGISTRATION_FROM_SIM`` pins the edges from registration into the simulator.
-``KNOWN_CYCLES`` lists the cycles that exist in mreg/sim and mreg/io until those modules are
-split; an entry that no longer exists fails the test, so the list only shrinks.
+``KNOWN_CYCLES`` lists the cycles that exist in mreg/sim until its modules are split; an entry
+that no longer exists fails the test, so the list only shrinks.
 """
 
 import ast
@@ -55,14 +55,13 @@ REGISTRATION_FROM_SIM = {
     ("mreg.registration.synthetic", "mreg.sim.motion"),  # directions uniform on a cap (sample_cap)
 }
 
-# Cycles (as sorted module tuples) inside one package, to be opened by splitting the modules.
+# Cycles (as sorted module tuples) inside mreg/sim, to be opened by splitting its modules.
 KNOWN_CYCLES = {
     ("mreg.sim.camera", "mreg.sim.d415_device"),
     ("mreg.sim.anatomy", "mreg.sim.femur_shape"),
     ("mreg.sim.props", "mreg.sim.scene"),
     ("mreg.sim.capture", "mreg.sim.motion_effects"),
     ("mreg.sim.motion", "mreg.sim.view"),
-    ("mreg.io.realsense", "mreg.io.sources"),  # sources.open_source builds the RealSense sources
 }
 
 

@@ -18,8 +18,8 @@ from mreg import cli  # noqa: E402
 from mreg.geometry.camera import deproject_depth  # noqa: E402
 from mreg.io.frames import SensorFrame, quantise_to_z16, save_frame, sensor_frame_from_depth  # noqa: E402
 from mreg.io.realsense import (RealSenseSource, RecordingSource, depth_unit_mm_from_scale, export_recording,  # noqa: E402
-                               record)
-from mreg.io.sources import FrameDirSource, SourceError, open_source  # noqa: E402
+                               open_source, record)
+from mreg.io.sources import FrameDirSource, SourceError  # noqa: E402
 
 
 def _within(seconds, fn, *args, **kwargs):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from mreg.io.frames import GroundTruth, SensorFrame, save_frame
-from mreg.io.sources import FrameDirSource, FrameSource, SourceError, open_source, record_index
+from mreg.io.realsense import open_source
+from mreg.io.sources import FrameDirSource, FrameSource, SourceError, record_index
 
 
 def _record(k, H=6, W=8, truth=True):

@@ -8,6 +8,8 @@
 - ``export_recording``: SensorFrames (the digital twin's) into a recording through an
   ``rs.software_device`` and ``rs.recorder``, so a recording of the twin plays back through
   exactly the code path of a camera's recording.
+- ``open_source``: the source a spec names (a live camera, a recording or a folder of frame
+  records, ``mreg.io.sources.FrameDirSource``).
 
 Frames: ``SensorFrame`` (mreg.io.frames). ``timestamp_s`` = the frameset's timestamp (ms) / 1000;
 ``depth_unit_mm`` = the depth sensor's depth scale (metres) x 1000, read as the shortest
@@ -57,6 +59,9 @@ from mreg.io.sources import FrameDirSource, FrameSource, SourceError, record_ind
 
 VISUAL_PRESETS = ("custom", "default", "hand", "high_accuracy", "high_density", "medium_density",
                   "remove_ir_pattern", "edge_enhancement")  # librealsense rs400_visual_preset names
+RECORDING_SUFFIXES = (".bag", ".db3")
+ACCEPTED_FORMS = ('"realsense" (first camera found)', '"realsense:SERIAL"',
+                  "a recording path ending .bag or .db3", "a directory of frame records (DIR/frames/*.npz or DIR/*.npz)")
 _END = object()  # playback finished (the status callback's marker in the frame queue)
 _PLAYING = weakref.WeakSet()  # RecordingSources whose sensors run: stopped at exit (see _stop_all_playback)
 
@@ -600,6 +605,26 @@ def _z16(frame, unit):
     if z.size and float(z.max()) / unit > 65535:
         raise ValueError(f"frame {frame.index}: depth {z.max():.1f} mm exceeds 65535 units of {unit} mm; use a larger depth_unit_mm")
     return quantise_to_z16(frame, unit)
+
+
+def open_source(spec, **opts):
+    """The source a spec names: "realsense[:SERIAL]" (live), a .bag/.db3 path (playback), a directory.
+
+    ``opts`` go to the source's constructor (``RealSenseSource`` / ``RecordingSource``).
+    Anything else raises SourceError listing the accepted forms.
+    """
+    spec = str(spec)
+    if spec == "realsense" or spec.startswith("realsense:"):
+        serial = spec.partition(":")[2] or None
+        return RealSenseSource(serial=serial, **opts)
+    if spec.lower().endswith(RECORDING_SUFFIXES):
+        return RecordingSource(spec, **opts)
+    if Path(spec).is_dir():
+        if opts:
+            raise SourceError(f"a frame directory takes no options; got {sorted(opts)}")
+        return FrameDirSource(spec)
+    why = "no such file or directory" if not Path(spec).exists() else "not a directory or a recording"
+    raise SourceError(f"cannot open source {spec!r} ({why}); accepted: {'; '.join(ACCEPTED_FORMS)}")
 
 
 # ----------------------------------------------------------------------------- commands

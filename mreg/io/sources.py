@@ -19,7 +19,8 @@ missing) and counted in ``stats["skipped_corrupt"]``; a condition that ends the 
 unplugged, recording truncated or corrupt so playback cannot go on, path missing or foreign)
 raises ``SourceError`` once every good frame before it has been delivered.
 
-Sources that need librealsense live in ``mreg.io.realsense`` and import it only when built.
+Sources that need librealsense live in ``mreg.io.realsense`` and import it only when built;
+``open_source`` (there, beside them) opens any of the three from its spec.
 """
 
 from __future__ import annotations
@@ -28,11 +29,6 @@ import re
 from pathlib import Path
 
 from mreg.io.frames import FrameError, load_frame, sensor_frame_from_record
-
-RECORDING_SUFFIXES = (".bag", ".db3")
-ACCEPTED_FORMS = ('"realsense" (first camera found)', '"realsense:SERIAL"',
-                  "a recording path ending .bag or .db3", "a directory of frame records (DIR/frames/*.npz or DIR/*.npz)")
-
 
 class SourceError(RuntimeError):
     """A source that cannot deliver: camera missing or unplugged, recording missing, foreign or cut."""
@@ -116,27 +112,3 @@ class FrameDirSource(FrameSource):
                 continue
             self.stats["delivered"] += 1
             yield sensor_frame_from_record(record, self.device_id, record_index(path, position))
-
-
-def open_source(spec, **opts):
-    """The source a spec names: "realsense[:SERIAL]" (live), a .bag/.db3 path (playback), a directory.
-
-    ``opts`` go to the source's constructor (``RealSenseSource`` / ``RecordingSource``).
-    Anything else raises SourceError listing the accepted forms.
-    """
-    spec = str(spec)
-    if spec == "realsense" or spec.startswith("realsense:"):
-        from mreg.io.realsense import RealSenseSource
-
-        serial = spec.partition(":")[2] or None
-        return RealSenseSource(serial=serial, **opts)
-    if spec.lower().endswith(RECORDING_SUFFIXES):
-        from mreg.io.realsense import RecordingSource
-
-        return RecordingSource(spec, **opts)
-    if Path(spec).is_dir():
-        if opts:
-            raise SourceError(f"a frame directory takes no options; got {sorted(opts)}")
-        return FrameDirSource(spec)
-    why = "no such file or directory" if not Path(spec).exists() else "not a directory or a recording"
-    raise SourceError(f"cannot open source {spec!r} ({why}); accepted: {'; '.join(ACCEPTED_FORMS)}")

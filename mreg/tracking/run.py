@@ -46,7 +46,7 @@ def open_source(cfg, spec=None):
 
         src = SimSource(sim_config_for(cfg), workers=int(cfg.sim.workers), n_frames=int(cfg.max_frames))
         return src, src.bench.knee
-    from mreg.io.sources import open_source as open_io
+    from mreg.io.realsense import open_source as open_io
 
     return open_io(spec), None
 
