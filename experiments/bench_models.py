@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from mreg import models as Mo
 from mreg.cli import script_main
+from mreg.train.checkpoint import SHIPPED_MODELS_DIR
 
 WIDTHS = {
     "unet": {"default": Mo.DEFAULT_UNET, "paper": Mo.PAPER_UNET},
@@ -31,7 +32,6 @@ WIDTHS = {
 }
 INPUT_HW = {"unet": (128, 128), "localiser": Mo.LOCALISER_INPUT_HW}
 CHANNELS = {"unet": 4, "localiser": 3}
-MODELS = Path(__file__).resolve().parents[1] / "models"
 CONFIG = Path(__file__).parent / "configs" / "bench_models.py"
 
 
@@ -41,7 +41,7 @@ def variants(arch, batch):
     for name, kw in WIDTHS[arch].items():
         out[name] = (Mo.build_model(dict(kw, architecture=arch)),
                      (batch,) + tuple(INPUT_HW[arch]) + (CHANNELS[arch],))
-    shipped = MODELS / ("segmenter" if arch == "unet" else "localiser") / "config.json"
+    shipped = SHIPPED_MODELS_DIR / ("segmenter" if arch == "unet" else "localiser") / "config.json"
     if shipped.is_file():
         cfg = json.loads(shipped.read_text())
         model = Mo.build_model(cfg["model"])

@@ -28,6 +28,7 @@ import numpy as np
 
 from mreg.cli import script_main
 from mreg.config import ConfigError
+from mreg.configs import CONFIGS_DIR
 
 CONFIG = Path(__file__).parent / "configs" / "bench_simulate.py"
 
@@ -36,7 +37,7 @@ def _setup(width, height, n_poses, cast="adaptive", colour_worker="thread"):
     from mreg.config import load_config
     from mreg.sim import capture, motion, scene
 
-    cfg = load_config(CONFIG.parent / "simulate.py",
+    cfg = load_config(CONFIGS_DIR / "simulate.py",
                       [f"camera.width={width}", f"camera.height={height}", "tracker.probe_points=300", f"camera.cast={cast}",
                       f"camera.colour_worker={colour_worker}"])
     b = capture.make_bench(cfg, 0)

@@ -18,8 +18,8 @@ from mreg import cli  # noqa: E402
 from mreg.geometry.camera import deproject_depth  # noqa: E402
 from mreg.io.frames import SensorFrame, quantise_to_z16, save_frame, sensor_frame_from_depth  # noqa: E402
 from mreg.io.realsense import (RealSenseSource, RecordingSource, depth_unit_mm_from_scale, export_recording,  # noqa: E402
-                               record)
-from mreg.io.sources import FrameDirSource, SourceError, open_source  # noqa: E402
+                               open_source, record)
+from mreg.io.sources import FrameDirSource, SourceError  # noqa: E402
 
 
 def _within(seconds, fn, *args, **kwargs):
@@ -493,7 +493,7 @@ def test_twin_frames_survive_export_and_playback(tmp_path):
     from mreg.sim.defaults import tidy_overrides
 
     # the tidy bench: its colour-frame points' small offsets from their pixels' rays set the tolerances below
-    cfg = load_config("experiments/configs/simulate.py", ["static.n_poses=1", "static.frames_per_pose=3", *tidy_overrides()])
+    cfg = load_config("mreg/configs/simulate.py", ["static.n_poses=1", "static.frames_per_pose=3", *tidy_overrides()])
     bench = capture.make_bench(cfg, 0)
     rc = capture.raycaster_for(bench, np.eye(4))
     records = [capture.capture_frame(bench, s["T_world_cam"], s["T_world_femur"], timestamp_s=s["timestamp_s"],

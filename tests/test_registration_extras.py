@@ -6,6 +6,7 @@ import numpy as np
 import jax.numpy as jnp
 import pytest
 
+from mreg.configs import CONFIGS_DIR
 from mreg.geometry import se3
 from mreg.registration import field as F
 from mreg.registration import hip as HIP
@@ -117,8 +118,7 @@ def test_register_command(mesh, field, tmp_path, request):
     import importlib.util
     from mreg.config import load_config
 
-    cfg = load_config(register_cli.__file__.replace("mreg/registration/register_cli.py",
-                                                    "experiments/configs/register.py"),
+    cfg = load_config(CONFIGS_DIR / "register.py",
                       [f"field.cache_dir={request.config.cache.mkdir('mreg_fields')}"])
     ap = argparse.ArgumentParser()
     register_cli.add_args(ap)
@@ -126,7 +126,7 @@ def test_register_command(mesh, field, tmp_path, request):
     out = register_cli.run(cfg, tmp_path, args)
     assert out["ok"] and S.pose_error(np.asarray(out["T_model_points"]), T_true)[1] < 0.1
     assert (tmp_path / "T_model_points.txt").is_file()
-    from mreg.cli import UserError
+    from mreg.config import UserError
 
     bad = ap.parse_args(["--model", mesh.source, "--points", str(tmp_path / "missing.npz")])
     with pytest.raises(UserError, match="not found"):

@@ -1,6 +1,6 @@
 """`experiments/bench_simulate.py`: seconds per simulated frame, one at a time and from parallel workers.
 
-The frames are those of experiments/configs/simulate.py at 1280x720 and 640x360 (300 probe
+The frames are those of mreg/configs/simulate.py at 1280x720 and 640x360 (300 probe
 points, a static protocol at 450-550 mm).
 """
 

@@ -1,6 +1,6 @@
 """Config of experiments/depth_correction.py: a per-device depth correction learned from tracked captures.
 
-The twin as `mreg track` simulates it (experiments/configs/track.py ``sim``), its sessions drawing
+The twin as `mreg track` simulates it (mreg/configs/track.py ``sim``), its sessions drawing
 their D415 from a pool of ``units`` units, so that sessions revisit a unit. The first unit drawn is
 the corrected one: ``train_sessions`` of its sessions give the training captures (``poses`` static
 camera views each), ``test_sessions`` further sessions of it and ``test_sessions`` sessions of another
@@ -8,17 +8,16 @@ unit the test captures. Each capture is registered (the ICP of ``track.icp``, fr
 on the femur's visible pixels, before and after the correction.
 """
 
-from pathlib import Path
-
 import ml_collections
 
 from mreg.config import load_config
+from mreg.configs import CONFIGS_DIR
 
 
 def get_config():
     c = ml_collections.ConfigDict()
     c.seed = 7301  # the twin's seed (never a training seed)
-    c.track = load_config(Path(__file__).with_name("track.py"))  # its sim block: the twin; icp: the registration
+    c.track = load_config(CONFIGS_DIR / "track.py")  # its sim block: the twin; icp: the registration
     c.track.sim.anatomy.femur = "femurs/bp3d_taro_femur_r.stl"  # one patient's femur in every session (as `mreg demo`)
     c.track.sim.camera.device.units = 2  # sessions draw their unit from a pool of 2, so units come back
     c.train_sessions = 12  # sessions of the corrected unit whose captures train the correction

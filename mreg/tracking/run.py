@@ -46,7 +46,7 @@ def open_source(cfg, spec=None):
 
         src = SimSource(sim_config_for(cfg), workers=int(cfg.sim.workers), n_frames=int(cfg.max_frames))
         return src, src.bench.knee
-    from mreg.io.sources import open_source as open_io
+    from mreg.io.realsense import open_source as open_io
 
     return open_io(spec), None
 
@@ -312,6 +312,6 @@ def run(cfg, out_dir, args=None):
     try:
         return track(cfg, out_dir)
     except (TrackError, SourceError, FrameError, MeshError, InferenceError, RegistrationError, ViewerError) as e:
-        from mreg.cli import UserError  # an unusable source, femur model or checkpoint: say which, no traceback
+        from mreg.config import UserError  # an unusable source, femur model or checkpoint: say which, no traceback
 
         raise UserError(str(e)) from e
