@@ -40,6 +40,11 @@ def load_config(path, overrides=()):
     cfg = module.get_config()
     if isinstance(cfg, dict):
         cfg = ml_collections.ConfigDict(cfg)
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg, overrides):
+    """Apply ``["a.b=v", ...]`` to ``cfg`` in place (typed as ``set_key`` types them); returns ``cfg``."""
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep:
