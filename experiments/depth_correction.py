@@ -33,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mreg.cli import script_main
+from mreg.report import write_markdown
 
 CONFIG = Path(__file__).parent / "configs" / "depth_correction.py"
 
@@ -251,10 +252,7 @@ def main(cfg, out_dir):
             "bias_rms_mm": float(np.sqrt(np.mean(np.square(corr.bias_mm)))),
             "extrinsics_change": extrinsics_change(corr)}
     plot(results, Path(out_dir) / "depth_correction.png")
-    md = table(results)
-    (Path(out_dir) / "table.md").write_text(md)
-    if cfg.docs_path:
-        Path(cfg.docs_path).write_text(md)
+    write_markdown(table(results), out_dir, docs_path=cfg.docs_path)
     results["seconds"] = round(time.perf_counter() - t0, 1)
     return results
 

@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mreg.cli import script_main
+from mreg.report import write_markdown
 
 CONFIG = Path(__file__).parent / "configs" / "error_budget.py"
 POINT_SETS = ("segmenter", "mask_crop", "mask_all")
@@ -125,10 +126,7 @@ def main(cfg, out_dir):
         apply_overrides(demo_cfg, list(cfg.variants[name]))
         results["variants"][name] = measure_variant(demo_cfg, int(cfg.max_points), Path(out_dir) / f"frames_{name}")
     plot(results, Path(out_dir) / "error_budget.png")
-    md = table(results)
-    (Path(out_dir) / "table.md").write_text(md)
-    if cfg.docs_path:
-        Path(cfg.docs_path).write_text(md)
+    write_markdown(table(results), out_dir, docs_path=cfg.docs_path)
     results["seconds"] = round(time.perf_counter() - t0, 1)
     return results
 

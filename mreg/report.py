@@ -194,3 +194,11 @@ def write_report(out_dir, res=None):
     report = out_dir / "report.md"
     report.write_text(markdown(res))
     return report
+
+
+def write_markdown(md, out_dir, name="table.md", docs_path=""):
+    """Write an experiment's markdown to DIR/name and, when ``docs_path`` is set, there too."""
+    Path(out_dir, name).write_text(md)
+    if docs_path:
+        Path(docs_path).write_text(md)
+
