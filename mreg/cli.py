@@ -99,6 +99,10 @@ def build_parser():
                             help=f"config file (default: mreg/configs/{cfg_file} of the package)")
             sp.add_argument("--out", default=f"runs/{name}", help="output directory")
         add_args(sp)
+    sp = sub.add_parser("experiment", help="run experiments/NAME.py (a full experiment or benchmark) with its own "
+                                           "--config / --config.a.b=v / --out; without NAME: the list")
+    sp.add_argument("name", nargs="?")
+    sp.add_argument("args", nargs=argparse.REMAINDER)
     return p
 
 
@@ -118,11 +122,44 @@ def _persistent_compilation_cache():
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
+def experiments_dir():
+    """The experiment scripts: $MREG_EXPERIMENTS_DIR, else ./experiments (a checkout of mreg)."""
+    import os
+
+    return Path(os.environ.get("MREG_EXPERIMENTS_DIR") or "experiments")
+
+
+def run_experiment(argv):
+    """``mreg experiment NAME [--config ...] --out DIR``: experiments/NAME.py run as a script with the
+    rest of the arguments (its own ``--config`` / ``--config.a.b=v`` / ``--out`` interface)."""
+    import runpy
+
+    root = experiments_dir()
+    names = sorted(p.stem for p in root.glob("*.py")) if root.is_dir() else []
+    if not argv or argv[0].startswith("-"):
+        raise UserError("usage: mreg experiment NAME [--config.a.b=v ...] --out DIR; experiments in "
+                        f"{root}: {', '.join(names) or 'none (run from a checkout or set MREG_EXPERIMENTS_DIR)'}")
+    if argv[0] not in names:
+        raise UserError(f"no experiment {argv[0]!r} in {root.resolve()} (known: {', '.join(names) or 'none'})")
+    script = root / f"{argv[0]}.py"
+    saved = sys.argv
+    sys.argv = [str(script), *argv[1:]]
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = saved
+    return 0
+
+
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if "jax" not in sys.modules:
         _persistent_compilation_cache()
     try:
+        if argv and argv[0] == "experiment":
+            return run_experiment(argv[1:])
         rest, overrides = _split_overrides(argv)
         args = build_parser().parse_args(rest)
         target = COMMANDS[args.command][0]

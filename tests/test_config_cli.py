@@ -59,3 +59,21 @@ def test_cli_writes_config_and_results(cfg_file, tmp_path, monkeypatch):
     assert cli.main(["fake", "--config", str(cfg_file), "--config.seed=7", "--out", str(out)]) == 0
     assert json.loads((out / "results.json").read_text()) == {"seed_seen": 7}
     assert json.loads((out / "config.json").read_text())["seed"] == 7
+
+
+def test_mreg_experiment_lists_and_refuses_unknown_names(capsys):
+    assert cli.main(["experiment"]) == 2
+    err = capsys.readouterr().err
+    assert "usage: mreg experiment NAME" in err and "twin_stats" in err and "depth_correction" in err
+    assert cli.main(["experiment", "no_such_experiment", "--out", "x"]) == 2
+    assert "no experiment 'no_such_experiment'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_mreg_experiment_runs_a_script_with_its_config_interface(tmp_path):
+    out = tmp_path / "bench"
+    assert cli.main(["experiment", "bench_camera", "--config.repeats=1", "--out", str(out)]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["repeats"] == 1
+    assert json.loads((out / "results.json").read_text())
+    assert cli.main(["experiment", "bench_camera", "--config.no_such_key=1", "--out", str(out)]) == 2
