@@ -66,7 +66,7 @@ def weak_views(cfg, mesh, field, prior, T_cf0, h_cam, rng):
         T0 = jnp.asarray(S.perturb(T_true, np.radians(3.0), 3.0, c, rng), jnp.float32)
         P = jnp.asarray(pts, jnp.float32)
         free = I.icp(field, P, None, T0, cfg=icp_cfg)
-        held = I.icp(field, P, None, T0, hip=prior, cfg=icp_cfg)
+        held = I.icp(field, P, None, T0, prior=prior, cfg=icp_cfg)
         e_f = S.pose_error(np.asarray(free.pose), T_true, c)
         e_h = S.pose_error(np.asarray(held.pose), T_true, c)
         rows.append(dict(free_mm=e_f[0], free_deg=e_f[1], hip_mm=e_h[0], hip_deg=e_h[1]))

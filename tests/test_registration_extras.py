@@ -82,7 +82,7 @@ def test_hip_prior_reduces_rotation_error_of_a_weak_view(mesh, field):
     T0 = jnp.asarray(T_true, jnp.float32)
     cfg = I.ICPConfig(max_iterations=60)
     free = I.icp(field, P, None, T0, cfg=cfg)
-    held = I.icp(field, P, None, T0, hip=prior, cfg=cfg)
+    held = I.icp(field, P, None, T0, prior=prior, cfg=cfg)
     c = S.distal_centre(mesh.vertices)
     e_free = S.pose_error(np.asarray(free.pose), T_true, c)[1]
     e_held = S.pose_error(np.asarray(held.pose), T_true, c)[1]

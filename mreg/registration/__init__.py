@@ -2,7 +2,7 @@
 
 Gauss-Newton point-to-plane ICP in JAX against a precomputed closest-point field. The solver
 is ``mreg.registration.icp.icp`` / ``icp_batch`` (pose convention there: ``pose = T_model_points``,
-i.e. T_femur_cam for camera points). Submodules: field, correspondences, kernels, icp, hip, init,
+i.e. T_femur_cam for camera points). Submodules: field, correspondences, kernels, priors, icp, hip, init,
 bone_model (the femur model in its file frame), global_init (registration from scratch), decision
 (accept / reject), diff, synthetic, register_cli. The names below are imported lazily, so that importing the
 package (e.g. for ``register_cli.add_args``) does not load JAX or Open3D.
@@ -14,7 +14,7 @@ _EXPORTS = {
     "VertexModel": "correspondences", "brute_force_nn": "correspondences", "mesh_exact_correspond": "correspondences",
     "ClosestPointField": "field", "FieldError": "field", "build_field": "field", "cached_field": "field",
     "load_field": "field", "save_field": "field",
-    "HipPrior": "icp", "ICPConfig": "icp", "ICPResult": "icp", "RegistrationError": "icp", "check_result": "icp",
+    "HipPrior": "priors", "PosePrior": "priors", "pose_prior": "priors", "ICPConfig": "icp", "ICPResult": "icp", "RegistrationError": "icp", "check_result": "icp",
     "status_messages": "icp", "summary": "icp", "pad_points": "icp",
     "BoneModel": "bone_model", "load_bone_model": "bone_model",
     "GlobalConfig": "global_init", "GlobalResult": "global_init", "global_register": "global_init",

@@ -7,13 +7,22 @@ the match exists (inside the field, finite). Available:
 - ``field_nearest`` / ``field_trilinear``: the precomputed closest-point field (fast path).
 - ``vertex_nn``: exact nearest neighbour among the model's vertices (brute force, chunked
   over model points), the correctness oracle and the correspondence set Open3D's ICP uses.
+- ``vertex_kdtree``: the same nearest vertex through a k-d tree on the host (scipy, a
+  callback), for models of many vertices, such as a depth map's points, where brute force
+  is slow; non-finite vertices (padding) are never matched. Not vmap-fast.
 - ``mesh_exact_correspond(vertices, triangles)``: exact closest point on the triangles via a
   host callback to Open3D's RaycastingScene (for a final refinement; not vmap-fast).
+
+A pair is further subject to ``normal_compatible`` where the points carry normals of their
+own (``icp(..., normals=...)`` with ``ICPConfig.min_normal_cos``): a point matches only a
+model point whose normal agrees with its own up to sign, so that surfaces at other
+orientations (a wound's walls next to the bone) do not attract it.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 from typing import NamedTuple
 
 import jax
@@ -59,6 +68,12 @@ def brute_force_nn(points, targets, chunk=2048):
     return i.astype(jnp.int32), d
 
 
+def normal_compatible(n_model, n_points, min_cos, axis=-1):
+    """Whether each pair's unit normals agree up to sign: |n_model . n_points| >= min_cos (bool, the
+    shape of the arrays without ``axis``); both normals in the same frame."""
+    return jnp.abs(jnp.sum(n_model * n_points, axis)) >= min_cos
+
+
 def field_nearest(field, x):
     """Nearest-voxel closest-point field lookup."""
     return F.lookup_nearest(field, x)
@@ -74,6 +89,38 @@ def vertex_nn(model, x):
     i, _ = brute_force_nn(x, model.vertices)
     ok = jnp.all(jnp.isfinite(x), -1)
     return model.vertices[i].astype(x.dtype), model.normals[i].astype(x.dtype), ok
+
+
+def _kdtree(vertices):
+    """(k-d tree of the finite vertices, their indices), the last few trees kept by content."""
+    from scipy.spatial import cKDTree
+
+    key = (vertices.shape, hashlib.blake2b(np.ascontiguousarray(vertices).tobytes(), digest_size=16).digest())
+    if key not in _TREES:
+        keep = np.flatnonzero(np.all(np.isfinite(vertices), -1))
+        if len(_TREES) >= 4:
+            _TREES.pop(next(iter(_TREES)))
+        _TREES[key] = (cKDTree(vertices[keep]), keep)
+    return _TREES[key]
+
+
+def _kdtree_host(vertices, normals, x):
+    vertices, normals, x = np.asarray(vertices), np.asarray(normals), np.asarray(x)
+    tree, keep = _kdtree(vertices)
+    ok = np.all(np.isfinite(x), -1)
+    _, j = tree.query(np.where(ok[:, None], x, 0.0), k=1)
+    i = keep[j]
+    return vertices[i].astype(x.dtype), normals[i].astype(x.dtype), ok
+
+
+_TREES = {}
+
+
+def vertex_kdtree(model, x):
+    """Exact nearest model vertex (and its normal) of each point, by a k-d tree on the host."""
+    shapes = (jax.ShapeDtypeStruct(x.shape, x.dtype), jax.ShapeDtypeStruct(x.shape, x.dtype),
+              jax.ShapeDtypeStruct(x.shape[:-1], jnp.bool_))
+    return jax.pure_callback(_kdtree_host, shapes, model.vertices, model.normals, x, vmap_method="sequential")
 
 
 @functools.lru_cache(maxsize=8)
@@ -122,4 +169,5 @@ def mesh_exact_correspond(vertices, triangles):
 _EXACT = {}
 
 
-CORRESPONDENCES = {"field_nearest": field_nearest, "field_trilinear": field_trilinear, "vertex_nn": vertex_nn}
+CORRESPONDENCES = {"field_nearest": field_nearest, "field_trilinear": field_trilinear, "vertex_nn": vertex_nn,
+                   "vertex_kdtree": vertex_kdtree}

@@ -1,6 +1,6 @@
 """Hip-centre constraint: the femoral head centre, and the hip centre estimated from tracked poses.
 
-The prior itself is ``icp.HipPrior`` (head centre in the model frame, hip centre in the
+The prior itself is ``priors.HipPrior`` (head centre in the model frame, hip centre in the
 points' frame, information matrix); this module finds its inputs:
 - ``femoral_head_centre(vertices)``: sphere fit to the femoral head of the model (femur frame).
 - ``estimate_hip_centre(T_cam_femur_seq, point_on_femur)``: without markers, from the
@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mreg.registration.icp import HipPrior
+from mreg.registration.priors import HipPrior
 
 
 class HipError(ValueError):

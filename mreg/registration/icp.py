@@ -8,7 +8,12 @@ the same kind of transform.
 Residuals ``r_i = n_i . (T p_i - q_i)`` with ``(q_i, n_i)`` the correspondence of
 ``T p_i`` (closest-point field by default). Weights: input weight (segmentation
 probability, 0 = invalid) x robust kernel weight x inlier gate (distance to the match
-below ``max_distance_mm``, optionally only the closest ``trim_keep`` fraction). Damped
+below ``max_distance_mm``, optionally only the closest ``trim_keep`` fraction, and with
+``min_normal_cos`` only pairs whose normals agree: ``correspondences.normal_compatible`` of
+the model normal and the point's own normal, ``normals``). The kernel may be
+occlusion-aware (``kernel_scale_behind_mm``, kernels.py). A prior term (``prior``: a
+``priors.HipPrior``, ``priors.PosePrior`` or a tuple of them) adds its Hessian and gradient
+to the data term's (priors.py). Damped
 normal equations ``(H + lambda diag(H)) delta = -g`` and ``T <- T @ exp(delta)`` with the
 (v, w) ordering of mreg.geometry.se3 (v in mm, w in rad). Internally the points are
 centred on their weighted centroid (better conditioning in float32); the returned
@@ -37,6 +42,7 @@ from mreg.geometry import se3
 from mreg.registration import correspondences as C
 from mreg.registration import field as F
 from mreg.registration.kernels import check_kernel, kernel_weight
+from mreg.registration.priors import prior_normal_equations
 
 # status bits
 OK = 0
@@ -66,7 +72,9 @@ class RegistrationError(ValueError):
 class ICPConfig(NamedTuple):
     """Static solver settings (hashable; one compiled function per distinct config).
 
-    correspondence: "field_nearest" | "field_trilinear" | "vertex_nn".
+    correspondence: "field_nearest" | "field_trilinear" | "vertex_nn" | "vertex_kdtree".
+    kernel_scale_behind_mm: the kernel's scale for residuals behind the model surface (None: kernel_scale_mm).
+    min_normal_cos: pairs need |model normal . point normal| >= this (None: no normal gate; needs normals).
     """
 
     max_iterations: int = 30
@@ -84,16 +92,8 @@ class ICPConfig(NamedTuple):
     min_fitness: float = 0.0
     max_condition: float = 1e7
     min_thickness_mm: float = 0.3
-
-
-class HipPrior(NamedTuple):
-    """Hip-centre constraint: the femoral head centre ``head_model`` (model frame, mm) should map to
-    ``centre_points`` (the hip centre in the points' frame, mm), with information matrix ``info``
-    (3x3, 1/mm^2, e.g. inv(covariance of the hip-centre estimate) x weight)."""
-
-    centre_points: jax.Array
-    head_model: jax.Array
-    info: jax.Array
+    kernel_scale_behind_mm: Optional[float] = None
+    min_normal_cos: Optional[float] = None
 
 
 class ICPResult(NamedTuple):
@@ -144,8 +144,9 @@ def _corr_soa(correspond, model, xT):
     return q.T, n.T, ok
 
 
-def _evaluate(correspond, model, A, pcT, w0, valid, cfg):
-    """Correspondences and weighted residuals at pose A for centred points pcT (3, N).
+def _evaluate(correspond, model, A, pcT, w0, valid, cfg, normals_T=None):
+    """Correspondences and weighted residuals at pose A for centred points pcT (3, N) (their normals
+    normals_T (3, N), used by the normal gate).
 
     Returns (M (7, N) = Jacobian rows then residual, w (N,), gate (N,), inside (N,)); zero off the gate.
     """
@@ -156,6 +157,9 @@ def _evaluate(correspond, model, A, pcT, w0, valid, cfg):
     dist2 = jnp.sum(d * d, 0)
     r = jnp.sum(nT * d, 0)
     gate = valid & inside & (dist2 <= cfg.max_distance_mm ** 2) & jnp.isfinite(r)
+    m = R.T @ nT  # normals in the points' frame (3, N)
+    if cfg.min_normal_cos is not None:
+        gate = gate & C.normal_compatible(m, normals_T, cfg.min_normal_cos, axis=0)
     if cfg.trim_keep < 1.0:
         dg = jnp.where(gate, dist2, jnp.inf)
         k = jnp.clip(jnp.floor(cfg.trim_keep * jnp.sum(gate)).astype(jnp.int32) - 1, 0, dist2.shape[0] - 1)
@@ -163,8 +167,7 @@ def _evaluate(correspond, model, A, pcT, w0, valid, cfg):
     r = jnp.where(gate, r, 0.0)
     w = jnp.where(gate, w0, 0.0)
     if cfg.kernel != "l2":
-        w = w * kernel_weight(r, cfg.kernel, cfg.kernel_scale_mm)
-    m = R.T @ nT  # normals in the points' frame (3, N)
+        w = w * kernel_weight(r, cfg.kernel, cfg.kernel_scale_mm, cfg.kernel_scale_behind_mm)
     p0, p1, p2 = pcT[0], pcT[1], pcT[2]
     cx = p1 * m[2] - p2 * m[1]
     cy = p2 * m[0] - p0 * m[2]
@@ -174,34 +177,24 @@ def _evaluate(correspond, model, A, pcT, w0, valid, cfg):
     return M, w, gate, inside
 
 
-def _hip_terms(A, hip, centroid):
-    """Hessian and gradient of 1/2 e^T L e with e = c - A^-1 h (centred points frame)."""
-    c = hip.centre_points - centroid
-    h = se3.transform_points(se3.inverse(A), hip.head_model[None])[0]
-    e = c - h
-    Jh = jnp.concatenate([jnp.eye(3, dtype=A.dtype), -se3.skew(h)], -1)
-    L = hip.info.astype(A.dtype)
-    return Jh.T @ L @ Jh, Jh.T @ (L @ e), e @ L @ e
-
-
 class _Evaluation(NamedTuple):
     """One Gauss-Newton evaluation at a pose: normal equations and the per-point terms behind them."""
 
-    H: jax.Array       # (6, 6) J^T W J (+ hip term)
-    g: jax.Array       # (6,) J^T W r (+ hip term)
+    H: jax.Array       # (6, 6) J^T W J (+ prior term)
+    g: jax.Array       # (6,) J^T W r (+ prior term)
     r: jax.Array       # (N,) point-to-plane residual (0 off the gate)
     w: jax.Array       # (N,) total weight (0 off the gate)
     gate: jax.Array    # (N,) bool, inlier
     inside: jax.Array  # (N,) bool, inside the field
 
 
-def _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg):
-    M, w, gate, inside = _evaluate(correspond, model, A, pc, w0, valid, cfg)
+def _normal_equations(correspond, model, A, pc, w0, valid, prior, centroid, cfg, normals_T=None):
+    M, w, gate, inside = _evaluate(correspond, model, A, pc, w0, valid, cfg, normals_T)
     MtM = jnp.sum((M * w[None, :])[:, None, :] * M[None, :, :], -1)  # (7, 7): H and g; a fused reduce
     H, g = MtM[:6, :6], MtM[:6, 6]
-    if hip is not None:
-        Hh, gh, _ = _hip_terms(A, hip, centroid)
-        H, g = H + Hh, g + gh
+    if prior is not None:
+        Hp, gp, _ = prior_normal_equations(prior, A, centroid)
+        H, g = H + Hp, g + gp
     return _Evaluation(H, g, M[6], w, gate, inside)
 
 
@@ -278,7 +271,7 @@ def _min_eig_sym3(A):
     return q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
 
 
-def solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg, enough=True):
+def solve_centred(correspond, model, pc, w0, valid, centroid, A0, prior, cfg, enough=True, normals_T=None):
     """The Gauss-Newton loop on the centred pose A (T p = A (p - centroid)).
 
     Each iteration applies the pending step and evaluates the new pose; the loop stops when
@@ -286,14 +279,14 @@ def solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg, enou
     its evaluation (Hessian, residuals, inliers) belong together and no evaluation is wasted.
     Returns (A, evaluation at A, iterations = steps applied, converged).
     """
-    ev0 = _normal_equations(correspond, model, A0, pc, w0, valid, hip, centroid, cfg)
+    ev0 = _normal_equations(correspond, model, A0, pc, w0, valid, prior, centroid, cfg, normals_T)
     stopped = lambda delta: ~enough | _small(delta, cfg)  # noqa: E731  (too few points: never step)
 
     def body(state):
         A, ev, delta, it = state
         stop = stopped(delta)  # always False under the while_loop; masks the fixed-count loop
         A = jnp.where(stop, A, A @ se3.exp(delta))
-        ev = _normal_equations(correspond, model, A, pc, w0, valid, hip, centroid, cfg)
+        ev = _normal_equations(correspond, model, A, pc, w0, valid, prior, centroid, cfg, normals_T)
         return A, ev, _step(ev.H, ev.g, cfg), it + jnp.where(stop, 0, 1).astype(jnp.int32)
 
     state = (A0, ev0, _step(ev0.H, ev0.g, cfg), jnp.int32(0))
@@ -305,13 +298,16 @@ def solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg, enou
     return A, ev, it, _small(delta, cfg)
 
 
-def _icp(correspond, model, points, weights, T_init, hip, cfg):
+def _icp(correspond, model, points, weights, T_init, prior, cfg, normals=None):
     pp = _prepare(points, weights, T_init)
     pc, w0, valid, centroid, n_valid = pp.pc, pp.w0, pp.valid, pp.centroid, pp.n_valid
     dtype = pc.dtype
     A0 = pp.T0 @ _translation(centroid)
     enough = n_valid >= cfg.min_points
-    A, ev, iters, conv = solve_centred(correspond, model, pc, w0, valid, centroid, A0, hip, cfg, enough)
+    normals_T = None
+    if normals is not None:
+        normals_T = jnp.where(valid[None, :], jnp.asarray(normals, dtype).T, 0.0)
+    A, ev, iters, conv = solve_centred(correspond, model, pc, w0, valid, centroid, A0, prior, cfg, enough, normals_T)
     H, r, w, gate = ev.H, ev.r, ev.w, ev.gate
 
     s = _point_sums([gate, valid & ~ev.inside, r * r, w, w * r * r], dtype)
@@ -348,26 +344,30 @@ def _icp(correspond, model, points, weights, T_init, hip, cfg):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "correspond"))
-def icp(model, points, weights=None, T_init=None, hip=None, cfg=ICPConfig(), correspond=None):
+def icp(model, points, weights=None, T_init=None, prior=None, cfg=ICPConfig(), correspond=None, normals=None):
     """Register points to the model; jitted (cfg and correspond static).
 
     model: a ClosestPointField (field_* correspondences) or a VertexModel (vertex_nn).
     points: (N, 3) mm in the points' frame (camera). weights: (N,) >= 0, e.g. segmentation
     probability; 0 (or a NaN point) = not a point. T_init: (4, 4) initial T_model_points
-    (identity if None). hip: optional HipPrior. correspond: override the correspondence
-    function (e.g. correspondences.mesh_exact_correspond(...)). Returns ICPResult.
+    (identity if None). prior: optional prior term (priors.HipPrior, priors.PosePrior, or a
+    tuple of them). correspond: override the correspondence function (e.g.
+    correspondences.mesh_exact_correspond(...)). normals: (N, 3) unit normals of the points
+    (points' frame), needed by ``cfg.min_normal_cos``. Returns ICPResult.
     """
-    check_kernel(cfg.kernel, cfg.kernel_scale_mm)
+    check_kernel(cfg.kernel, cfg.kernel_scale_mm, cfg.kernel_scale_behind_mm)
     if correspond is None:
         if cfg.correspondence not in C.CORRESPONDENCES:
             raise RegistrationError(f"unknown correspondence {cfg.correspondence!r}; known: {sorted(C.CORRESPONDENCES)}")
         correspond = C.CORRESPONDENCES[cfg.correspondence]
     if points.ndim != 2 or points.shape[-1] != 3:
         raise RegistrationError(f"points must have shape (N, 3), got {points.shape}")
-    return _icp(correspond, model, points, weights, T_init, hip, cfg)
+    if cfg.min_normal_cos is not None and (normals is None or normals.shape != points.shape):
+        raise RegistrationError(f"the normal gate (min_normal_cos) needs normals of the points' shape {points.shape}")
+    return _icp(correspond, model, points, weights, T_init, prior, cfg, normals)
 
 
-def icp_batch(model, points, weights=None, T_init=None, hip=None, cfg=ICPConfig(), correspond=None, masked=False):
+def icp_batch(model, points, weights=None, T_init=None, prior=None, cfg=ICPConfig(), correspond=None, masked=False):
     """icp vmapped over leading axes: points (B, N, 3) and/or T_init (B, 4, 4) (the other is shared).
 
     The batched while_loop runs until the slowest member stops, each member frozen once it has
@@ -380,7 +380,7 @@ def icp_batch(model, points, weights=None, T_init=None, hip=None, cfg=ICPConfig(
     pb = points.ndim == 3
     tb = T_init is not None and jnp.ndim(T_init) == 3
     wb = weights is not None and jnp.ndim(weights) == 2
-    fn = lambda p, w, T: icp(model, p, w, T, hip, cfg, correspond)
+    fn = lambda p, w, T: icp(model, p, w, T, prior, cfg, correspond)
     return jax.vmap(fn, in_axes=(0 if pb else None, 0 if wb else None, 0 if tb else None))(points, weights, T_init)
 
 

@@ -73,7 +73,7 @@ def multi_start(model, points, weights=None, T_guess=None, rotations=None, model
     dtype = jnp.asarray(points).dtype
     T0 = jnp.asarray(initial_poses(points, weights, rotations, T_guess, model_centre), dtype)
     allr = I.icp_batch(model, jnp.asarray(points), None if weights is None else jnp.asarray(weights, dtype), T0,
-                       hip=hip, cfg=cfg)
+                       prior=hip, cfg=cfg)
     scores = selection_cost(allr, cfg)
     k = jnp.argmin(scores)
     best = jax.tree_util.tree_map(lambda a: a[k], allr)
