@@ -194,6 +194,22 @@ def test_refine_alignment_is_not_pulled_onto_the_wound_wall_of_a_small_incision(
     assert _alignment_error(P, P_c, T_plain) > 0.8
 
 
+def test_refine_alignment_compiles_once_for_captures_of_similar_size():
+    """Probe and depth points are padded to size buckets: a capture of another size in the same buckets
+    reuses the compiled alignment."""
+    from mreg.data import labelling
+
+    xyz, valid, P = _incision_scene(lift_mm=0.0)
+    labelling.refine_alignment(_misplace(P), xyz, valid)
+    before = labelling._align_stages._cache_size()
+    keep = np.random.default_rng(1).uniform(size=len(P)) < 0.9
+    valid2 = valid.copy()
+    valid2[:, :3] = False
+    T, fitness, _ = labelling.refine_alignment(_misplace(P[keep]), xyz, valid2)
+    assert labelling._align_stages._cache_size() == before
+    assert _alignment_error(P[keep], _misplace(P[keep]), T) < 0.2 and fitness > 0.9
+
+
 def _two_colour_scene(shift_px=(-2, 1), H=80, W=100, seed=0):
     """A bone-coloured disc on red tissue, each with a brightness texture and shading (a factor on all
     channels) and sensor noise; the true disc (H, W) bool and a depth label displaced by ``shift_px``

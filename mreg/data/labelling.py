@@ -17,16 +17,22 @@ With a camera and knee held still for a few frames (the static protocol), the la
 run on their mean point map (``averaged_frame``): the depth noise is independent from frame
 to frame, so the per-pixel test sees sqrt(k) less of it (the device's bias field stays).
 
-NumPy/Open3D at the edge of the data pipeline (not jitted).
+NumPy/Open3D at the edge of the data pipeline, but for the alignment: ``registration.icp`` (JAX).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from mreg.geometry.se3 import inverse
+from mreg.geometry.se3 import inverse, transform_points
+from mreg.registration.correspondences import VertexModel, vertex_kdtree
+from mreg.registration.icp import ICPConfig, bucket_size, icp, pad_points
+from mreg.registration.priors import pose_prior
 
 
 class LabellingError(ValueError):
@@ -72,31 +78,60 @@ def _tukey(r, c):
     return np.where(np.abs(r) < c, (1.0 - (r / c) ** 2) ** 2, 0.0)
 
 
+def _pad_rows(a, n, fill):
+    """(M, 3) float32 rows padded with ``fill`` rows to n."""
+    a = np.asarray(a, np.float32)
+    return np.concatenate([a, np.full((n - len(a), 3), fill, np.float32)])
+
+
+@functools.partial(jax.jit, static_argnames="stages")
+def _align_stages(target, points, weights, normals, prior, stages):
+    """ICP of the points onto the target (a VertexModel) through the coarse-to-fine ``stages`` (ICPConfigs),
+    each from the last one's pose. Returns (T_target_points, fitness within the last gate, last stage's rmse,
+    NaN without inliers)."""
+    T = jnp.eye(4, dtype=points.dtype)
+    for cfg in stages:
+        result = icp(target, points, weights, T, prior, cfg, normals=normals)
+        T = result.pose
+    used = weights > 0
+    x = transform_points(T, points)
+    x = jnp.where(used[:, None], x, x[0])  # the padding queried at a probe point, near the data (a quick query)
+    q, _, _ = vertex_kdtree(target, x)
+    d2 = jnp.sum((x - q) ** 2, -1)
+    fitness = jnp.sum(used & (d2 < stages[-1].max_distance_mm ** 2)) / jnp.maximum(jnp.sum(used), 1)
+    return T, fitness, jnp.where(result.n_inliers > 0, result.rmse_mm, jnp.nan)
+
+
 def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations=10, voxel_mm=1.0, min_normal_cos=0.9,
                      prior_rot_deg=0.5, prior_trans_mm=1.0, noise_mm=4.0, behind_mm=1.5):
     """MAP alignment of the probe points onto the point map. Returns (T_correction, fitness, rmse_mm).
 
-    Point-to-plane ICP (Gauss-Newton on the camera-frame twist of the correction, coarse-to-fine
-    correspondence gates ``max_dist_mm``, Tukey kernel as wide as the gate) made robust to the
-    small incision, where the probe scan (taken at maximum exposure) covers much more bone than
-    the frame shows and plain ICP swings it several degrees about the bone until its unseen part
-    lies on the skin, wound walls and remnants:
+    Point-to-plane ICP (``registration.icp``; correspondences ``vertex_kdtree``: the nearest of the
+    point map's points near the probe scan, voxel-downsampled to ``voxel_mm``; coarse-to-fine
+    correspondence gates ``max_dist_mm``, ``iterations`` Gauss-Newton steps at most in each; Tukey
+    kernel as wide as the gate) made robust to the small incision, where the probe scan (taken at
+    maximum exposure) covers much more bone than the frame shows and plain ICP swings it several
+    degrees about the bone until its unseen part lies on the skin, wound walls and remnants:
 
-    - occlusion-aware kernel: a probe point behind the depth surface may be hidden under tissue
-      (consistent), one in front of it is in free space (the bone is opaque, so it must come
-      back); behind the surface the kernel is only ``behind_mm`` wide, in front the gate's width;
-    - normal compatibility: a probe point pairs only with a depth point whose normal agrees with
-      the probe surface's (|cos| >= ``min_normal_cos``), so walls at other orientations do not attract;
-    - Gaussian prior on the correction (MAP rather than pure ICP): what eq. 1 leaves is the
-      hand-eye calibration's error, a rotation of about ``prior_rot_deg`` about the camera and a
-      translation of about ``prior_trans_mm``, against data residuals of scale ``noise_mm``.
-      ``prior_rot_deg=None`` drops the prior.
+    - occlusion-aware kernel (``kernel_scale_behind_mm``): a probe point behind the depth surface may
+      be hidden under tissue (consistent), one in front of it is in free space (the bone is opaque,
+      so it must come back); behind the surface the kernel is only ``behind_mm`` wide, in front the
+      gate's width (``behind_mm=None``: the gate's width on both sides);
+    - normal compatibility (``correspondences.normal_compatible``): a probe point pairs only with a
+      depth point whose normal agrees with the probe surface's (|cos| >= ``min_normal_cos``), so walls
+      at other orientations do not attract;
+    - Gaussian prior on the correction (``priors.PosePrior`` about the identity; MAP rather than pure
+      ICP): what eq. 1 leaves is the hand-eye calibration's error, a rotation of about
+      ``prior_rot_deg`` about the camera and a translation of about ``prior_trans_mm``, against data
+      residuals of scale ``noise_mm``. ``prior_rot_deg=None`` drops the prior.
 
-    ``fitness`` is the fraction of probe points with a depth point within the last gate.
+    ``T_correction`` is the ICP's ``T_model_points`` with the point map as the model: both frames
+    are the camera's. The probe points are padded to ``icp.bucket_size`` and the depth points too,
+    so one compiled alignment serves all captures of similar size. ``fitness`` is the fraction of
+    probe points with a depth point within the last gate; ``rmse_mm`` the last stage's inlier RMS
+    point-to-plane residual (NaN without inliers). The alignment runs in float32.
     """
     import open3d as o3d
-    from scipy.spatial import cKDTree
-    from scipy.spatial.transform import Rotation
 
     target_pts = _points_near(xyz, valid, P_c, max(max_dist_mm) * 2)
     if len(target_pts) < 50:
@@ -104,44 +139,22 @@ def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target_pts))
     if voxel_mm > 0:
         target = target.voxel_down_sample(voxel_mm)
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0, max_nn=30))
-    target.orient_normals_towards_camera_location(np.zeros(3))
-    tp, tn = np.asarray(target.points), np.asarray(target.normals)
-    tree = cKDTree(tp)
+    tp = np.asarray(target.points)
+    m = bucket_size(len(tp))
+    model = VertexModel(vertices=jnp.asarray(_pad_rows(tp, m, np.inf)),
+                        normals=jnp.asarray(_pad_rows(surface_normals(tp), m, 0.0)))
     P = np.asarray(P_c, np.float64)
-    N = surface_normals(P)
-    if prior_rot_deg is None:
-        prior = np.zeros(6)
-    else:
-        prior = np.r_[np.full(3, (noise_mm / np.radians(max(prior_rot_deg, 1e-3))) ** 2),
-                      np.full(3, (noise_mm / max(prior_trans_mm, 1e-3)) ** 2)]
-    R, t = np.eye(3), np.zeros(3)
-    w = r = None
-    for d in max_dist_mm:
-        for _ in range(iterations):
-            Q, Nq = P @ R.T + t, N @ R.T
-            dist, j = tree.query(Q, k=1, distance_upper_bound=d)
-            ok = np.isfinite(dist)
-            jj = np.where(ok, j, 0)
-            n_t = tn[jj]
-            ok &= np.abs(np.sum(Nq * n_t, 1)) >= min_normal_cos
-            r = np.sum(n_t * (Q - tp[jj]), 1)
-            w = np.where(ok, _tukey(r, d if behind_mm is None else np.where(r < 0, min(d, behind_mm), d)), 0.0)
-            J = np.concatenate([np.cross(Q, n_t), n_t], 1)
-            A = (J * w[:, None]).T @ J + np.diag(prior)
-            x = np.r_[Rotation.from_matrix(R).as_rotvec(), t]
-            g = (J * w[:, None]).T @ r + prior * x
-            dx = -np.linalg.solve(A + 1e-9 * np.eye(6), g)
-            dR = Rotation.from_rotvec(dx[:3]).as_matrix()
-            R, t = dR @ R, dR @ t + dx[3:]
-            if np.linalg.norm(dx[:3]) < 1e-6 and np.linalg.norm(dx[3:]) < 1e-4:
-                break
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    inl = w > 0
-    fitness = float(np.isfinite(tree.query(P @ R.T + t, k=1, distance_upper_bound=max_dist_mm[-1])[0]).mean())
-    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
-    return T, fitness, rmse
+    points, weights = pad_points(P.astype(np.float32))
+    normals = _pad_rows(surface_normals(P), len(points), 0.0)
+    prior = None if prior_rot_deg is None else pose_prior(np.eye(4), max(prior_trans_mm, 1e-3),
+                                                          max(prior_rot_deg, 1e-3), residual_sigma_mm=noise_mm)
+    stages = tuple(ICPConfig(max_iterations=iterations, step_tol_mm=1e-4, step_tol_rad=1e-6, max_distance_mm=float(d),
+                             kernel="tukey", kernel_scale_mm=float(d),
+                             kernel_scale_behind_mm=None if behind_mm is None else float(min(d, behind_mm)),
+                             min_normal_cos=float(min_normal_cos), correspondence="vertex_kdtree")
+                   for d in max_dist_mm)
+    T, fitness, rmse = _align_stages(model, jnp.asarray(points), jnp.asarray(weights), jnp.asarray(normals), prior, stages)
+    return np.asarray(T, np.float64), float(fitness), float(rmse)
 
 
 def _box_mean(values, weights, k):
