@@ -78,6 +78,9 @@ def _tukey(r, c):
     return np.where(np.abs(r) < c, (1.0 - (r / c) ** 2) ** 2, 0.0)
 
 
+TARGET_BUCKETS = (16384,)  # depth points near a probe scan (1 mm voxels): padded to a multiple of this
+
+
 def _pad_rows(a, n, fill):
     """(M, 3) float32 rows padded with ``fill`` rows to n."""
     a = np.asarray(a, np.float32)
@@ -126,8 +129,9 @@ def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations
       residuals of scale ``noise_mm``. ``prior_rot_deg=None`` drops the prior.
 
     ``T_correction`` is the ICP's ``T_model_points`` with the point map as the model: both frames
-    are the camera's. The probe points are padded to ``icp.bucket_size`` and the depth points too,
-    so one compiled alignment serves all captures of similar size. ``fitness`` is the fraction of
+    are the camera's. The probe points are padded to ``icp.bucket_size`` and the depth points to a
+    multiple of ``TARGET_BUCKETS`` (the compiled program only hands them to the k-d tree), so one
+    compiled alignment serves all captures of similar size. ``fitness`` is the fraction of
     probe points with a depth point within the last gate; ``rmse_mm`` the last stage's inlier RMS
     point-to-plane residual (NaN without inliers). The alignment runs in float32.
     """
@@ -140,7 +144,7 @@ def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations
     if voxel_mm > 0:
         target = target.voxel_down_sample(voxel_mm)
     tp = np.asarray(target.points)
-    m = bucket_size(len(tp))
+    m = bucket_size(len(tp), TARGET_BUCKETS)
     model = VertexModel(vertices=jnp.asarray(_pad_rows(tp, m, np.inf)),
                         normals=jnp.asarray(_pad_rows(surface_normals(tp), m, 0.0)))
     P = np.asarray(P_c, np.float64)
