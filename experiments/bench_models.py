@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from mreg import models as Mo
 from mreg.cli import script_main
+from mreg.train.checkpoint import SHIPPED_MODELS_DIR
 
 CHANNELS = {"unet": 4, "localiser": 3}  # the U-Net on the paper's depth-only input
 UNET_FIELDS = dict(in_channels=CHANNELS["unet"], use_batchnorm=True, dropout=0.0)
@@ -34,7 +35,6 @@ WIDTHS = {
                   "paper": dict(widths=Mo.PAPER_WIDTHS, **LOCALISER_FIELDS)},
 }
 INPUT_HW = {"unet": (128, 128), "localiser": Mo.LOCALISER_INPUT_HW}
-MODELS = Path(__file__).resolve().parents[1] / "models"
 CONFIG = Path(__file__).parent / "configs" / "bench_models.py"
 
 
@@ -44,7 +44,7 @@ def variants(arch, batch):
     for name, kw in WIDTHS[arch].items():
         out[name] = (Mo.build_model(dict(kw, architecture=arch)),
                      (batch,) + tuple(INPUT_HW[arch]) + (CHANNELS[arch],))
-    shipped = MODELS / ("segmenter" if arch == "unet" else "localiser") / "config.json"
+    shipped = SHIPPED_MODELS_DIR / ("segmenter" if arch == "unet" else "localiser") / "config.json"
     if shipped.is_file():
         cfg = json.loads(shipped.read_text())
         model = Mo.build_model(cfg["model"])

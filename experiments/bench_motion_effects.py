@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from mreg.cli import script_main
+from mreg.configs import CONFIGS_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "experiments" / "configs" / "bench_motion_effects.py"
@@ -61,7 +62,7 @@ def tracking(seconds, out):
     pipeline = PL.Pipeline.build(bcfg.track, load_model_for(bcfg.track))
     res = {}
     for name, over in (("before", before), ("now", [])):
-        s = load_config(ROOT / "experiments" / "configs" / "simulate.py",
+        s = load_config(CONFIGS_DIR / "simulate.py",
                         ["protocol=hand_held", f"seed={int(bcfg.dynamic.seed)}", f"hand_held.duration_s={seconds}",
                          "previews=False", "workers=2"] + over)
         frames = out / f"frames_{name}"
@@ -142,7 +143,7 @@ def main(cfg, out_dir):
     from mreg.sim.run import protocol_frames
 
     out = Path(out_dir)
-    sim = load_config(CONFIG.parent / "simulate.py", ["protocol=hand_held"])
+    sim = load_config(CONFIGS_DIR / "simulate.py", ["protocol=hand_held"])
     b = capture.make_bench(sim, 0)
     specs = protocol_frames(b, sim)
     res = {}

@@ -18,6 +18,7 @@ import numpy as np
 
 from mreg.cli import script_main
 from mreg.config import load_config
+from mreg.configs import CONFIGS_DIR
 from mreg.data.make import session_plan
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, capture, motion, props, scene
@@ -28,8 +29,8 @@ CONFIG = Path(__file__).parent / "configs" / "scene_view_stats.py"
 
 
 def dataset_config(tidy):
-    """experiments/configs/dataset.py, with the scene and views of before when ``tidy``."""
-    cfg = load_config(CONFIG.parent / "dataset.py")
+    """mreg/configs/dataset.py, with the scene and views of before when ``tidy``."""
+    cfg = load_config(CONFIGS_DIR / "dataset.py")
     if tidy:
         cfg.scene.clutter, cfg.scene.n_retractors, cfg.scene.view = False, 2, "centred"
         cfg.distance_mm = (300.0, 700.0)

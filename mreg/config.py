@@ -2,8 +2,7 @@
 
 ``load_config(path, overrides)`` imports the file, applies ``a.b=value``
 overrides (the value parsed as a Python literal and cast to the existing
-field's type) and refuses unknown keys with a message listing the known ones. ``default_config(name)`` loads
-one of the config files mreg ships (``CONFIG_DIR``), the home of every default.
+field's type) and refuses unknown keys with a message listing the known ones.
 """
 
 from __future__ import annotations
@@ -15,11 +14,14 @@ from pathlib import Path
 
 import ml_collections
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "experiments" / "configs"
-
 
 class ConfigError(ValueError):
     """A config file or an override that cannot be used."""
+
+
+class UserError(Exception):
+    """An error the user can fix (an unusable input file, source or checkpoint); the ``mreg`` command
+    prints it without a traceback."""
 
 
 def load_config(path, overrides=()):
@@ -38,17 +40,17 @@ def load_config(path, overrides=()):
     cfg = module.get_config()
     if isinstance(cfg, dict):
         cfg = ml_collections.ConfigDict(cfg)
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg, overrides):
+    """Apply ``["a.b=v", ...]`` to ``cfg`` in place (typed as ``set_key`` types them); returns ``cfg``."""
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep:
             raise ConfigError(f"override {item!r} is not of the form key=value")
         set_key(cfg, key.strip(), parse_value(raw))
     return cfg
-
-
-def default_config(name, overrides=()):
-    """The shipped config ``CONFIG_DIR/<name>.py`` (e.g. ``"train_segmenter"``) with ``overrides``."""
-    return load_config(CONFIG_DIR / f"{name}.py", overrides)
 
 
 def parse_value(raw):

@@ -8,21 +8,20 @@ import numpy as np
 import pytest
 
 from mreg.config import ConfigError, load_config
+from mreg.configs import CONFIGS_DIR
 from mreg.train import commands as Cm
-
-CONFIGS = Path(__file__).resolve().parent.parent / "experiments" / "configs"
 
 
 def _parser():
     p = argparse.ArgumentParser()
-    p.add_argument("--config", default=str(CONFIGS / "train_segmenter.py"))
+    p.add_argument("--config", default=str(CONFIGS_DIR / "train_segmenter.py"))
     Cm.add_network_arg(p)
     return p
 
 
 def test_network_positional_picks_the_default_config():
-    assert _parser().parse_args(["localiser"]).config == str(CONFIGS / "train_localiser.py")
-    assert _parser().parse_args(["segmenter"]).config == str(CONFIGS / "train_segmenter.py")
+    assert _parser().parse_args(["localiser"]).config == str(CONFIGS_DIR / "train_localiser.py")
+    assert _parser().parse_args(["segmenter"]).config == str(CONFIGS_DIR / "train_segmenter.py")
     assert _parser().parse_args(["localiser", "--config", "x.py"]).config == "x.py"
     assert _parser().parse_args(["--config", "x.py", "localiser"]).config == "x.py"
 
@@ -32,7 +31,7 @@ def test_configs_build_tasks(name):
     """Every setting the task holds is the config's value (the config files are the one home of the defaults)."""
     from mreg.train import steps as St
 
-    cfg = load_config(CONFIGS / name)
+    cfg = load_config(CONFIGS_DIR / name)
     task = St.make_task(cfg, 1000)
     assert task.kind == cfg.task and task.loss_kind == cfg.loss.kind
     assert task.steps_per_epoch == 1000 // cfg.train.batch_size
@@ -57,7 +56,7 @@ def test_configs_build_tasks(name):
 def test_a_missing_config_key_is_an_error():
     from mreg.train import steps as St
 
-    cfg = load_config(CONFIGS / "train_segmenter.py")
+    cfg = load_config(CONFIGS_DIR / "train_segmenter.py")
     del cfg.train["ema_decay"]
     with pytest.raises(AttributeError, match="ema_decay"):
         St.make_task(cfg)
@@ -68,13 +67,13 @@ def test_a_model_override_reaches_the_network():
 
     from mreg.train import steps as St
 
-    cfg = load_config(CONFIGS / "train_segmenter.py", ["model.base_width=6", "model.depth=2", "model.in_channels=4"])
+    cfg = load_config(CONFIGS_DIR / "train_segmenter.py", ["model.base_width=6", "model.depth=2", "model.in_channels=4"])
     task = St.make_task(cfg)
     params = jax.eval_shape(lambda: St.init_state(task, 0)).params
     assert params["down0"]["conv0"]["kernel"].shape == (3, 3, 4, 6)  # 4 input channels, width 6
     assert params["bottom"]["conv0"]["kernel"].shape == (3, 3, 12, 24)  # depth 2: 6-12, bottom 24
     assert "down2" not in params
-    loc = St.make_task(load_config(CONFIGS / "train_localiser.py", ["model.widths=(4, 8, 8, 8, 6)"]))
+    loc = St.make_task(load_config(CONFIGS_DIR / "train_localiser.py", ["model.widths=(4, 8, 8, 8, 6)"]))
     assert jax.eval_shape(lambda: St.init_state(loc, 0)).params["conv4"]["kernel"].shape == (3, 3, 8, 6)
 
 
@@ -90,7 +89,7 @@ def test_prepare_localiser_arrays_moves_the_centre_with_the_pixels():
 
 
 def test_network_must_match_config():
-    cfg = load_config(CONFIGS / "train_localiser.py")
+    cfg = load_config(CONFIGS_DIR / "train_localiser.py")
     with pytest.raises(ConfigError, match="task 'localiser' but the command asks for 'segmenter'"):
         Cm.train_cmd(cfg, Path("/nonexistent"), argparse.Namespace(network="segmenter"))
 
@@ -107,7 +106,7 @@ def test_train_then_evaluate_segmenter(tmp_path):
     from mreg.models import model_signature
     from mreg.train import checkpoint as C, loop as L, steps as St
 
-    cfg = load_config(CONFIGS / "train_segmenter.py", TINY_SEG)
+    cfg = load_config(CONFIGS_DIR / "train_segmenter.py", TINY_SEG)
     args = argparse.Namespace(network="segmenter")
     r = Cm.train_cmd(cfg, tmp_path / "run", args)
     assert {"weighted_iou", "weighted_pa", "iou", "pa", "precision", "recall"} <= set(r)
@@ -126,7 +125,7 @@ def test_train_then_evaluate_segmenter(tmp_path):
                                                     Cm.training_data(cfg)["test"], cfg.train.eval_batch_size))
     for k in ("weighted_iou", "iou", "precision", "recall"):
         assert test[k] == pytest.approx(r[k], rel=1e-6, abs=1e-7), k
-    ev_cfg = load_config(CONFIGS / "train_segmenter.py", TINY_SEG + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
+    ev_cfg = load_config(CONFIGS_DIR / "train_segmenter.py", TINY_SEG + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
     e = Cm.evaluate_cmd(ev_cfg, tmp_path / "ev", args)
     assert e["n_images"] == 6 and 0 <= e["weighted_iou"] <= 1 and e["step"] == r["best_step"]
     assert set(json.loads((tmp_path / "run" / "results.json").read_text())) >= set(r) - {"history"}
@@ -137,10 +136,10 @@ def test_evaluate_localiser_reports_full_resolution_pixels(tmp_path):
     over = ["model.widths=(4, 8, 8, 8, 4)", "train.batch_size=4", "train.eval_batch_size=4", "train.epochs=1",
             "data.source='synthetic'", "data.n_synthetic=16", "data.input_hw=(48, 80)", "data.downscale=2",
             "train.progress=False", "train.ckpt_every_steps=0", "eval.n_images=4", "eval.source=synthetic"]
-    cfg = load_config(CONFIGS / "train_localiser.py", over)
+    cfg = load_config(CONFIGS_DIR / "train_localiser.py", over)
     r = Cm.train_cmd(cfg, tmp_path / "run", argparse.Namespace(network="localiser"))
     assert r["loc_error_px_mean"] == pytest.approx(2 * r["loc_error_input_px_mean"])
-    ev = load_config(CONFIGS / "train_localiser.py", over + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
+    ev = load_config(CONFIGS_DIR / "train_localiser.py", over + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
     e = Cm.evaluate_cmd(ev, tmp_path / "ev", argparse.Namespace(network="localiser"))
     assert {"loc_error_px_mean", "loc_error_px_sd"} <= set(e) and e["n_images"] == 4
 
@@ -151,11 +150,11 @@ def test_a_checkpoint_config_without_a_newer_key_reads_complete(tmp_path):
     from mreg.config import to_dict
     from mreg.train import checkpoint as C
 
-    saved = to_dict(load_config(CONFIGS / "train_segmenter.py", ["model.base_width=4", "optim.lr=0.01"]))
+    saved = to_dict(load_config(CONFIGS_DIR / "train_segmenter.py", ["model.base_width=4", "optim.lr=0.01"]))
     del saved["train"]["ema_decay"], saved["augment"]["photometric"], saved["eval"]
     (tmp_path / "config.json").write_text(json.dumps(saved))
     cfg = C.read_config(tmp_path)
-    default = load_config(CONFIGS / "train_segmenter.py")
+    default = load_config(CONFIGS_DIR / "train_segmenter.py")
     assert cfg.train.ema_decay == default.train.ema_decay == 0.0
     assert cfg.augment.photometric is True and cfg.eval.to_dict() == default.eval.to_dict()
     assert cfg.model.base_width == 4 and cfg.optim.lr == 0.01  # saved values kept
@@ -192,8 +191,8 @@ def _tiny_dataset(directory, n=10):
 def test_training_data_labels_auto_or_ground_truth(tmp_path):
     _tiny_dataset(tmp_path / "ds")
     over = [f"data.dir='{tmp_path / 'ds'}'"]
-    auto = Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over))
-    gt = Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='ground_truth'"]))
+    auto = Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over))
+    gt = Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='ground_truth'"]))
     from mreg.data import dataset as D
 
     ds = D.load_dataset(tmp_path / "ds")
@@ -209,4 +208,4 @@ def test_training_data_labels_auto_or_ground_truth(tmp_path):
                     for c in a["rgb"]]
             assert all(sum(h) == 1 for h in hits)
     with pytest.raises(ConfigError, match="data.labels must be 'auto' or 'ground_truth'"):
-        Cm.training_data(load_config(CONFIGS / "train_segmenter.py", over + ["data.labels='oracle'"]))
+        Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='oracle'"]))

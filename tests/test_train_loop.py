@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import ml_collections as mlc
 import pytest
 
-from mreg.config import default_config
+from mreg.config import load_config
+from mreg.configs import CONFIGS_DIR
 from mreg.models import ModelMismatchError
 from mreg.train import checkpoint as C
 from mreg.train import loop as L
@@ -19,7 +20,7 @@ from mreg.train import synthetic as S
 
 def configured(name, settings):
     """The shipped config ``name`` with ``settings`` ({"a.b": value}) applied."""
-    cfg = default_config(name)
+    cfg = load_config(CONFIGS_DIR / f"{name}.py")
     cfg.update_from_flattened_dict(settings)
     return cfg
 

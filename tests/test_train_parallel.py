@@ -15,8 +15,9 @@ SCRIPT = textwrap.dedent("""
     import numpy as np, jax
     from mreg.train import parallel as Par, steps as St, synthetic as S
     assert jax.device_count() == 4, jax.devices()
-    from mreg.config import default_config
-    cfg = default_config("train_segmenter", ["model.base_width=4", "model.depth=1", "model.in_channels=4",
+    from mreg.config import load_config
+    from mreg.configs import CONFIGS_DIR
+    cfg = load_config(CONFIGS_DIR / "train_segmenter.py", ["model.base_width=4", "model.depth=1", "model.in_channels=4",
         "model.dropout=0.2", "loss.kind='paper_mse'", "loss.relu_pretrain_epochs=1", "optim.lr=3e-3",
         "optim.schedule='constant'", "optim.warmup_steps=0", "optim.clip_norm=0.0", "train.batch_size=8",
         "train.epochs=2", "data.stored_size=24", "augment.crop_size=16"])

@@ -7,7 +7,8 @@ import jax
 import ml_collections as mlc
 import pytest
 
-from mreg.config import default_config
+from mreg.config import load_config
+from mreg.configs import CONFIGS_DIR
 from mreg.train import steps as St
 from mreg.train import sweep as W
 from mreg.train import synthetic as S
@@ -15,7 +16,7 @@ from mreg.train import synthetic as S
 
 def sweep_cfg():
     """experiments/configs/sweep.py at the size of a CPU test."""
-    cfg = default_config("sweep")
+    cfg = load_config(CONFIGS_DIR / "sweep.py")
     cfg.update_from_flattened_dict({
         "model.depth": 1, "model.dropout": 0.2, "loss.relu_pretrain_epochs": 0, "optim.lr": 1e-3,
         "optim.warmup_steps": 1, "optim.end_factor": 0.1, "optim.clip_norm": 0.0, "train.batch_size": 4,

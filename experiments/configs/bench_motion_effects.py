@@ -1,6 +1,6 @@
 """`experiments/bench_motion_effects.py`: the hand-held protocol's motion effects and their cost.
 
-Session 0 of experiments/configs/simulate.py with ``protocol = "hand_held"``.
+Session 0 of mreg/configs/simulate.py with ``protocol = "hand_held"``.
 """
 
 import ml_collections

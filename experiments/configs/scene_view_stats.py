@@ -1,6 +1,6 @@
 """`experiments/scene_view_stats.py`: the wound's clutter and the capture views over dataset-like sessions.
 
-The sessions' scenes and views as experiments/configs/dataset.py draws them (its seed, flexion
+The sessions' scenes and views as mreg/configs/dataset.py draws them (its seed, flexion
 and exposure ranges, scene and view settings), ``sessions`` x ``poses`` views.
 """
 

@@ -8,6 +8,8 @@
 - ``export_recording``: SensorFrames (the digital twin's) into a recording through an
   ``rs.software_device`` and ``rs.recorder``, so a recording of the twin plays back through
   exactly the code path of a camera's recording.
+- ``open_source``: the source a spec names (a live camera, a recording or a folder of frame
+  records, ``mreg.io.sources.FrameDirSource``).
 
 Frames: ``SensorFrame`` (mreg.io.frames). ``timestamp_s`` = the frameset's timestamp (ms) / 1000;
 ``depth_unit_mm`` = the depth sensor's depth scale (metres) x 1000, read as the shortest
@@ -57,6 +59,9 @@ from mreg.io.sources import FrameDirSource, FrameSource, SourceError, record_ind
 
 VISUAL_PRESETS = ("custom", "default", "hand", "high_accuracy", "high_density", "medium_density",
                   "remove_ir_pattern", "edge_enhancement")  # librealsense rs400_visual_preset names
+RECORDING_SUFFIXES = (".bag", ".db3")
+ACCEPTED_FORMS = ('"realsense" (first camera found)', '"realsense:SERIAL"',
+                  "a recording path ending .bag or .db3", "a directory of frame records (DIR/frames/*.npz or DIR/*.npz)")
 _END = object()  # playback finished (the status callback's marker in the frame queue)
 _PLAYING = weakref.WeakSet()  # RecordingSources whose sensors run: stopped at exit (see _stop_all_playback)
 
@@ -602,11 +607,31 @@ def _z16(frame, unit):
     return quantise_to_z16(frame, unit)
 
 
+def open_source(spec, **opts):
+    """The source a spec names: "realsense[:SERIAL]" (live), a .bag/.db3 path (playback), a directory.
+
+    ``opts`` go to the source's constructor (``RealSenseSource`` / ``RecordingSource``).
+    Anything else raises SourceError listing the accepted forms.
+    """
+    spec = str(spec)
+    if spec == "realsense" or spec.startswith("realsense:"):
+        serial = spec.partition(":")[2] or None
+        return RealSenseSource(serial=serial, **opts)
+    if spec.lower().endswith(RECORDING_SUFFIXES):
+        return RecordingSource(spec, **opts)
+    if Path(spec).is_dir():
+        if opts:
+            raise SourceError(f"a frame directory takes no options; got {sorted(opts)}")
+        return FrameDirSource(spec)
+    why = "no such file or directory" if not Path(spec).exists() else "not a directory or a recording"
+    raise SourceError(f"cannot open source {spec!r} ({why}); accepted: {'; '.join(ACCEPTED_FORMS)}")
+
+
 # ----------------------------------------------------------------------------- commands
 
 def record_cmd(cfg, out_dir, args):
     """``mreg record``: the camera of ``cfg.camera`` into OUT/recording.db3 for cfg.seconds or cfg.n_frames."""
-    from mreg.cli import UserError
+    from mreg.config import UserError
 
     cam = cfg.camera
     source_kwargs = dict(serial=cam.serial or None, width=cam.width, height=cam.height, fps=cam.fps,
@@ -626,7 +651,7 @@ def add_export_args(sp):
 
 def export_cmd(cfg, out_dir, args):
     """``mreg export-recording``: the frame records of --frames into a librealsense .db3 (default OUT/recording.db3)."""
-    from mreg.cli import UserError
+    from mreg.config import UserError
 
     path = Path(args.recording) if args.recording else Path(out_dir) / "recording.db3"
     try:

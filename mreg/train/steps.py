@@ -201,7 +201,7 @@ def _input_fields(cfg, kind):
 
 
 def make_task(cfg, n_train=None):
-    """Task from a training config (see experiments/configs/train_*.py; every key read is required);
+    """Task from a training config (see mreg/configs/train_*.py; every key read is required);
     ``n_train`` training samples set the steps per epoch (for the schedule and the ReLU
     pre-training length)."""
     kind = cfg.task

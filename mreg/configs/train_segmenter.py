@@ -8,7 +8,7 @@ soft Dice, 30 epochs, early stopping on validation weighted IoU (patience 6). Th
 ``--config.model.base_width=64 --config.model.depth=4`` (a GPU job). Loss: ``'bce_dice'``
 (``bce_weight`` x BCE + ``dice_weight`` x (1 - soft Dice)) or the paper's eq. 2 MSE with a ReLU
 head for the first ``relu_pretrain_epochs`` (``loss.kind='paper_mse'``). The shipped model's
-resolved config is models/segmenter/config.json; its figures are in docs/results.md.
+resolved config is mreg/shipped_models/segmenter/config.json; its figures are in docs/results.md.
 """
 
 import ml_collections
@@ -27,7 +27,7 @@ def get_config():
                    ckpt_every_steps=200, log_every_steps=20, monitor="weighted_iou", monitor_mode="max",
                    data_parallel=False, resume=True, progress=True,
                    ema_decay=0.0,  # > 0: validate and keep the best of a moving average of the weights
-                   init_from="")  # a trained checkpoint folder (e.g. models/segmenter): fine-tune from its weights
+                   init_from="")  # a trained checkpoint (folder or name, e.g. segmenter): fine-tune from its weights
     # downscale: full-resolution pixels per network pixel (1: the point map at its own resolution)
     # split_fractions: train / val / test shares of the captures; split_mode: "random" (the paper's),
     # "session" (leakage-free: a knee set-up's captures in one split) or "camera_pose"
@@ -38,7 +38,8 @@ def get_config():
     c.augment = dict(crop_size=128, hflip_prob=0.5, vflip_prob=0.5, rot_ks=(0, 1, 3),
                      scale_min=0.9, scale_max=1.1,
                      photometric=True, brightness=0.15, contrast=0.2, saturation=0.3)  # colour crop only
-    c.eval = dict(checkpoint="models/segmenter", which="best", source="simulate", data_dir="", sim_sessions=4,
+    # eval.checkpoint: a checkpoint folder, or a name under $MREG_MODELS_DIR, else mreg/shipped_models
+    c.eval = dict(checkpoint="segmenter", which="best", source="simulate", data_dir="", sim_sessions=4,
                   sim_poses=10, n_images=64, seed=12345,
                   tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' probabilities (2 / 4 passes)
     return c

@@ -10,7 +10,7 @@ divergence from a Gaussian at it (``distance_js``, DSNT's); the paper's squared 
 ``--config.loss.kind=sq_distance``. Augmentation, in this order: flips, photometric jitter and a
 random similarity warp of the input (the target moves with it). Validation, the best checkpoint
 and ``mreg evaluate`` use a moving average of the weights (``train.ema_decay``). The shipped
-model's resolved config is models/localiser/config.json; its figures are in docs/results.md.
+model's resolved config is mreg/shipped_models/localiser/config.json; its figures are in docs/results.md.
 """
 
 import ml_collections
@@ -31,7 +31,7 @@ def get_config():
     c.train = dict(batch_size=16, eval_batch_size=32, epochs=100, patience=15, data_seed=0,
                    ckpt_every_steps=200, log_every_steps=20, monitor="loc_error_px", monitor_mode="min",
                    data_parallel=False, resume=True, progress=True, ema_decay=0.998,
-                   init_from="")  # a trained checkpoint folder (e.g. models/localiser): fine-tune from its weights
+                   init_from="")  # a trained checkpoint (folder or name, e.g. localiser): fine-tune from its weights
     # split_fractions: train / val / test shares of the captures; split_mode: "random" (the paper's),
     # "session" (leakage-free: a knee set-up's captures in one split) or "camera_pose"
     c.data = dict(source="dataset", dir="runs/dataset", split_mode="random", split_fractions=(0.6, 0.2, 0.2),
@@ -41,7 +41,8 @@ def get_config():
     # target moves with it) and photometric jitter
     c.augment = dict(hflip_prob=0.5, vflip_prob=0.5, brightness=0.15, contrast=0.2, saturation=0.3,
                      shift_px=12.0, scale_min=0.9, scale_max=1.1, rot_deg=10.0)
-    c.eval = dict(checkpoint="models/localiser", which="best", source="simulate", data_dir="", sim_sessions=4,
+    # eval.checkpoint: a checkpoint folder, or a name under $MREG_MODELS_DIR, else mreg/shipped_models
+    c.eval = dict(checkpoint="localiser", which="best", source="simulate", data_dir="", sim_sessions=4,
                   sim_poses=10, n_images=64, seed=12345,
                   tta="none")  # mreg evaluate: "h" / "hv" average the mirror images' predictions (2 / 4 passes)
     return c
