@@ -84,3 +84,17 @@ def test_importing_sources_stays_light():
             "print(sorted(m for m in ('jax', 'pyrealsense2', 'mreg.sim', 'mreg.tracking') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.slow
+def test_sim_source_names_the_sessions_d415_unit():
+    from mreg.config import load_config
+    from mreg.configs import CONFIGS_DIR
+    from mreg.sim.stream import SimSource
+
+    cfg = load_config(CONFIGS_DIR / "simulate.py", ["static.n_poses=1", "static.frames_per_pose=1"])
+    ids = [SimSource(cfg, session=s, n_frames=1).device_id for s in (0, 1)]
+    units = [SimSource(cfg, session=s, n_frames=1).bench.device.unit_id for s in (0, 1)]
+    assert ids == [f"sim:{u}" for u in units] and ids[0] != ids[1]  # a population: one unit per session
+    cfg.camera.device.population = False
+    assert SimSource(cfg, n_frames=1).device_id == f"sim:{cfg.camera.device_seed}"

@@ -53,7 +53,9 @@ class SimSource:
         specs = list(enumerate(protocol_frames(bench, cfg)))[int(start):]
         self.specs = specs[:int(n_frames)] if n_frames else specs
         self.bench = bench  # its knee holds the femur mesh and frame the frames show
-        self.device_id = f"sim:{int(cfg.camera.device_seed)}"
+        # the session's D415 unit (a population draws one per session), else the single unit of device_seed
+        unit = bench.device.unit_id if bench.device is not None else int(cfg.camera.device_seed)
+        self.device_id = f"sim:{int(unit)}"
         self.info = {"kind": "sim", "device_id": self.device_id, "protocol": cfg.protocol,
                      "width": int(cfg.camera.width), "height": int(cfg.camera.height),
                      "n_frames": len(self.specs), "depth_unit_mm": float(bench.cam.depth_unit_mm),
