@@ -9,5 +9,6 @@ import ml_collections
 def get_config():
     c = ml_collections.ConfigDict()
     c.frames = 10  # hand-held frames timed (evenly spread, 30 frames from either end) and measured for smear
-    c.track_s = 0.0  # > 0: also track a hand-held sequence this long (s) rendered before / now; 0: skip
+    c.track_s = 0.0  # > 0: also track a hand-held sequence this long (s) rendered without the motion
+    #                  effects, lift and world-fixed parts (``before``) and with them (``now``); 0: skip
     return c

@@ -3,7 +3,7 @@
 Frames: ``frames`` static-protocol views per session of ``sim`` (mreg/configs/simulate.py,
 one frame per pose, 200 probe points), sessions 0 .. ``sessions`` - 1, captured twice: with
 ``population_device`` as ``sim.camera.device`` (the drawn units) and with
-``sim.camera.device.population`` False (today's single unit).
+``sim.camera.device.population`` False (the single unit of ``camera.device_seed``).
 """
 
 import ml_collections

@@ -13,5 +13,5 @@ def get_config():
     c.poses = 3  # camera views per session
     c.frames = 0  # full frames (capture_frame) of session 0 timed; 0: none
     c.previews = 4  # shaded preview PNG of the first view of this many first sessions
-    c.tidy = False  # True: the scene and views of before (scene.clutter False, 2 retractors, centred view at 300-700 mm)
+    c.tidy = False  # True: the tidy scene and views (scene.clutter False, 2 retractors, centred view at 300-700 mm)
     return c
