@@ -24,8 +24,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mreg.geometry.camera import intrinsics_matrix  # noqa: E402
+from mreg.geometry.se3_np import look_at  # noqa: E402
 from mreg.sim.anatomy import assemble_knee  # noqa: E402
-from mreg.sim.render import SceneRaycaster, look_at, render_view, render_views  # noqa: E402
+from mreg.sim.render import SceneRaycaster, render_view, render_views  # noqa: E402
 from mreg.sim.scene import build_scene, leg_axes, scene_triangle_count  # noqa: E402
 from mreg.sim.shading import shade_rgb  # noqa: E402
 

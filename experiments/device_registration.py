@@ -18,11 +18,11 @@ import numpy as np
 
 
 def _offset(rng, mm, deg):
-    from mreg.sim.camera import rotvec_to_matrix
+    from mreg.geometry.se3_np import so3_exp
 
     T = np.eye(4)
     axis = rng.standard_normal(3)
-    T[:3, :3] = rotvec_to_matrix(np.radians(deg) * axis / np.linalg.norm(axis))
+    T[:3, :3] = so3_exp(np.radians(deg) * axis / np.linalg.norm(axis))
     d = rng.standard_normal(3)
     T[:3, 3] = mm * d / np.linalg.norm(d)
     return T

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from mreg.geometry import se3_np
 from mreg.sim import anatomy as A
-from mreg.sim.anatomy import (AnatomyError, MeshError, assemble_knee, femur_anatomical_frame, fit_sphere, load_bone,
+from mreg.sim.anatomy import (AnatomyError, MeshError, assemble_knee, femur_anatomical_frame, load_bone,
                               load_mesh, mesh_volume_mm3, mirror_mesh, parametric_femur)
 
 HAVE_BONES = A._bones_present(None)
@@ -51,16 +52,7 @@ def frame(femur):
     return femur_anatomical_frame(femur, "right")
 
 
-# --- sphere fit, loading, units ------------------------------------------------------------
-
-def test_fit_sphere_recovers_analytic_sphere():
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=(200, 3))
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    d = d[d[:, 2] > 0.2]  # a cap only, as on the femoral head
-    c, r = fit_sphere(np.array([10.0, -5.0, 80.0]) + 23.0 * d)
-    assert np.allclose(c, [10.0, -5.0, 80.0]) and r == pytest.approx(23.0)
-
+# --- loading, units ------------------------------------------------------------
 
 def test_missing_mesh_and_unknown_bone(tmp_path):
     with pytest.raises(MeshError, match="not found"):
@@ -113,7 +105,7 @@ def test_femur_frame_sizes_and_landmarks(femur, frame):
     assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
     assert np.allclose(T[:3, 3], frame.distal_centre)
     assert np.allclose(R[:, 2], frame.mechanical_axis)
-    assert np.allclose(frame.mechanical_axis, A._unit(frame.head_centre - frame.distal_centre))
+    assert np.allclose(frame.mechanical_axis, se3_np.unit(frame.head_centre - frame.distal_centre))
     assert R[1, 0] < -0.95  # x: subject's right = lateral = -y of a right femur file
     assert R[0, 1] > 0.95 and R[2, 2] > 0.95  # y anterior (+x file), z superior (+z file)
     lm = {k: (v - frame.distal_centre) @ R for k, v in frame.landmarks.items()}  # in anat coords
@@ -173,7 +165,7 @@ def test_frame_moves_with_the_mesh(femur, frame, seed):
     T = _rigid(seed)
     moved = femur_anatomical_frame(femur.transformed(T), "right")
     for k in A.FEMUR_LANDMARKS:
-        assert np.linalg.norm(A._apply(T, frame.landmarks[k]) - moved.landmarks[k]) < 0.01, k
+        assert np.linalg.norm(se3_np.transform_points(T, frame.landmarks[k]) - moved.landmarks[k]) < 0.01, k
     assert _angle_deg(T[:3, :3] @ frame.T_femur_anat[:3, :3], moved.T_femur_anat[:3, :3]) < 0.01
     assert moved.length_mm == pytest.approx(frame.length_mm) and moved.head_radius_mm == pytest.approx(frame.head_radius_mm)
     # the mirrored femur in another frame is still refused as a right one, accepted as a left one
@@ -231,7 +223,7 @@ def test_knee_at_extension_gap_and_alignment():
     up, ant, lat = ff.mechanical_axis, ff.anterior_axis, ff.T_femur_anat[:3, 0]
     d = ff.distal_centre
     assert (lm["tibia_plateau_centre"] - d) @ up < -gap
-    tib_axis = A._unit(lm["tibia_plateau_centre"] - lm["ankle_centre"])
+    tib_axis = se3_np.unit(lm["tibia_plateau_centre"] - lm["ankle_centre"])
     assert tib_axis @ up > np.cos(np.deg2rad(0.5))  # tibial long axis along the mechanical axis
     assert (lm["tibial_tuberosity"] - lm["tibia_plateau_centre"]) @ ant > 10.0  # tuberosity anterior
     assert 300.0 < (d - lm["ankle_centre"]) @ up < 420.0
@@ -250,7 +242,7 @@ def test_flexion_rotates_shank_posteriorly_about_flexion_axis(flexion):
     ff = k.femur_frame
     axis, d = ff.flexion_axis, ff.distal_centre
     R_rel = k.T_femur_bone["tibia"][:3, :3] @ k0.T_femur_bone["tibia"][:3, :3].T
-    assert np.allclose(R_rel, A._axis_angle(axis, np.deg2rad(flexion)), atol=1e-9)
+    assert np.allclose(R_rel, se3_np.axis_angle(axis, np.deg2rad(flexion)), atol=1e-9)
     T_tibia_fibula = lambda kn: np.linalg.inv(kn.T_femur_bone["tibia"]) @ kn.T_femur_bone["fibula"]
     assert np.allclose(T_tibia_fibula(k), T_tibia_fibula(k0), atol=1e-9)  # the fibula moves with the tibia
 
@@ -279,7 +271,7 @@ def test_patella_modes():
     assert gap <= _vertex_gap(native, "femur", "patella") <= gap + 2.5
     assert _inside_count(native, "femur", "patella") == 0
     assert abs((c_nat - troch) @ lat) < 10.0  # over the groove
-    pflex = A._axis_angle(ff.flexion_axis, np.deg2rad(A.PATELLA_FLEXION_RATIO * flexion))
+    pflex = se3_np.axis_angle(ff.flexion_axis, np.deg2rad(A.PATELLA_FLEXION_RATIO * flexion))
     assert art(native) @ (pflex @ -ant) > np.cos(np.deg2rad(1.0))  # facing the trochlea
     assert (c_nat - ff.distal_centre) @ (pflex @ ant) > 35.0  # in front of the femur
 
@@ -434,7 +426,7 @@ def test_femur_r_in_a_random_file_frame_assembles_the_same_knee(tmp_path):
     assert src.bone_scale == pytest.approx(1.0, abs=1e-4)
     # a CT-like file frame (+y superior, +z anterior) with the override gives the same knee
     R = np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]])  # FemurR (+z sup, +x ant) -> +y sup, +z ant
-    ct = _write_stl(load_bone("femur"), tmp_path / "ct.stl", A._rt(R, [10.0, 20.0, 30.0]))
+    ct = _write_stl(load_bone("femur"), tmp_path / "ct.stl", se3_np.from_rt(R, [10.0, 20.0, 30.0]))
     k_ct = assemble_knee(30.0, femur=str(ct), femur_axes="+y,+z")
     assert _landmark_spread(k_ct, k0) < 0.05
     assert _landmark_spread(assemble_knee(30.0, femur=str(ct)), k0) < 0.05  # found without the override too
@@ -478,7 +470,7 @@ def test_a_left_femur_is_refused_for_a_right_knee_and_used_for_a_left_one(tmp_pa
     src = k.femur_source
     assert src.file_side == "left" and not src.mirrored and np.linalg.det(src.T_femur_file[:3, :3]) == pytest.approx(1.0)
     file_v = load_mesh(path, bone="femur").vertices
-    np.testing.assert_allclose(A._apply(src.T_femur_file, file_v), k.meshes["femur"].vertices, atol=1e-6)
+    np.testing.assert_allclose(se3_np.transform_points(src.T_femur_file, file_v), k.meshes["femur"].vertices, atol=1e-6)
     k_left = assemble_knee(30.0, side="left")  # the mirrored FemurR.stl knee
     assert _landmark_spread(k, k_left) < 0.05
     # mirrored on request (a population femur of the other side)

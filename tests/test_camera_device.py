@@ -291,7 +291,7 @@ def test_moved_view_matches_a_render_of_the_moved_camera():
 
     from mreg.sim.anatomy import parametric_femur
 
-    from mreg.sim.render import look_at
+    from mreg.geometry.se3_np import look_at
 
     femur = parametric_femur()
     rc = SceneRaycaster([SceneMesh(femur, LABELS["femur"], "bone")])

@@ -1,6 +1,7 @@
 import numpy as np
 
 from mreg.geometry import camera
+from mreg.geometry.normals import point_map_normals
 
 
 def test_deproject_project_round_trip_integer_pixel_centres():
@@ -28,6 +29,6 @@ def test_point_map_normals_of_a_tilted_plane():
     xyz = d * z[..., None]
     valid = np.ones((60, 80), bool)
     valid[10, 10] = False
-    n, ok = camera.point_map_normals(xyz, valid)
+    n, ok = point_map_normals(xyz, valid)
     assert not ok[10, 10] and not ok[10, 11] and not ok[0, 5]
     np.testing.assert_allclose(n[ok], np.broadcast_to(n_true, n[ok].shape), atol=1e-9)

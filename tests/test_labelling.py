@@ -308,13 +308,14 @@ def _incision_frame():
 
 
 def test_auto_label_without_colour_refinement_is_the_depth_test():
-    from mreg.data.labelling import auto_label, refine_alignment, refine_with_colour, surface_normals
+    from mreg.data.labelling import auto_label, refine_alignment, refine_with_colour
+    from mreg.geometry.normals import point_cloud_normals_towards
 
     frame, P = _incision_frame()
     off = auto_label(frame, P, np.eye(4), colour_refine=False)
     T, _, _ = refine_alignment(P, frame["xyz"], frame["valid"])
     P_aligned = P @ T[:3, :3].T + T[:3, 3]
-    depth_only = label_from_surface(frame["xyz"], frame["valid"], P_aligned, 3.0, surface_normals=surface_normals(P_aligned),
+    depth_only = label_from_surface(frame["xyz"], frame["valid"], P_aligned, 3.0, surface_normals=point_cloud_normals_towards(P_aligned),
                                     outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.7, smooth_px=7, noise_mm_at_500=0.45,
                                     detrend=True, fill_outside_mm=2.5, min_component_px=50)
     np.testing.assert_array_equal(off.mask, depth_only)
@@ -323,7 +324,7 @@ def test_auto_label_without_colour_refinement_is_the_depth_test():
     np.testing.assert_array_equal(on.mask, refine_with_colour(frame["rgb"], frame["valid"], depth_only, band_px=2))
     assert on.n_labelled == int(on.mask.sum())
     # with the depth vote: the cut gets the depth test's own per-pixel vote, which the result carries
-    _, vote = label_from_surface(frame["xyz"], frame["valid"], P_aligned, 3.0, surface_normals=surface_normals(P_aligned),
+    _, vote = label_from_surface(frame["xyz"], frame["valid"], P_aligned, 3.0, surface_normals=point_cloud_normals_towards(P_aligned),
                                  outside_mm=0.5, inside_mm=3.0, min_normal_cos=0.7, smooth_px=7, noise_mm_at_500=0.45,
                                  detrend=True, fill_outside_mm=2.5, min_component_px=50, return_vote=True)
     voted = auto_label(frame, P, np.eye(4), colour_refine=True, colour_band_px=2, colour_depth_weight=4.0)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from mreg.geometry import se3_np
 from mreg.geometry.camera import intrinsics_matrix, project
 from mreg.sim import motion as mo
 from mreg.sim.anatomy import load_bone
@@ -25,29 +26,21 @@ def leg(femur_points):
     return {"T0": T0, "hip": hip, "head": head, "distal": distal}
 
 
-def _inv(T):
-    Ti = np.zeros_like(T)
-    Ti[..., :3, :3] = np.swapaxes(T[..., :3, :3], -1, -2)
-    Ti[..., :3, 3] = -(Ti[..., :3, :3] @ T[..., :3, 3:])[..., 0]
-    Ti[..., 3, 3] = 1
-    return Ti
-
-
 def test_look_at_points_the_optical_axis_at_the_target():
-    T = mo.look_at([100.0, 50.0, 500.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
+    T = se3_np.look_at([100.0, 50.0, 500.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
     assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
-    p_cam = _inv(T)[:3, :3] @ np.zeros(3) + _inv(T)[:3, 3]
+    p_cam = se3_np.inverse(T)[:3, :3] @ np.zeros(3) + se3_np.inverse(T)[:3, 3]
     np.testing.assert_allclose(p_cam[:2], 0.0, atol=1e-9)
     assert p_cam[2] == pytest.approx(np.linalg.norm([100.0, 50.0, 500.0]))
     # Image up (-y_cam) leans towards the requested world direction; x right = z x up.
     assert -T[:3, 1] @ np.array([1.0, 0.0, 0.0]) > 0.9
-    R90 = mo.look_at([0.0, 0.0, 500.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], roll_rad=np.pi / 2)
-    R0 = mo.look_at([0.0, 0.0, 500.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
+    R90 = se3_np.look_at([0.0, 0.0, 500.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], roll_rad=np.pi / 2)
+    R0 = se3_np.look_at([0.0, 0.0, 500.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
     np.testing.assert_allclose(R90[:3, 2], R0[:3, 2], atol=1e-12)
     assert abs(R90[:3, 0] @ R0[:3, 0]) < 1e-12
-    with pytest.raises(mo.MotionError, match="parallel"):
-        mo.look_at([0.0, 0.0, 500.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    with pytest.raises(se3_np.GeometryError, match="parallel"):
+        se3_np.look_at([0.0, 0.0, 500.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
 
 
 def test_static_protocol_geometry():
@@ -63,7 +56,7 @@ def test_static_protocol_geometry():
     for f in frames:
         T = f["T_world_cam"]
         np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
-        p = _inv(T)[:3, :3] @ target + _inv(T)[:3, 3]
+        p = se3_np.inverse(T)[:3, :3] @ target + se3_np.inverse(T)[:3, 3]
         np.testing.assert_allclose(project(p, K), [319.5, 179.5], atol=1e-6)  # target at the image centre
         dists.append(p[2])
         angles.append(np.degrees(np.arccos(np.clip(-T[:3, 2] @ nominal, -1, 1))))
@@ -91,7 +84,7 @@ def test_static_protocol_aim_jitter_keeps_target_near_centre():
     off = []
     for f in frames:
         T = f["T_world_cam"]
-        p = _inv(T)[:3, 3]
+        p = se3_np.inverse(T)[:3, 3]
         uv = project(p, K)
         off.append(np.hypot(uv[0] - 319.5, uv[1] - 179.5))
         assert 300.0 - 15.0 <= np.linalg.norm(T[:3, 3]) <= 700.0 + 15.0
@@ -206,11 +199,11 @@ def test_trajectory_poses_at_interpolation(leg):
     assert np.abs(hip_q - leg["hip"]).max() < 1e-6
     # Midpoint of two rotations about a common axis is the half rotation (analytic).
     T1 = np.eye(4)
-    T1[:3, :3] = mo.rotvec_to_matrix(np.array([0.0, 0.0, 0.6]))
+    T1[:3, :3] = se3_np.so3_exp(np.array([0.0, 0.0, 0.6]))
     T1[:3, 3] = [10.0, 0.0, 0.0]
     toy = {"timestamps_s": np.array([0.0, 1.0]), "T_world_femur": np.stack([np.eye(4), T1]), "x": np.array([0.0, 2.0])}
     mid = mo.trajectory_poses_at(toy, 0.5)
-    np.testing.assert_allclose(mid[:3, :3], mo.rotvec_to_matrix(np.array([0.0, 0.0, 0.3])), atol=1e-12)
+    np.testing.assert_allclose(mid[:3, :3], se3_np.so3_exp(np.array([0.0, 0.0, 0.3])), atol=1e-12)
     np.testing.assert_allclose(mid @ mid, T1, atol=1e-9)  # half the screw motion, twice, is the whole
     assert mo.trajectory_poses_at(toy, 0.25, key="x") == pytest.approx(0.5)
     with pytest.raises(mo.MotionError, match="outside"):
@@ -231,7 +224,7 @@ def test_hand_held_rejects_bad_input(leg):
 def test_still_camera_leg_poses_evaluate_the_motion_at_any_time(leg):
     tr = mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=3.0, seed=6,
                              flexion_range_deg=(20.0, 40.0))
-    T_wc = mo.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 900.0], [1.0, 0.0, 0.0])
+    T_wc = se3_np.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 900.0], [1.0, 0.0, 0.0])
     pose_at = mo.StillCameraLegPoses(tr["leg_motion"], T_wc)
     for i in (0, 17, 89):
         T_c, T_f, flex = pose_at(tr["timestamps_s"][i])

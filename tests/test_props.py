@@ -92,7 +92,8 @@ def _render_cover(parts, wound, dist_mm=450.0):
     import cv2
 
     from mreg.geometry.camera import intrinsics_matrix, project
-    from mreg.sim.render import SceneRaycaster, look_at, render_view
+    from mreg.geometry.se3_np import look_at
+    from mreg.sim.render import SceneRaycaster, render_view
 
     K = intrinsics_matrix(300.0, 300.0, 160.0, 120.0)
     up = wound.rim[0] - wound.centre
@@ -148,7 +149,8 @@ def test_sessions_differ_and_a_session_repeats(knee):
 
 def test_the_room_leaves_no_void_around_the_table(knee):
     from mreg.geometry.camera import intrinsics_matrix
-    from mreg.sim.render import SceneRaycaster, look_at, render_view
+    from mreg.geometry.se3_np import look_at
+    from mreg.sim.render import SceneRaycaster, render_view
     from mreg.sim.scene import leg_axes
 
     ax = leg_axes(knee)
@@ -197,7 +199,8 @@ def test_bad_clutter_settings_raise(knee):
 
 def test_the_everted_patellas_cartilage_and_the_plateau_show_in_the_wound():
     from mreg.geometry.camera import intrinsics_matrix
-    from mreg.sim.render import SceneRaycaster, look_at, render_view
+    from mreg.geometry.se3_np import look_at
+    from mreg.sim.render import SceneRaycaster, render_view
     from mreg.sim.scene import MATERIAL_IDS, leg_axes
 
     knee = assemble_knee(flexion_deg=60.0, side="right")

@@ -7,7 +7,8 @@ import pytest
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.io.frames import LABELS
 from mreg.sim.anatomy import Mesh, load_bone
-from mreg.sim.render import (FIELDS, RenderError, SceneRaycaster, blocked_segments, look_at, render_view, render_views,
+from mreg.geometry.se3_np import look_at
+from mreg.sim.render import (FIELDS, RenderError, SceneRaycaster, blocked_segments, render_view, render_views,
                               visible_from)
 from mreg.sim.scene import SceneMesh
 from mreg.sim.shading import SurgicalLight, shade_rgb

@@ -9,7 +9,8 @@ import pytest
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.io.frames import LABELS
 from mreg.sim.anatomy import assemble_knee
-from mreg.sim.render import SceneRaycaster, look_at, render_view
+from mreg.geometry.se3_np import look_at
+from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.scene import (MATERIALS, SceneError, build_envelope, build_scene, exposed_femur_points, leg_axes,
                             scene_triangle_count)
 

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mreg.geometry import se3
+from mreg.geometry import se3, se3_np
 
 
 def _random_twists(n, rng, max_angle=3.0):
@@ -54,14 +54,14 @@ def test_inverse_compose_transform_points():
 
 def test_interpolate_endpoints_and_midpoint():
     rng = np.random.default_rng(3)
-    T0, T1 = se3.exp(_random_twists(2, rng, max_angle=1.0))
-    np.testing.assert_allclose(se3.interpolate(T0, T1, 0.0), T0, atol=1e-5)
-    np.testing.assert_allclose(se3.interpolate(T0, T1, 1.0), T1, atol=1e-3)
-    mid = se3.interpolate(T0, T1, 0.5)
+    T0, T1 = se3_np.exp(_random_twists(2, rng, max_angle=1.0))
+    np.testing.assert_allclose(se3_np.interpolate(T0, T1, 0.0), T0, atol=1e-12)
+    np.testing.assert_allclose(se3_np.interpolate(T0, T1, 1.0), T1, atol=1e-10)
+    mid = se3_np.interpolate(T0, T1, 0.5)
     # the midpoint is half way along the geodesic: the two halves are equal twists
-    a = se3.log(se3.inverse(T0) @ mid)
-    b = se3.log(se3.inverse(mid) @ T1)
-    np.testing.assert_allclose(a, b, atol=1e-3)
+    a = se3_np.log(se3_np.inverse(T0) @ mid)
+    b = se3_np.log(se3_np.inverse(mid) @ T1)
+    np.testing.assert_allclose(a, b, atol=1e-10)
 
 
 def test_adjoint_identity():

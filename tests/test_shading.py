@@ -9,7 +9,8 @@ from mreg.config import load_config
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.sim import capture, shading
 from mreg.sim.anatomy import Mesh
-from mreg.sim.render import SceneRaycaster, look_at, render_view
+from mreg.geometry.se3_np import look_at
+from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames
 from mreg.sim.scene import MATERIALS, SceneMesh
 from mreg.sim.shading import (ShadingError, SessionColour, SurgicalLight, colour_edge_ratio, draw_session_colour,

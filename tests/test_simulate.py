@@ -7,9 +7,10 @@ import open3d as o3d
 import pytest
 
 from mreg import cli
+from mreg.geometry import se3_np
 from mreg.config import load_config
 from mreg.io.frames import LABELS, load_frame
-from mreg.sim import capture, motion, scene, tracker
+from mreg.sim import capture, scene, tracker
 from mreg.sim.anatomy import to_open3d
 from mreg.sim.run import protocol_frames
 
@@ -89,7 +90,7 @@ def test_tracker_chain_is_exact_without_noise(bench):
     cfg, _ = bench
     cfg = load_config(CFG, ["tracker.fiducial_noise_mm=0.0", "tracker.probe_points=200", "camera.noise=False"])
     b = capture.make_bench(cfg, 0)
-    T_world_cam = motion.look_at(np.array([0.0, 0.0, 500.0]), np.zeros(3), np.array([1.0, 0, 0]))
+    T_world_cam = se3_np.look_at(np.array([0.0, 0.0, 500.0]), np.zeros(3), np.array([1.0, 0, 0]))
     T_tc, T_tf = capture._measure_markers(b, T_world_cam, np.eye(4), np.random.default_rng(0))
     T = tracker.T_cam_femur_from_tracker(T_tc, T_tf, b.T_camMarker_cam, b.T_femurMarker_femur)
     np.testing.assert_allclose(T, np.linalg.inv(T_world_cam), atol=1e-9)

@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from mreg.geometry import se3_np
+from mreg.geometry.normals import point_cloud_normals
 from mreg.sim import tracker as tk
 from mreg.sim.anatomy import load_bone
 
@@ -23,8 +25,8 @@ def random_pose(rng, trans_scale=200.0):
 
 def pose_error(T_est, T_true):
     """(rotation deg, translation mm) of T_est @ inv(T_true)."""
-    E = T_est @ tk.rigid_inverse(T_true)
-    return float(tk.rotation_angle_deg(E[:3, :3])), float(np.linalg.norm(E[:3, 3]))
+    E = T_est @ se3_np.inverse(T_true)
+    return float(se3_np.rotation_angle_deg(E[:3, :3])), float(np.linalg.norm(E[:3, 3]))
 
 
 @pytest.fixture(scope="module")
@@ -44,22 +46,22 @@ def scene(femur):
     T_world_femur = np.eye(4)
     T_world_femur[:3, :3] = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
     T_world_femur[:3, 3] = -T_world_femur[:3, :3] @ distal  # distal femur centre at the world origin
-    T_world_tracker = tk.look_at_tracker([0.0, 0.0, 0.0], [1000.0, -600.0, 1100.0], image_up=[0.0, 0.0, 1.0])
+    T_world_tracker = se3_np.look_at([1000.0, -600.0, 1100.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
     from mreg.sim.motion import look_at
 
     T_world_cam = look_at([-60.0, 40.0, 450.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
     T_camMarker_cam = tk.default_T_camMarker_cam()
     T_femurMarker_femur = tk.femur_marker_mount(V, head, distal)
-    T_w_t_inv = tk.rigid_inverse(T_world_tracker)
+    T_w_t_inv = se3_np.inverse(T_world_tracker)
     return {
         "T_world_femur": T_world_femur,
         "T_world_tracker": T_world_tracker,
         "T_world_cam": T_world_cam,
         "T_camMarker_cam": T_camMarker_cam,
         "T_femurMarker_femur": T_femurMarker_femur,
-        "T_tracker_camMarker": T_w_t_inv @ T_world_cam @ tk.rigid_inverse(T_camMarker_cam),
-        "T_tracker_femurMarker": T_w_t_inv @ T_world_femur @ tk.rigid_inverse(T_femurMarker_femur),
-        "T_cam_femur": tk.rigid_inverse(T_world_cam) @ T_world_femur,
+        "T_tracker_camMarker": T_w_t_inv @ T_world_cam @ se3_np.inverse(T_camMarker_cam),
+        "T_tracker_femurMarker": T_w_t_inv @ T_world_femur @ se3_np.inverse(T_femurMarker_femur),
+        "T_cam_femur": se3_np.inverse(T_world_cam) @ T_world_femur,
         "distal": distal,
     }
 
@@ -128,7 +130,7 @@ def test_marker_pose_noise_is_0p1mm_rms_at_origin(scene, anisotropy):
     along = err @ los
     across = np.linalg.norm(err - along[:, None] * los, axis=1) / np.sqrt(2)
     assert np.std(along) / np.sqrt(np.mean(across**2)) == pytest.approx(anisotropy, rel=0.1)
-    rot = tk.rotation_angle_deg(np.einsum("ij,njk->nik", T[:3, :3].T, Tm[:, :3, :3]))
+    rot = se3_np.rotation_angle_deg(np.einsum("ij,njk->nik", T[:3, :3].T, Tm[:, :3, :3]))
     assert 0.01 < np.sqrt(np.mean(rot**2)) < 0.5  # a few 0.1 mm over ~50 mm lever: ~0.1 deg
 
 
@@ -157,9 +159,9 @@ def test_perturb_calibration_error_is_exactly_requested():
     T = tk.default_T_camMarker_cam()
     for rot, trans in [(0.0, 0.0), (1.5, 2.0), (5.0, 0.5), (0.3, 10.0)]:
         T_cal, E = tk.perturb_calibration(T, rot, trans, rng, return_error=True)
-        D = tk.rigid_inverse(T) @ T_cal
+        D = se3_np.inverse(T) @ T_cal
         np.testing.assert_allclose(D, E, atol=1e-12)
-        assert tk.rotation_angle_deg(D[:3, :3]) == pytest.approx(rot, abs=1e-9)
+        assert se3_np.rotation_angle_deg(D[:3, :3]) == pytest.approx(rot, abs=1e-9)
         assert np.linalg.norm(D[:3, 3]) == pytest.approx(trans, abs=1e-9)
         np.testing.assert_allclose(T_cal[:3, :3].T @ T_cal[:3, :3], np.eye(3), atol=1e-12)
     with pytest.raises(tk.TrackerError):
@@ -167,7 +169,7 @@ def test_perturb_calibration_error_is_exactly_requested():
 
 
 def test_camera_marker_mount_is_plausible():
-    T_cam_camMarker = tk.rigid_inverse(tk.default_T_camMarker_cam())
+    T_cam_camMarker = se3_np.inverse(tk.default_T_camMarker_cam())
     t = T_cam_camMarker[:3, 3]
     assert 50.0 < np.linalg.norm(t) < 150.0 and t[1] < 0  # above the camera body (y down)
     z = T_cam_camMarker[:3, 2]
@@ -178,7 +180,7 @@ def test_camera_marker_mount_is_plausible():
 def test_femur_marker_mount_distal_lateral_with_standoff(femur, scene):
     V, head, distal = femur
     T_fm_f = scene["T_femurMarker_femur"]
-    T_f_fm = tk.rigid_inverse(T_fm_f)
+    T_f_fm = se3_np.inverse(T_fm_f)
     origin = T_f_fm[:3, 3]
     gap = np.min(np.linalg.norm(V - origin, axis=1))
     assert 100.0 <= gap <= 150.0
@@ -196,7 +198,7 @@ def test_chain_zero_noise_is_exact(scene):
     np.testing.assert_allclose(T, s["T_cam_femur"], atol=1e-9)
     # Eq. (1) literally: P_c = T_cam_camMarker @ inv(T_tracker_camMarker) @ T_tracker_femurMarker @ P_f.
     P_f = np.random.default_rng(0).standard_normal((10, 3)) * 50
-    P_c_eq1 = (tk.rigid_inverse(s["T_camMarker_cam"]) @ np.linalg.inv(s["T_tracker_camMarker"])
+    P_c_eq1 = (se3_np.inverse(s["T_camMarker_cam"]) @ np.linalg.inv(s["T_tracker_camMarker"])
                @ s["T_tracker_femurMarker"] @ np.c_[P_f, np.ones(10)].T).T[:, :3]
     Tc = tk.T_cam_femurMarker_from_tracker(s["T_tracker_camMarker"], s["T_tracker_femurMarker"], s["T_camMarker_cam"])
     np.testing.assert_allclose(P_f @ Tc[:3, :3].T + Tc[:3, 3], P_c_eq1, atol=1e-9)
@@ -220,7 +222,7 @@ def test_chain_with_tracker_noise(scene):
         Tf = tk.measure_markers(np.broadcast_to(s["T_tracker_femurMarker"], (n, 4, 4)), tk.default_femur_marker(), model, rng)
         T = tk.T_cam_femur_from_tracker(Tc, Tf, s["T_camMarker_cam"], s["T_femurMarker_femur"])
         p_est = T[:, :3, :3] @ d + T[:, :3, 3]
-        rot = tk.rotation_angle_deg(np.einsum("ij,njk->nik", s["T_cam_femur"][:3, :3].T, T[:, :3, :3]))
+        rot = se3_np.rotation_angle_deg(np.einsum("ij,njk->nik", s["T_cam_femur"][:3, :3].T, T[:, :3, :3]))
         return np.sqrt(np.mean(np.sum((p_est - p_true) ** 2, 1))), np.sqrt(np.mean(rot**2))
 
     rms, rot = distal_rms(tk.TrackerModel(), 3)  # 0.1 mm RMS at the 4-fiducial marker origins
@@ -246,7 +248,7 @@ def test_chain_propagates_calibration_error_exactly(scene):
     V = load_bone("femur").vertices[::50]
     p_true = V @ s["T_cam_femur"][:3, :3].T + s["T_cam_femur"][:3, 3]
     p_est = V @ T[:3, :3].T + T[:3, 3]
-    Ei = tk.rigid_inverse(E)
+    Ei = se3_np.inverse(E)
     np.testing.assert_allclose(p_est, p_true @ Ei[:3, :3].T + Ei[:3, 3], atol=1e-9)
     e = np.linalg.norm(p_est - p_true, axis=1)
     chord = 2 * np.sin(np.radians(rot_deg) / 2) * np.linalg.norm(p_true, axis=1)
@@ -287,7 +289,7 @@ def test_digitise_points_on_surface_with_tip_noise(exposed, scene):
     res = P_f - det["true_points_femurMarker"]
     assert np.sqrt(np.mean(np.sum(res**2, 1))) == pytest.approx(0.25, rel=0.1)
     # In the femur-marker frame: mapping back to the femur frame puts them on the mesh, within tip noise.
-    back = P_f @ tk.rigid_inverse(T_fm_f)[:3, :3].T + tk.rigid_inverse(T_fm_f)[:3, 3]
+    back = P_f @ se3_np.inverse(T_fm_f)[:3, :3].T + se3_np.inverse(T_fm_f)[:3, 3]
     dist = _mesh_distance(mesh, back)
     assert dist.max() < 4 * 0.25
     assert np.sqrt(np.mean(dist**2)) < 0.25
@@ -325,5 +327,5 @@ def test_digitise_with_tracker_noise_and_estimated_normals(exposed, scene):
 
 def test_estimated_normals_match_mesh_normals(exposed):
     _, P, N = exposed
-    n = tk.estimate_normals(P[::4])
+    n = point_cloud_normals(P[::4])
     assert np.median(np.sum(n * N[::4], 1)) > 0.95

@@ -4,6 +4,7 @@ of the central image, distances in range, the femur's image centre and crop shar
 import numpy as np
 import pytest
 
+from mreg.geometry import se3_np
 from mreg.geometry.camera import intrinsics_matrix, project
 from mreg.io.frames import LABELS
 from mreg.sim import motion
@@ -19,7 +20,7 @@ def _pixel_of(T_world_cam, p):
 
 
 def test_aim_target_at_pixel_puts_the_target_there():
-    T = motion.look_at(np.array([0.0, 0, 600]), np.zeros(3), np.array([0.0, 1, 0]), 0.3)
+    T = se3_np.look_at(np.array([0.0, 0, 600]), np.zeros(3), np.array([0.0, 1, 0]), 0.3)
     for rc in ((10.0, 20.0), (179.5, 319.5), (300.0, 600.0)):
         T2 = aim_target_at_pixel(T, np.zeros(3), K, rc)
         px, z = _pixel_of(T2, np.zeros(3))

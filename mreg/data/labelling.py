@@ -26,6 +26,7 @@ import dataclasses
 
 import numpy as np
 
+from mreg.geometry.normals import point_cloud_normals_towards
 from mreg.geometry.se3 import inverse
 
 
@@ -109,7 +110,7 @@ def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations
     tp, tn = np.asarray(target.points), np.asarray(target.normals)
     tree = cKDTree(tp)
     P = np.asarray(P_c, np.float64)
-    N = surface_normals(P)
+    N = point_cloud_normals_towards(P)
     if prior_rot_deg is None:
         prior = np.zeros(6)
     else:
@@ -314,7 +315,7 @@ def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=No
     also ``depth_vote`` of the offsets (detrended as the test's, not window-averaged)."""
     import cv2
 
-    from mreg.geometry.camera import point_map_normals
+    from mreg.geometry.normals import point_map_normals
 
     H, W = valid.shape
     mask = np.zeros(H * W, bool)
@@ -478,16 +479,6 @@ def refine_with_colour(rgb, valid, mask, *, band_px=3, prior_per_px=4.0, edge_we
     return out & valid
 
 
-def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
-    """Unit normals (N, 3) of a digitised surface (local PCA, Open3D), oriented to the camera."""
-    import open3d as o3d
-
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_mm, max_nn=30))
-    pc.orient_normals_towards_camera_location(np.asarray(camera_origin, np.float64))
-    return np.asarray(pc.normals)
-
-
 def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distance_mm=3.0, outside_mm=0.5,
                inside_mm=3.0, min_normal_cos=0.7, max_dist_mm=(5.0, 3.0, 1.5), min_fitness=0.1, smooth_px=7,
                noise_mm_at_500=0.45, noise_k=1.0, detrend=True, detrend_degree=1, fill_outside_mm=2.5,
@@ -521,7 +512,7 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
         if fitness < min_fitness:
             raise LabellingError(f"probe surface does not match the depth (ICP fitness {fitness:.2f} < {min_fitness})")
     P_aligned = P_c @ T[:3, :3].T + T[:3, 3]
-    mask, vote = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=surface_normals(P_aligned),
+    mask, vote = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=point_cloud_normals_towards(P_aligned),
                                     outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
                                     smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
                                     detrend_degree=detrend_degree,

@@ -8,7 +8,6 @@ x right, y down, z forward (mm).
 from __future__ import annotations
 
 import numpy as np
-import jax.numpy as jnp
 
 
 def intrinsics_matrix(fx, fy, cx, cy):
@@ -47,24 +46,3 @@ def ray_directions(height, width, K):
     u, v = pixel_grid(height, width)
     d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((height, width))], -1)
     return d
-
-
-def point_map_normals(xyz, valid):
-    """Normals (H, W, 3) of a point map from central differences, oriented to the camera.
-
-    ``xyz`` (H, W, 3) mm, ``valid`` (H, W) bool. Returns (normals, ok) where ``ok``
-    marks pixels whose four neighbours are valid. Works on NumPy or JAX arrays.
-    """
-    xp = jnp if isinstance(xyz, jnp.ndarray) and not isinstance(xyz, np.ndarray) else np
-    pad = lambda a: xp.pad(a, [(1, 1), (1, 1)] + [(0, 0)] * (a.ndim - 2))
-    P, V = pad(xyz), pad(valid)
-    dx = P[1:-1, 2:] - P[1:-1, :-2]
-    dy = P[2:, 1:-1] - P[:-2, 1:-1]
-    ok = valid & V[1:-1, 2:] & V[1:-1, :-2] & V[2:, 1:-1] & V[:-2, 1:-1]
-    n = xp.cross(dx, dy)
-    norm = xp.linalg.norm(n, axis=-1, keepdims=True)
-    n = n / xp.where(norm > 0, norm, 1.0)
-    # Orient towards the camera (n . p < 0).
-    flip = xp.sum(n * xyz, -1, keepdims=True) > 0
-    n = xp.where(flip, -n, n)
-    return xp.where(ok[..., None], n, 0.0), ok

@@ -1,9 +1,7 @@
 """SE(3) and SO(3) on 4x4 homogeneous matrices, in JAX (jit- and vmap-able).
 
-Tangent ordering, stated once for the whole code base: a twist is
-``xi = (v, w)`` with ``v`` the translational part (mm) and ``w`` the rotation
-vector (rad), as in jaxlie. Updates are right-multiplicative:
-``T <- T @ exp(delta)``, i.e. ``delta`` lives in the body frame of ``T``.
+Conventions (twist ``xi = (v mm, w rad)``, updates ``T <- T @ exp(delta)``) are those of
+the ``mreg.geometry`` package docstring; ``mreg.geometry.se3_np`` is the float64 NumPy twin.
 
 All functions broadcast over leading axes: ``exp`` takes (..., 6) and returns
 (..., 4, 4); ``log`` the reverse. They accept NumPy arrays too and return JAX
@@ -96,10 +94,6 @@ def so3_log(R):
     return v * scale
 
 
-def rotation_angle(R):
-    """Angle of a rotation (..., 3, 3) in rad, in [0, pi]."""
-    return jnp.linalg.norm(so3_log(R), axis=-1)
-
 
 def from_rt(R, t):
     """Rotation (..., 3, 3) and translation (..., 3) -> (..., 4, 4)."""
@@ -164,16 +158,6 @@ def transform_points(T_a_b, p_b):
     return p @ jnp.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
 
 
-def rotate_vectors(T_a_b, n_b):
-    """Rotate direction vectors (..., N, 3) (normals) from frame b into frame a."""
-    T = jnp.asarray(T_a_b)
-    return jnp.asarray(n_b) @ jnp.swapaxes(T[..., :3, :3], -1, -2)
-
-
-def interpolate(T0, T1, alpha):
-    """Geodesic interpolation T0 @ exp(alpha * log(T0^-1 @ T1)); alpha in [0, 1]."""
-    alpha = jnp.asarray(alpha)[..., None]
-    return compose(T0, exp(alpha * log(compose(inverse(T0), T1))))
 
 
 def adjoint(T):

@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mreg.geometry.normals import vertex_normals
 from mreg.registration import field as F
 
 
@@ -30,17 +31,6 @@ class BoneModel(NamedTuple):
     distal_normals: np.ndarray   # (M, 3) float64 unit outward vertex normals (area-weighted)
     distal_centre: np.ndarray    # (3,) the frame's distal centre (midpoint of the epicondyles)
     length_mm: float             # the distal region's length along the mechanical axis
-
-
-def vertex_normals(vertices, triangles):
-    """Unit area-weighted vertex normals (V, 3) from the triangle winding."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(triangles)
-    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 x area x normal
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], cr)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def distal_mask(vertices, frame, length_mm):

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mreg.geometry.normals import triangle_normals
 from mreg.registration import field as F
 
 
@@ -84,7 +85,7 @@ def _scene(key, vertices_bytes, triangles_bytes, nv, nf):
     f = np.frombuffer(triangles_bytes, np.int64).reshape(nf, 3)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
-    return scene, F.triangle_normals(v, f)
+    return scene, triangle_normals(v, f)
 
 
 def mesh_exact_correspond(vertices, triangles):

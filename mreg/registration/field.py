@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mreg.geometry.normals import triangle_normals
+
 FIELD_FORMAT_VERSION = 1
 BRICK = 4  # in-memory brick edge (voxels); a power of two
 _BRICK_BITS = BRICK.bit_length() - 1
@@ -82,14 +84,6 @@ def region_bounds(vertices, region="distal", length_mm=120.0, margin_mm=15.0, ax
     elif region != "full":
         raise FieldError(f"region must be 'distal' or 'full', got {region!r}")
     return v.min(0) - margin_mm, v.max(0) + margin_mm
-
-
-def triangle_normals(vertices, triangles):
-    """Unit normals (F, 3) of triangles from the winding (right-hand rule)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(triangles)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def mesh_closest_points(vertices, triangles, query, chunk=500_000):

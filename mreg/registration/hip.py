@@ -15,6 +15,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mreg.geometry.fitting import fit_sphere
+from mreg.geometry.se3_np import GeometryError
 from mreg.registration.icp import HipPrior
 
 
@@ -33,30 +35,15 @@ class HipCentreEstimate(NamedTuple):
     n_poses: int
 
 
-def fit_sphere(points):
-    """Least-squares sphere through points (M, 3): (centre (3,), radius, rms residual mm).
-
-    Algebraic fit |p|^2 = 2 c.p + d, then a few Gauss-Newton steps on the geometric distance.
-    """
-    p = np.asarray(points, np.float64)
-    if len(p) < 4:
-        raise HipError(f"a sphere fit needs at least 4 points, got {len(p)}")
-    A = np.concatenate([2 * p, np.ones((len(p), 1))], 1)
-    sol, *_ = np.linalg.lstsq(A, np.sum(p * p, 1), rcond=None)
-    c = sol[:3]
-    r = np.sqrt(max(sol[3] + c @ c, 0.0))
-    for _ in range(10):
-        d = p - c
-        dist = np.linalg.norm(d, axis=1)
-        u = d / np.maximum(dist, 1e-12)[:, None]
-        J = np.concatenate([-u, -np.ones((len(p), 1))], 1)
-        res = dist - r
-        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
-        c, r = c + step[:3], r + step[3]
-    rms = float(np.sqrt(np.mean((np.linalg.norm(p - c, axis=1) - r) ** 2)))
+def _fit_sphere(points):
+    """``fit_sphere`` with 10 geometric steps; HipError when the points do not lie near a sphere."""
+    try:
+        c, r, rms = fit_sphere(points, geometric_steps=10)
+    except GeometryError as e:
+        raise HipError(str(e)) from None
     if not np.all(np.isfinite(c)) or rms > 0.5 * r:
         raise HipError("sphere fit failed: the points do not lie near a sphere (coplanar or collinear motion?)")
-    return c, float(r), rms
+    return c, r, rms
 
 
 def femoral_head_centre(vertices, proximal_mm=60.0, axis=2, iterations=3):
@@ -77,11 +64,11 @@ def femoral_head_centre(vertices, proximal_mm=60.0, axis=2, iterations=3):
     direction = off[np.argmax(np.linalg.norm(off, axis=1))]
     direction /= np.linalg.norm(direction)
     pts = prox[off @ direction > 0.5 * np.max(off @ direction)]
-    c, r, _ = fit_sphere(pts)
+    c, r, _ = _fit_sphere(pts)
     for _ in range(iterations):
         dev = np.abs(np.linalg.norm(pts - c, axis=1) - r)
         pts = pts[dev < max(1.0, 2.0 * np.median(dev))]
-        c, r, _ = fit_sphere(pts)
+        c, r, _ = _fit_sphere(pts)
     return c, r
 
 
@@ -115,7 +102,7 @@ def estimate_hip_centre(T_cam_femur_seq, point_on_femur=None, method="pivot"):
         if point_on_femur is None:
             raise HipError("method 'sphere' needs point_on_femur (femur frame, mm)")
         x = R @ np.asarray(point_on_femur, np.float64) + t
-        c, r, rms = fit_sphere(x)
+        c, r, rms = _fit_sphere(x)
         A = np.concatenate([2 * x, np.ones((K, 1))], 1)
         cov = (rms ** 2) * np.linalg.inv(A.T @ A / 4.0)[:3, :3] if K >= 4 else np.eye(3) * np.inf
         c_f = np.mean([np.linalg.solve(R[k], c - t[k]) for k in range(K)], 0)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from mreg.geometry import camera, se3
+from mreg.geometry.se3_np import look_at
+from mreg.registration.field import distal_axis
 
 D415_640x360 = camera.intrinsics_matrix(460.0, 460.0, 319.5, 179.5)
 
@@ -19,27 +21,8 @@ def distal_centre(vertices, length_mm=60.0, axis=2):
     """Centroid (3,) of the vertices within length_mm of the distal end (lowest along axis: a file
     axis index or a proximal direction, e.g. the mechanical axis)."""
     v = np.asarray(vertices)
-    h = v @ _axis(axis)
+    h = v @ distal_axis(axis)
     return v[h <= h.min() + length_mm].mean(0)
-
-
-def _axis(axis):
-    a = np.eye(3)[int(axis)] if np.ndim(axis) == 0 else np.asarray(axis, np.float64)
-    return a / np.linalg.norm(a)
-
-
-def look_at(eye, target, up):
-    """T_world_cam (4, 4) of a camera at eye looking at target; image 'up' roughly along up."""
-    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    y = -up + np.dot(up, z) * z  # y points down in the image
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = eye
-    return T
 
 
 def anterior_inferior_camera(vertices, distance_mm=350.0, elevation_deg=35.0, azimuth_deg=0.0):
@@ -47,7 +30,7 @@ def anterior_inferior_camera(vertices, distance_mm=350.0, elevation_deg=35.0, az
     c = distal_centre(vertices)
     el, az = np.radians(elevation_deg), np.radians(azimuth_deg)
     d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)])
-    return look_at(c + distance_mm * d, c, up=np.array([0.0, 0.0, 1.0]))
+    return look_at(c + distance_mm * d, c, np.array([0.0, 0.0, 1.0]))
 
 
 def setup_camera(frame, rng, distance_mm=(300.0, 700.0), cone_deg=35.0, flexion_deg=(30.0, 90.0),
@@ -68,7 +51,7 @@ def setup_camera(frame, rng, distance_mm=(300.0, 700.0), cone_deg=35.0, flexion_
     d = motion.sample_cap(up, np.radians(cone_deg), rng)
     aim = frame.distal_centre + motion.sample_cap(rng.standard_normal(3), np.pi, rng) * aim_jitter_mm * rng.uniform() ** (1 / 3)
     roll = np.radians(rng.uniform(*roll_deg)) + (np.pi if rng.uniform() < flip_prob else 0.0)
-    return motion.look_at(aim + rng.uniform(*distance_mm) * d, aim, frame.mechanical_axis, roll)
+    return look_at(aim + rng.uniform(*distance_mm) * d, aim, frame.mechanical_axis, roll)
 
 
 def partial_view(mesh, T_femur_cam=None, n_points=3000, noise_mm=0.0, distal_mm=100.0, K=D415_640x360,
@@ -95,7 +78,7 @@ def partial_view(mesh, T_femur_cam=None, n_points=3000, noise_mm=0.0, distal_mm=
     t = scene.cast_rays(rays)["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t)
     p_fem = o_fem + t[:, None] * d_fem
-    a = _axis(axis)
+    a = distal_axis(axis)
     h = np.where(hit, np.where(hit[:, None], p_fem, 0.0) @ a, np.inf)
     keep = np.flatnonzero(h <= (np.asarray(mesh.vertices) @ a).min() + distal_mm)
     rng = np.random.default_rng(seed)

@@ -15,6 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mreg.geometry.fitting import fit_sphere
+from mreg.geometry.normals import triangle_areas, triangle_normals
+from mreg.geometry.se3_np import (from_rt, inverse, minimal_rotation, orthogonalise, rotation_about_line,
+                                  transform_points, translation, unit)
+
 # The repository's sibling ``shared/data/anatomy``; override with MREG_ANATOMY_DIR
 # or the ``anatomy.dir`` config key.
 DEFAULT_ANATOMY_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "anatomy"
@@ -120,7 +125,7 @@ def to_open3d(mesh):
 
 
 # ---------------------------------------------------------------------------
-# Small geometry helpers (NumPy, float64)
+# Sides, flexion and the knee's constants
 # ---------------------------------------------------------------------------
 
 SIDES = ("right", "left")
@@ -142,70 +147,9 @@ class AnatomyError(ValueError):
     """Bad arguments to the anatomy functions (side, flexion, patella mode, gap)."""
 
 
-def _unit(v):
-    v = np.asarray(v, dtype=np.float64)
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
-
-
-def _orthogonalise(v, axis):
-    """Unit component of v perpendicular to the unit vector axis."""
-    return _unit(v - np.dot(v, axis) * axis)
-
-
-def _rt(R, t):
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
-
-
-def _translation(t):
-    return _rt(np.eye(3), t)
-
-
-def _axis_angle(axis, angle):
-    """Rotation matrix for a right-handed rotation of angle (rad) about the unit axis."""
-    k = _unit(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
-
-
-def _rotation_about_line(point, axis, angle):
-    """4x4 rotation by angle (rad) about the line through point with direction axis."""
-    return _translation(point) @ _rt(_axis_angle(axis, angle), np.zeros(3)) @ _translation(-np.asarray(point))
-
-
-def _apply(T, p):
-    return np.asarray(p) @ T[:3, :3].T + T[:3, 3]
-
-
-def _inv(T):
-    R, t = T[:3, :3], T[:3, 3]
-    return _rt(R.T, -R.T @ t)
-
-
-def fit_sphere(points):
-    """Least-squares sphere through points (N, 3): returns (centre (3,), radius), algebraic fit."""
-    p = np.asarray(points, dtype=np.float64)
-    if len(p) < 4:
-        raise MeshError(f"sphere fit needs at least 4 points, got {len(p)}")
-    A = np.concatenate([2.0 * p, np.ones((len(p), 1))], 1)
-    b = np.sum(p * p, 1)
-    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
-    c = sol[:3]
-    r2 = sol[3] + c @ c
-    if not r2 > 0:
-        raise MeshError("sphere fit failed: the points do not lie on a sphere")
-    return c, float(np.sqrt(r2))
-
-
 def _face_normals_areas(mesh):
-    v = mesh.vertices
-    f = mesh.triangles
-    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    area = 0.5 * np.linalg.norm(cr, axis=1)
-    return _unit(cr), area, v[f].mean(1)
+    v, f = mesh.vertices, mesh.triangles
+    return triangle_normals(v, f), triangle_areas(v, f), v[f].mean(1)
 
 
 def mesh_volume_mm3(mesh):
@@ -298,7 +242,7 @@ def _fit_head(v, up, medial):
     for _ in range(12):
         if sel.sum() < 30:
             raise MeshError("femoral head not found: too few vertices near the proximal apex")
-        c, r = fit_sphere(v[sel])
+        c, r, _ = fit_sphere(v[sel])
         d = np.linalg.norm(v - c, axis=1)
         new = np.abs(d - r) < max(2.5, 0.12 * r)
         if np.array_equal(new, sel):
@@ -387,7 +331,7 @@ def _check_side(v, up, anterior, side):
     c, a = _shaft_axis(v)
     h = v @ up
     band = h < h.min() + 0.15 * np.ptp(h)
-    ap = (v[band] - c) @ _orthogonalise(anterior, a)
+    ap = (v[band] - c) @ orthogonalise(anterior, a)
     if ap.max() >= -ap.min():
         raise MeshError(f"femur does not look like a {side} femur: its condyles project anteriorly "
                         f"({ap.max():.0f} mm in front of the shaft axis, {-ap.min():.0f} mm behind) with side={side!r}")
@@ -409,7 +353,7 @@ def femur_axes_guess(vertices):
     tips = [r[(sg * h) > (sg * h).max() - 0.03 * L].mean(0) for sg in (1.0, -1.0)]
     k = int(np.argmax([np.linalg.norm(t) for t in tips]))
     up = a if k == 0 else -a
-    return up, _unit(tips[k])
+    return up, unit(tips[k])
 
 
 def _posterior_condylar_direction(v, up, posterior):
@@ -423,7 +367,7 @@ def _posterior_condylar_direction(v, up, posterior):
 
     h = v @ up
     band = v[h < h.min() + 0.15 * np.ptp(h)]
-    e1 = _orthogonalise(posterior, up)
+    e1 = orthogonalise(posterior, up)
     e2 = np.cross(up, e1)
     P = np.stack([band @ e1, band @ e2], 1)
     hull = ConvexHull(P)
@@ -437,13 +381,13 @@ def _posterior_condylar_direction(v, up, posterior):
             best, n_best = float(np.linalg.norm(d)), n
     if n_best is None:
         raise MeshError("posterior condyles not found: no hull edge behind the distal femur")
-    return _unit(n_best[0] * e1 + n_best[1] * e2)
+    return unit(n_best[0] * e1 + n_best[1] * e2)
 
 
 def _epicondyles(v, up, anterior, s):
     """Indices of the medial and lateral epicondyles: the extreme vertices along the medial direction
     (s * up x anterior) within the band 2-15 % of the length above the distal end along up."""
-    medial = s * _unit(np.cross(up, anterior))
+    medial = s * unit(np.cross(up, anterior))
     h = v @ up
     h_bot, L = h.min(), np.ptp(h)
     idx = np.flatnonzero((h > h_bot + 0.02 * L) & (h < h_bot + 0.15 * L))
@@ -471,9 +415,9 @@ def femur_anatomical_frame(mesh, side="right", axes=None):
     if axes is None:
         up, medial = femur_axes_guess(v)
     else:
-        up, anterior_hint = _unit(axes[0]), _unit(axes[1])
-        medial = s * _unit(np.cross(up, anterior_hint))
-    anterior = s * _unit(np.cross(medial, up))
+        up, anterior_hint = unit(axes[0]), unit(axes[1])
+        medial = s * unit(np.cross(up, anterior_hint))
+    anterior = s * unit(np.cross(medial, up))
     try:
         head_c, head_r, _ = _fit_head(v, up, medial)
     except MeshError as e:
@@ -481,12 +425,12 @@ def femur_anatomical_frame(mesh, side="right", axes=None):
     _check_side(v, up, anterior, side)
     seed = -_posterior_condylar_direction(v, up, -anterior)  # anterior
     for _ in range(2):  # pass 1: the shaft axis as long axis; pass 2: the mechanical axis found in pass 1
-        i_med, i_lat = _epicondyles(v, up, _orthogonalise(seed, up), s)
+        i_med, i_lat = _epicondyles(v, up, orthogonalise(seed, up), s)
         med_epi, lat_epi = v[i_med], v[i_lat]
         centre = 0.5 * (med_epi + lat_epi)
-        up = _unit(head_c - centre)
+        up = unit(head_c - centre)
     z = up
-    x = _orthogonalise(s * (lat_epi - med_epi), z)
+    x = orthogonalise(s * (lat_epi - med_epi), z)
     y = np.cross(z, x)
     R = np.stack([x, y, z], 1)
     anterior, lateral = y, s * x
@@ -502,7 +446,7 @@ def femur_anatomical_frame(mesh, side="right", axes=None):
     if len(pm) == 0 or len(pl) == 0:
         raise MeshError("femoral condyles not found on both sides of the distal centre")
     post_med, post_lat = v[pm[np.argmin(apr[pm])]], v[pl[np.argmin(apr[pl])]]
-    if axes is not None and (z @ _unit(axes[0]) < AXES_AGREEMENT_COS or y @ _unit(axes[1]) < AXES_AGREEMENT_COS):
+    if axes is not None and (z @ unit(axes[0]) < AXES_AGREEMENT_COS or y @ unit(axes[1]) < AXES_AGREEMENT_COS):
         raise MeshError(f"the femur_axes override (superior {np.round(axes[0], 3)}, anterior {np.round(axes[1], 3)}) "
                         f"disagrees with the frame found on the bone (superior {np.round(z, 2)}, anterior "
                         f"{np.round(y, 2)}): more than 45 deg apart")
@@ -516,10 +460,10 @@ def femur_anatomical_frame(mesh, side="right", axes=None):
     }
     return FemurFrame(
         side=side, head_centre=head_c, head_radius_mm=head_r, distal_centre=centre,
-        mechanical_axis=z.copy(), transepicondylar_axis=_unit(lat_epi - med_epi),
-        posterior_condylar_axis=_unit(post_lat - post_med), length_mm=float(L),
+        mechanical_axis=z.copy(), transepicondylar_axis=unit(lat_epi - med_epi),
+        posterior_condylar_axis=unit(post_lat - post_med), length_mm=float(L),
         epicondylar_width_mm=float(np.linalg.norm(lat_epi - med_epi)), ap_depth_mm=ap_depth,
-        T_femur_anat=_rt(R, centre), landmarks=landmarks,
+        T_femur_anat=from_rt(R, centre), landmarks=landmarks,
     )
 
 
@@ -797,14 +741,14 @@ def _tibia_landmarks(mesh):
         top, bot = hv.max(), hv.min()
         plateau = _weighted_centroid(cen, area * ((h > top - 20) & (n @ up > 0.8)))
         ankle = _weighted_centroid(cen, area * ((h < bot + 25) & (n @ up < -0.8)))
-        up = _unit(plateau - ankle)
+        up = unit(plateau - ankle)
     hv = v @ up
     top = hv.max()
     prox = np.flatnonzero(hv > top - 20)
-    med_dir = _orthogonalise(np.array([0.0, 1, 0]), up)
+    med_dir = orthogonalise(np.array([0.0, 1, 0]), up)
     ml = v[prox] @ med_dir
     med, lat = v[prox[np.argmax(ml)]], v[prox[np.argmin(ml)]]
-    x = _orthogonalise(lat - med, up)  # lateral = subject's right for a right tibia
+    x = orthogonalise(lat - med, up)  # lateral = subject's right for a right tibia
     y = np.cross(up, x)  # anterior
     if y[0] < 0.7:
         raise MeshError("tibia does not look like a right tibia in the file axes (+z superior, +x anterior)")
@@ -827,16 +771,6 @@ def _patella_landmarks(mesh):
     R = np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]])
     return {"centroid": _weighted_centroid(cen, area), "articular_centre": art, "R": R,
             "thickness_mm": float(np.ptp(mesh.vertices[:, 0]))}
-
-
-def _minimal_rotation(a, b):
-    """Rotation taking unit vector a onto unit vector b by the smallest angle."""
-    a, b = _unit(a), _unit(b)
-    c = np.cross(a, b)
-    s = np.linalg.norm(c)
-    if s < 1e-12:
-        return np.eye(3)
-    return _axis_angle(c, np.arctan2(s, a @ b))
 
 
 class _Contact:
@@ -885,19 +819,19 @@ class _Contact:
 
     def distance(self, a, T_a, b, T_b):
         """Least signed distance between bone region a at pose T_a and b at pose T_b (femur coords)."""
-        T_ab = _inv(T_a) @ T_b
-        return min(self._one_way(a, _apply(T_ab, self.queries[b])),
-                   self._one_way(b, _apply(_inv(T_ab), self.queries[a])))
+        T_ab = inverse(T_a) @ T_b
+        return min(self._one_way(a, transform_points(T_ab, self.queries[b])),
+                   self._one_way(b, transform_points(inverse(T_ab), self.queries[a])))
 
     def distance_to(self, statics, b, T_b):
         return min(self.distance(a, T_a, b, T_b) for a, T_a in statics)
 
     def approach(self, statics, b, T_start, direction, target, tol=0.02):
         """Translate bone b from T_start along direction until its least distance to statics is target."""
-        direction = _unit(direction)
+        direction = unit(direction)
         t = 0.0
         for _ in range(300):
-            T = _translation(t * direction) @ T_start
+            T = translation(t * direction) @ T_start
             d = self.distance_to(statics, b, T)
             if 0.0 <= d - target < tol:
                 return T
@@ -911,10 +845,10 @@ class _Contact:
 
     def clear(self, statics, b, T_start, direction, clearance):
         """Translate bone b along direction (t >= 0) until its least distance to statics is >= clearance."""
-        direction = _unit(direction)
+        direction = unit(direction)
         t = 0.0
         for _ in range(300):
-            T = _translation(t * direction) @ T_start
+            T = translation(t * direction) @ T_start
             d = self.distance_to(statics, b, T)
             if d >= clearance:
                 return T
@@ -1038,7 +972,7 @@ def _twin_femur(path_key, dir_key, axes_spec):
         ff = femur_anatomical_frame(mesh, "right", None if axes is None else tuple(a * np.array([1.0, -1.0, 1.0]) for a in axes))
     if path_key == str((Path(dir_key) / BONE_FILES["femur"]).resolve()) and side == "right":
         return _readonly(mesh), side, np.eye(4)
-    T = _reference_frame(dir_key).T_femur_anat @ _inv(ff.T_femur_anat)
+    T = _reference_frame(dir_key).T_femur_anat @ inverse(ff.T_femur_anat)
     return _readonly(mesh.transformed(T)), side, T @ M
 
 
@@ -1149,9 +1083,9 @@ def _right_knee(dir_key, parametric, femur_key=None, shape=None):
     foot_t = ((ank @ x_t) + FIBULA_MALLEOLUS_ML_MM) * x_t + ((ank @ y_t) - 5.0) * y_t
     L_f = np.linalg.norm(head - foot)
     dxy = head_t - (head_t @ z_t) * z_t - foot_t
-    axis_t = _unit(dxy + np.sqrt(max(L_f**2 - dxy @ dxy, 1.0)) * z_t)
-    R_tf = _minimal_rotation(head - foot, axis_t)
-    T_start = _rt(R_tf, head_t + 30.0 * x_t - R_tf @ head)
+    axis_t = unit(dxy + np.sqrt(max(L_f**2 - dxy @ dxy, 1.0)) * z_t)
+    R_tf = minimal_rotation(head - foot, axis_t)
+    T_start = from_rt(R_tf, head_t + 30.0 * x_t - R_tf @ head)
     T_tf = contact.approach([("tibia", np.eye(4))], "fibula", T_start, -x_t, FIBULA_CLEARANCE_MM)
     return _RightKnee(meshes=meshes, femur_frame=ff, tibia=tib, patella=pat, T_tibia_fibula=T_tf,
                       contact=contact, parametric=parametric, file_side=file_side, T_twin_file=T_twin_file,
@@ -1168,44 +1102,44 @@ def _right_knee_poses(dir_key, parametric, femur_key, shape, flexion_deg, patell
     R_F, d = ff.T_femur_anat[:3, :3], ff.distal_centre
     axis = ff.flexion_axis
     theta = np.deg2rad(flexion_deg)
-    flex = _rotation_about_line(d, axis, theta)
+    flex = rotation_about_line(d, axis, theta)
     # tibia: long axis along the mechanical axis, anterior to anterior, plateau centre on the
     # mechanical axis 60 mm below the distal centre; flexed about the flexion axis, then moved
     # along its own long axis until the bone-to-bone gap is `gap`
     R_ft = R_F @ tib["R"].T
-    T0 = _rt(R_ft, d - 60.0 * ff.mechanical_axis - R_ft @ tib["plateau_centre"])
+    T0 = from_rt(R_ft, d - 60.0 * ff.mechanical_axis - R_ft @ tib["plateau_centre"])
     femur = [("femur", np.eye(4))]
     T_tibia = c.approach(femur, "tibia_proximal", flex @ T0, flex[:3, :3] @ ff.mechanical_axis, gap)
     T_fibula = T_tibia @ k.T_tibia_fibula
     # patella: native pose tracks the trochlea, flexing PATELLA_FLEXION_RATIO as much as the knee
-    pflex = _rotation_about_line(d, axis, PATELLA_FLEXION_RATIO * theta)
+    pflex = rotation_about_line(d, axis, PATELLA_FLEXION_RATIO * theta)
     R_fp = pflex[:3, :3] @ R_F @ pat["R"].T
     lateral_f = ff.T_femur_anat[:3, 0]  # subject's right = lateral for a right femur
     ml = (ff.landmarks["trochlea"] - d) @ lateral_f
-    q = _apply(pflex, d + ml * lateral_f + PATELLA_HEIGHT_MM * ff.mechanical_axis)
+    q = transform_points(pflex, d + ml * lateral_f + PATELLA_HEIGHT_MM * ff.mechanical_axis)
     ant = R_fp[:, 0]  # patella +x (anterior) in femur coords
-    T_start = _rt(R_fp, q + 60.0 * ant - R_fp @ pat["articular_centre"])
+    T_start = from_rt(R_fp, q + 60.0 * ant - R_fp @ pat["articular_centre"])
     statics = femur + [("tibia_proximal", T_tibia)]
     T_pat = c.approach(statics, "patella", T_start, -ant, gap)
     if patella == "retracted":
-        T_pat = c.clear(statics, "patella", _translation(PATELLA_RETRACTION_MM * lateral_f) @ T_pat, ant,
+        T_pat = c.clear(statics, "patella", translation(PATELLA_RETRACTION_MM * lateral_f) @ T_pat, ant,
                         PATELLA_CLEARANCE_MM)
     elif patella == "everted":
-        cen = _apply(T_pat, pat["centroid"])
+        cen = transform_points(T_pat, pat["centroid"])
         sup = T_pat[:3, :3] @ np.array([0.0, 0, 1])
-        ev = _rotation_about_line(cen, sup, -np.deg2rad(PATELLA_EVERSION_DEG))  # medial border -> anterior
+        ev = rotation_about_line(cen, sup, -np.deg2rad(PATELLA_EVERSION_DEG))  # medial border -> anterior
         # beside the lateral condyle: centroid level with the lateral epicondyle (ML) and the
         # trochlea (AP, flexed with the patella), then moved laterally until clear
         anterior_f = pflex[:3, :3] @ ff.anterior_axis
         shift = (((ff.landmarks["lateral_epicondyle"] - cen) @ lateral_f) * lateral_f
-                 + ((_apply(pflex, ff.landmarks["trochlea"]) - cen) @ anterior_f) * anterior_f)
-        T_pat = c.clear(statics, "patella", _translation(shift) @ ev @ T_pat, lateral_f, PATELLA_CLEARANCE_MM)
+                 + ((transform_points(pflex, ff.landmarks["trochlea"]) - cen) @ anterior_f) * anterior_f)
+        T_pat = c.clear(statics, "patella", translation(shift) @ ev @ T_pat, lateral_f, PATELLA_CLEARANCE_MM)
     poses = {"femur": np.eye(4), "tibia": T_tibia, "fibula": T_fibula, "patella": T_pat}
     lm = dict(ff.landmarks)
-    lm["tibia_plateau_centre"] = _apply(T_tibia, tib["plateau_centre"])
-    lm["ankle_centre"] = _apply(T_tibia, tib["ankle_centre"])
-    lm["tibial_tuberosity"] = _apply(T_tibia, tib["tuberosity"])
-    lm["patella_centre"] = _apply(T_pat, pat["centroid"])
+    lm["tibia_plateau_centre"] = transform_points(T_tibia, tib["plateau_centre"])
+    lm["ankle_centre"] = transform_points(T_tibia, tib["ankle_centre"])
+    lm["tibial_tuberosity"] = transform_points(T_tibia, tib["tuberosity"])
+    lm["patella_centre"] = transform_points(T_pat, pat["centroid"])
     return poses, lm
 
 

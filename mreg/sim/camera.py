@@ -32,6 +32,7 @@ import ml_collections
 import numpy as np
 
 from mreg.geometry.camera import deproject_depth, intrinsics_matrix
+from mreg.geometry.se3_np import so3_exp
 from mreg.sim.blocks import block_rows, hit_column_span
 
 
@@ -96,12 +97,6 @@ def _check_mode(width, height, modes, stream):
         raise UnsupportedModeError(f"the D415 has no {stream} mode {width}x{height}; supported: {listed}")
 
 
-def rotvec_to_matrix(rotvec):
-    """Rotation vector (3,) rad -> 3x3 float64 rotation matrix (Rodrigues)."""
-    R, _ = cv2.Rodrigues(np.asarray(rotvec, np.float64).reshape(3, 1))
-    return R
-
-
 @dataclasses.dataclass(frozen=True)
 class D415:
     """The D415 geometry of one configured pair of streams.
@@ -134,7 +129,7 @@ class D415:
     def T_colour_depth(self):
         """4x4 float64: depth-frame points -> colour-frame points."""
         T = np.eye(4)
-        T[:3, :3] = rotvec_to_matrix(self.colour_rotvec_rad)
+        T[:3, :3] = so3_exp(self.colour_rotvec_rad)
         T[:3, 3] = self.colour_translation_mm
         return T
 

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from mreg.geometry.camera import deproject_depth
+from mreg.geometry.se3_np import look_at
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, camera as d415cam, d415_device, motion_effects, scene as scenelib, tracker as trk
 from mreg.sim.blocks import block_rows, hit_column_span
@@ -89,7 +90,7 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     target = fr.distal_centre
     distal_dir = (fr.distal_centre - fr.head_centre) / np.linalg.norm(fr.distal_centre - fr.head_centre)
     eye = target + 1500.0 * axes.up + 600.0 * distal_dir
-    T_world_tracker = trk.look_at_tracker(target, eye, axes.thigh_up)
+    T_world_tracker = look_at(eye, target, axes.thigh_up)
     n_probe = int(tr.probe_points)
     surf = scenelib.exposed_femur_points(knee, exposure=1.0, n=8 * n_probe, seed=seed * 1000 + session,
                                          clutter=cfg.scene, clutter_key=(seed, session),

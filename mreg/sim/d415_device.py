@@ -37,6 +37,7 @@ import functools
 import cv2
 import numpy as np
 
+from mreg.geometry.se3_np import so3_exp, so3_log
 from mreg.sim import camera as d415cam
 
 
@@ -328,8 +329,8 @@ def wet_holes(depth_mm, normals_cam, specularity, unit, cam, rng, light_pos_cam=
 
 def reported_cam(cam, unit):
     """The D415 ``cam`` with the unit's reported depth-to-colour extrinsics (R_err R, t + dt)."""
-    R = d415cam.rotvec_to_matrix(unit.extrinsic_rotvec_err_rad) @ cam.T_colour_depth[:3, :3]
-    rotvec, _ = cv2.Rodrigues(R)
+    R = so3_exp(unit.extrinsic_rotvec_err_rad) @ cam.T_colour_depth[:3, :3]
+    rotvec = so3_log(R)
     t = np.asarray(cam.colour_translation_mm, np.float64) + np.asarray(unit.extrinsic_trans_err_mm)
     return dataclasses.replace(cam, colour_translation_mm=tuple(float(x) for x in t),
                                colour_rotvec_rad=tuple(float(x) for x in rotvec.ravel()))
@@ -363,7 +364,7 @@ def moved_view(view, K, T_view_moved, iterations=2, edge_tol_mm=2.0):
         return dict(depth_mm=np.zeros_like(z), hit=np.zeros_like(hit))
     # start from the nearest depth within the largest pixel shift, so that where the ray meets two
     # surfaces the iteration finds the nearer one (the one the moved camera sees)
-    angle = np.linalg.norm(cv2.Rodrigues(R)[0])
+    angle = np.linalg.norm(so3_log(R))
     shift_px = max(K[0, 0], K[1, 1]) * (angle + np.linalg.norm(t) / max(float(z[hit].min()), 1.0))
     r = int(np.ceil(shift_px)) + 1
     near = cv2.erode(np.where(hit, z, f32(np.inf)), np.ones((2 * r + 1, 2 * r + 1), np.uint8),

@@ -28,6 +28,7 @@ import json
 
 import numpy as np
 
+from mreg.geometry.fitting import fit_sphere
 from mreg.sim import anatomy
 
 
@@ -83,7 +84,7 @@ def _condyle_sphere(p, medial):
     """(centre, radius) of a posterior condyle (anat coords of a right femur: medial = -x)."""
     z0 = p[:, 2].min()
     sel = (p[:, 1] < -5.0) & (p[:, 2] < z0 + 45.0) & ((-p[:, 0] if medial else p[:, 0]) > 8.0)
-    c, r = anatomy.fit_sphere(p[sel])
+    c, r, _ = fit_sphere(p[sel])
     if not 10.0 <= r <= 45.0:
         raise FemurShapeError(f"{'medial' if medial else 'lateral'} posterior condyle fit gave radius {r:.1f} mm: not a femur?")
     return c, r

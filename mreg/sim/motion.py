@@ -7,16 +7,17 @@ See data_specs/tracker_and_motion.md.
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
+
+from mreg.geometry.se3_np import interpolate, look_at, so3_exp
 
 
 class MotionError(ValueError):
     """Bad motion/protocol parameters, or a time outside a trajectory."""
 
 
-def _unit(v, what="vector"):
+def _direction(v, what="vector"):
+    """The unit vector along v (3,), or MotionError naming ``what`` when v is zero or not finite."""
     v = np.asarray(v, dtype=np.float64)
     n = np.linalg.norm(v)
     if not np.isfinite(n) or n < 1e-12:
@@ -31,50 +32,15 @@ def _vec3(v, what):
     return v
 
 
-def rotvec_to_matrix(w):
-    """Rotation vectors (..., 3) rad -> matrices (..., 3, 3), float64 (Rodrigues, safe at 0)."""
-    w = np.asarray(w, dtype=np.float64)
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ths)) / ths**2)
-    z = np.zeros(w.shape[:-1])
-    K = np.stack(
-        [np.stack([z, -w[..., 2], w[..., 1]], -1), np.stack([w[..., 2], z, -w[..., 0]], -1),
-         np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def look_at(eye_world, target_world, image_up_world, roll_rad=0.0):
-    """``T_world_cam`` (4, 4) of a camera at eye looking at target (z forward, y down, x right).
-
-    ``image_up_world`` is the world direction shown as 'up' in the image (before the roll);
-    ``roll_rad`` then rotates the camera about its optical axis (positive: about +z_cam).
-    """
-    eye, target = _vec3(eye_world, "eye_world"), _vec3(target_world, "target_world")
-    z = _unit(target - eye, "target - eye")
-    x = np.cross(z, _unit(image_up_world, "image_up_world"))
-    if np.linalg.norm(x) < 1e-9:
-        raise MotionError("look_at: image_up_world is parallel to the viewing direction")
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll_rad), np.sin(roll_rad)
-    R = np.stack([x, y, z], 1) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, eye
-    return T
-
-
 def _perpendicular(d):
     """A deterministic unit vector perpendicular to unit d (the world axis least aligned with d)."""
     e = np.eye(3)[int(np.argmin(np.abs(d)))]
-    return _unit(e - (e @ d) * d)
+    return _direction(e - (e @ d) * d)
 
 
 def sample_cap(direction, cone_rad, rng):
     """A unit vector uniformly distributed on the spherical cap of half-angle cone_rad about direction."""
-    d = _unit(direction, "direction")
+    d = _direction(direction, "direction")
     u = _perpendicular(d)
     v = np.cross(d, u)
     cos_t = rng.uniform(np.cos(cone_rad), 1.0)
@@ -149,13 +115,13 @@ def static_protocol(
     if not -1.0 < view_distance_power <= 8.0:
         raise MotionError(f"view_distance_power must lie in (-1, 8], got {view_distance_power}")
     target = _vec3(target_world, "target_world")
-    nominal = _unit(up_world if view_dir_world is None else view_dir_world, "view_dir_world")
+    nominal = _direction(up_world if view_dir_world is None else view_dir_world, "view_dir_world")
     if image_up_world is None:
         img_up = _perpendicular(nominal)
     else:
-        img_up = _unit(image_up_world, "image_up_world")
+        img_up = _direction(image_up_world, "image_up_world")
         img_up = img_up - (img_up @ nominal) * nominal
-        img_up = _unit(img_up, "image_up_world (it is parallel to the view direction)")
+        img_up = _direction(img_up, "image_up_world (it is parallel to the view direction)")
     frames = []
     t0 = 0.0
     for p in range(int(n_poses)):
@@ -226,7 +192,7 @@ class _LegMotion:
         return (coeff * self.amps) @ self.axes.T  # (..., 3), world frame
 
     def poses(self, t):
-        R = rotvec_to_matrix(self.rotvec(t))
+        R = so3_exp(self.rotvec(t))
         T = np.broadcast_to(np.eye(4), R.shape[:-2] + (4, 4)).copy()
         T[..., :3, :3] = R @ self.T0[:3, :3]
         T[..., :3, 3] = self.hip + (R @ (self.T0[:3, 3] - self.hip)[:, None])[..., 0]
@@ -296,7 +262,7 @@ def hand_held_motion(
     if np.linalg.norm(leg) < 50.0:
         raise MotionError(f"distal centre is {np.linalg.norm(leg):.1f} mm from the hip centre: check the frames")
     if axes_world is None:
-        m = _unit(leg)
+        m = _direction(leg)
         e1 = _perpendicular(m)
         axes = np.stack([e1, np.cross(m, e1), m], 1)
     else:
@@ -388,50 +354,18 @@ class StillCameraLegPoses:
 def lift_about_hip(hip_centre, axis, angle_deg):
     """(4, 4) rotation by ``angle_deg`` about the line through ``hip_centre`` along ``axis`` (the leg lifted off the table)."""
     hip = _vec3(hip_centre, "hip_centre")
-    R = rotvec_to_matrix(_unit(axis, "axis") * np.radians(float(angle_deg)))
+    R = so3_exp(_direction(axis, "axis") * np.radians(float(angle_deg)))
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, hip - R @ hip
     return T
 
-
-@contextlib.contextmanager
-def _x64():
-    import jax
-
-    if hasattr(jax, "enable_x64"):
-        with jax.enable_x64(True):
-            yield
-    else:  # older JAX
-        from jax.experimental import enable_x64
-
-        with enable_x64():
-            yield
-
-
-_INTERP_JIT = []
-
-
-def _interpolate_f64(T0, T1, alpha):
-    """float64 ``se3.interpolate`` of (M, 4, 4) stacks, jitted once per power-of-two bucket of M."""
-    import jax
-
-    from mreg.geometry import se3
-
-    if not _INTERP_JIT:
-        _INTERP_JIT.append(jax.jit(se3.interpolate))
-    m = len(alpha)
-    size = max(16, 1 << (m - 1).bit_length())
-    pad = lambda a, fill: np.concatenate([a, np.broadcast_to(fill, (size - m,) + a.shape[1:])])
-    with _x64():
-        out = _INTERP_JIT[0](pad(T0, np.eye(4)), pad(T1, np.eye(4)), pad(alpha, 0.0))
-        return np.array(out, dtype=np.float64)[:m]
 
 
 def trajectory_poses_at(trajectory, t, key="T_world_femur", atol_s=1e-9):
     """Poses (or scalars) of a sampled trajectory at times t, by geodesic SE(3) interpolation.
 
     ``trajectory`` holds strictly increasing ``timestamps_s`` (T,) and ``trajectory[key]``,
-    (T, 4, 4) poses (interpolated with ``mreg.geometry.se3.interpolate`` in float64, which
+    (T, 4, 4) poses (interpolated with ``mreg.geometry.se3_np.interpolate``, which
     keeps a point that all samples share, such as the hip centre, fixed) or (T,) scalars
     (linear). ``t`` scalar or (M,). Times outside the samples raise MotionError.
     """
@@ -449,7 +383,7 @@ def trajectory_poses_at(trajectory, t, key="T_world_femur", atol_s=1e-9):
     if vals.ndim == 1:
         out = vals[i] + alpha * (vals[i + 1] - vals[i])
     else:
-        out = _interpolate_f64(vals[i], vals[i + 1], alpha)
+        out = interpolate(vals[i], vals[i + 1], alpha)
         out[alpha == 0.0] = vals[i][alpha == 0.0]
         out[alpha == 1.0] = vals[i + 1][alpha == 1.0]
     return out[0] if scalar else out

@@ -201,7 +201,7 @@ class LegRig:
         if alpha == 0.0:
             return a
         b = self._assembly(th_b)
-        return {n: a[n] @ se3_np.exp(alpha * se3_np.log(se3_np.inverse(a[n]) @ b[n])) for n in a}
+        return {n: se3_np.interpolate(a[n], b[n], alpha) for n in a}
 
     def deltas(self, flexion_deg):
         """dict group -> femur-frame motion of that group from the session's flexion to this one (tibia, patella)."""

@@ -31,10 +31,11 @@ import dataclasses
 
 import numpy as np
 
+from mreg.geometry.se3_np import axis_angle, orthogonalise, unit
 from mreg.io.frames import LABELS
 from mreg.sim import scene as scenelib
 from mreg.sim.scene import SceneError, SceneMesh, _box, _concat, _cylinder, _grid_triangles, _mesh, _polyline_spline, \
-    _raycasting_scene, _sphere, _sweep_rect, _unit
+    _raycasting_scene, _sphere, _sweep_rect
 
 CLEARANCE_MM = 1.0  # least distance of a lifted prop's vertices from the bones
 SPHERE_RADIUS_MM = 5.75  # passive reflective marker sphere (11.5 mm)
@@ -82,7 +83,7 @@ def wound_from_parts(parts):
     rim, bottom = skin[:n_rim], muscle[-n_rim:]
     to_c = rim.mean(0) - rim
     w = make_wound(rim, np.zeros_like(rim), bottom, to_c)
-    to_c = _unit(to_c - np.outer(to_c @ w.normal, w.normal))
+    to_c = unit(to_c - np.outer(to_c @ w.normal, w.normal))
     return dataclasses.replace(w, to_centre=to_c, rim_normal=np.broadcast_to(w.normal, rim.shape).copy())
 
 
@@ -102,10 +103,10 @@ def _tube(path, radii, n_sides=8, name="tube"):
     """Closed tube of circular section along ``path`` (P, 3) with radius per station ``radii`` (P,)."""
     path = np.asarray(path, float)
     radii = np.broadcast_to(np.asarray(radii, float), (len(path),))
-    tang = _unit(np.gradient(path, axis=0))
+    tang = unit(np.gradient(path, axis=0))
     ref = np.array([0.0, 0.0, 1.0]) if abs(tang[0, 2]) < 0.9 else np.array([1.0, 0.0, 0.0])
     u = np.empty_like(path)
-    prev = _unit(ref - (ref @ tang[0]) * tang[0])
+    prev = unit(ref - (ref @ tang[0]) * tang[0])
     for i, t in enumerate(tang):  # transported frame (no twist)
         prev = prev - (prev @ t) * t
         prev = prev / max(np.linalg.norm(prev), 1e-12)
@@ -128,14 +129,14 @@ def _ellipsoid(centre, axes, radii, resolution=8, rng=None, roughness_mm=0.0, na
     m = _sphere(np.zeros(3), 1.0, resolution, name)
     v = m.vertices * np.asarray(radii, float)
     if rng is not None and roughness_mm > 0:
-        v = v + roughness_mm * rng.uniform(-1, 1, (len(v), 1)) * _unit(m.vertices)
+        v = v + roughness_mm * rng.uniform(-1, 1, (len(v), 1)) * unit(m.vertices)
     return dataclasses.replace(m, vertices=v @ np.asarray(axes, float).T + np.asarray(centre, float))
 
 
 def _basis(forward, normal):
     """Orthonormal (f, l, n): f along ``forward``, n the part of ``normal`` perpendicular to it, l = n x f."""
-    f = _unit(forward)
-    n = _unit(normal - (normal @ f) * f)
+    f = unit(forward)
+    n = orthogonalise(normal, f)
     return f, np.cross(n, f), n
 
 
@@ -160,7 +161,7 @@ class BoneClearance:
 
     def lift(self, meshes, direction, step_mm=2.0, max_mm=60.0):
         """The meshes moved along ``direction`` by the least multiple of step_mm that clears the bones."""
-        d = _unit(direction)
+        d = unit(direction)
         V = np.concatenate([m.vertices for m in meshes])
         for k in range(int(max_mm / step_mm) + 1):
             if not self.too_close(V + k * step_mm * d).any():
@@ -174,7 +175,7 @@ class BoneClearance:
 def _retractor_path(wound, j, rng, depth=0.75):
     """Centre line of a retractor hooked over rim point j: tip down the wall, bent over the rim, handle out and up."""
     P0, e, Pb, to_c = wound.rim[j], wound.rim_normal[j], wound.bottom[j], wound.to_centre[j]
-    out, wall = -to_c, _unit(Pb - P0)
+    out, wall = -to_c, unit(Pb - P0)
     deep = P0 + depth * (Pb - P0)
     ctrl = [deep + 3.0 * to_c + 3.0 * wall, deep + 2.5 * to_c, P0 + 0.6 * depth * (Pb - P0) + 2.5 * to_c,
             P0 + 2.5 * to_c + 2.0 * e, P0 + 10.0 * out + 7.0 * e, P0 + 45.0 * out + 28.0 * e,
@@ -183,7 +184,7 @@ def _retractor_path(wound, j, rng, depth=0.75):
 
 
 def _grip_of(path, length_mm, radius_mm):
-    d = _unit(path[-1] - path[-4])
+    d = unit(path[-1] - path[-4])
     return Grip(centre=path[-1] + (length_mm / 2 - 5.0) * d, axis=d, radius_mm=radius_mm), d
 
 
@@ -204,7 +205,7 @@ def rake_retractor(wound, j, rng, name="retractor", depth=0.75):
     """(Mesh, Grip): a rake: a flat shank from the rim outwards, a 30 mm crossbar and four hooked round prongs."""
     path, out, e = _retractor_path(wound, j, rng, depth)
     P0, to_c, Pb = wound.rim[j], wound.to_centre[j], wound.bottom[j]
-    w = _unit(np.cross(e, out))
+    w = unit(np.cross(e, out))
     shank = path[len(path) // 3:]
     frac = np.linspace(0, 1, len(shank))
     bar = _sweep_rect(shank, w[None].repeat(len(shank), 0), np.interp(frac, [0, 1], [10.0, 12.0]),
@@ -223,8 +224,8 @@ def rake_retractor(wound, j, rng, name="retractor", depth=0.75):
 
 
 def _frame_from(x, z):
-    x = _unit(x)
-    z = _unit(z - (z @ x) * x)
+    x = unit(x)
+    z = orthogonalise(z, x)
     return np.stack([x, np.cross(z, x), z], 1)
 
 
@@ -291,7 +292,7 @@ def hand_meshes(wrist, forward, dorsal, thumb_side, curl_rad, name="hand"):
         pts, d, p = [base - 8.0 * f], f.copy(), base.copy()
         pts.append(p.copy())
         for s in segs:
-            d = _rotate(d, l0, curl_rad)  # towards the palm side (-n)
+            d = axis_angle(l0, curl_rad) @ d  # towards the palm side (-n)
             for q in (0.5, 1.0):
                 pts.append(p + q * s * d)
             p = p + s * d
@@ -299,17 +300,11 @@ def hand_meshes(wrist, forward, dorsal, thumb_side, curl_rad, name="hand"):
         radii = np.concatenate([[r * 0.95] * (len(pts) - 1), [r * 0.45]])
         parts.append(_tube(pts, radii, 8, f"{name}_finger{k}"))
     tb = wrist + 28.0 * f + 32.0 * l
-    td = _unit(0.6 * f + 0.75 * l - 0.25 * n)
-    thumb = [tb, tb + 25.0 * td, tb + 45.0 * _unit(td + 0.4 * f), tb + 60.0 * _unit(td + 0.8 * f)]
+    td = unit(0.6 * f + 0.75 * l - 0.25 * n)
+    thumb = [tb, tb + 25.0 * td, tb + 45.0 * unit(td + 0.4 * f), tb + 60.0 * unit(td + 0.8 * f)]
     parts.append(_tube(_polyline_spline(thumb, 7), np.array([11.0, 10.5, 10.0, 9.5, 9.0, 8.5, 4.5]), 8, name + "_thumb"))
     cuff = _cylinder(wrist - 70.0 * f, wrist + 12.0 * f, 28.0, 12, name + "_cuff")
     return _concat(parts + [cuff], name + "_glove"), wrist - 70.0 * f
-
-
-def _rotate(v, axis, angle):
-    """v rotated by angle about the unit axis (Rodrigues)."""
-    a = _unit(axis)
-    return v * np.cos(angle) + np.cross(a, v) * np.sin(angle) + a * (a @ v) * (1 - np.cos(angle))
 
 
 def _sleeve(elbow_from, back_dir, name):
@@ -319,26 +314,26 @@ def _sleeve(elbow_from, back_dir, name):
 def resting_hand(wound, j, reach_mm, pitch_rad, thumb_side, curl_rad, name="hand"):
     """(glove, sleeve) of a hand on the margin at rim point j, fingertips ``reach_mm`` past the rim towards the centre."""
     P0, e, to_c = wound.rim[j], wound.rim_normal[j], wound.to_centre[j]
-    f = _unit(np.cos(pitch_rad) * to_c - np.sin(pitch_rad) * e)
+    f = unit(np.cos(pitch_rad) * to_c - np.sin(pitch_rad) * e)
     tip_len = 84.0 + 0.8 * 75.0
     tip = P0 + reach_mm * to_c + 12.0 * e
     wrist = tip - tip_len * f
     glove, cuff_end = hand_meshes(wrist, f, e, thumb_side, curl_rad, name)
-    back = _unit(-f + 0.6 * e)
+    back = unit(-f + 0.6 * e)
     return glove, _sleeve(cuff_end, back, name + "_sleeve")
 
 
 def holding_hand(grip, up, thumb_side, name="hand"):
     """(glove, sleeve) of a hand round a retractor's grip: palm against it, fingers curled round."""
     a = grip.axis
-    side = _unit(np.cross(a, up)) if np.linalg.norm(np.cross(a, up)) > 1e-6 else scenelib._frame_z_to(a)[:, 0]
+    side = unit(np.cross(a, up)) if np.linalg.norm(np.cross(a, up)) > 1e-6 else scenelib._frame_z_to(a)[:, 0]
     # fingers wrap the grip: the hand's forward runs across the grip, its dorsal away from it
-    dorsal = _unit(up - (up @ a) * a)
+    dorsal = unit(up - (up @ a) * a)
     f = side
     palm_c = grip.centre + (grip.radius_mm + _PALM[2]) * dorsal
     wrist = palm_c - 50.0 * f
     glove, cuff_end = hand_meshes(wrist, f, dorsal, thumb_side, 0.9, name)
-    return glove, _sleeve(cuff_end, _unit(-f + 0.8 * dorsal), name + "_sleeve")
+    return glove, _sleeve(cuff_end, unit(-f + 0.8 * dorsal), name + "_sleeve")
 
 
 def wound_coverage(wound, meshes, spacing_mm=1.5):
@@ -352,8 +347,8 @@ def wound_coverage(wound, meshes, spacing_mm=1.5):
 
     import open3d as o3d
 
-    n = _unit(wound.normal)
-    u = _unit(np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0]))
+    n = unit(wound.normal)
+    u = unit(np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0]))
     v = np.cross(n, u)
     rel = wound.rim - wound.centre
     uv = np.stack([rel @ u, rel @ v], 1)
@@ -499,7 +494,7 @@ def sponges(wound, clearance, rng, *, n, blood_prob):
         P0, e, to_c = wound.rim[j], wound.rim_normal[j], wound.to_centre[j]
         radii = (rng.uniform(22, 40), rng.uniform(18, 32), rng.uniform(5, 11))
         c = P0 + rng.uniform(-45.0, 15.0) * to_c + radii[2] * e
-        axes = _frame_from(_rotate(to_c, e, rng.uniform(0, np.pi)), e)
+        axes = _frame_from(axis_angle(e, rng.uniform(0, np.pi)) @ to_c, e)
         m = _ellipsoid(c, axes, radii, 9, rng=rng, roughness_mm=2.5, name=f"sponge_{k}")
         lifted = clearance.lift([m], wound.normal)
         if lifted is None:
@@ -516,8 +511,8 @@ def suction(wound, clearance, table_top, up, rng):
     P0, e, to_c = wound.rim[j], wound.rim_normal[j], wound.to_centre[j]
     tip = P0 + rng.uniform(10, 35) * to_c - rng.uniform(0, 15) * e
     out = -to_c
-    side = _unit(np.cross(e, out))
-    ctrl = [tip, tip + 30 * _unit(-0.3 * to_c + e), P0 + 40 * out + 90 * e + 10 * side, P0 + 120 * out + 150 * e + 20 * side,
+    side = unit(np.cross(e, out))
+    ctrl = [tip, tip + 30 * unit(-0.3 * to_c + e), P0 + 40 * out + 90 * e + 10 * side, P0 + 120 * out + 150 * e + 20 * side,
             P0 + 200 * out + 170 * e + 30 * side]
     path = _polyline_spline(ctrl, 24)
     frac = np.linspace(0, 1, len(path))
@@ -544,7 +539,7 @@ def _surface_heights(scene, points, direction, reach_mm=60.0):
     """Distance along ``direction`` from each point to the first surface within reach (nan if none)."""
     import open3d as o3d
 
-    d = np.broadcast_to(_unit(direction), points.shape)
+    d = np.broadcast_to(unit(direction), points.shape)
     rays = np.concatenate([points, d], 1).astype(np.float32)
     t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(float)
     return np.where(t < reach_mm, t, np.nan)
@@ -554,7 +549,7 @@ def menisci(knee, bones, rng):
     """The medial and lateral menisci (SceneMesh list): C-shaped wedges on the plateau, under the condyles."""
     ax = scenelib.leg_axes(knee)
     plateau = np.asarray(knee.landmarks["tibia_plateau_centre"], float)
-    up, lat, ant = ax.shin_up, _unit(ax.lateral - (ax.lateral @ ax.shin_up) * ax.shin_up), ax.shin_anterior
+    up, lat, ant = ax.shin_up, unit(ax.lateral - (ax.lateral @ ax.shin_up) * ax.shin_up), ax.shin_anterior
     tib, fem = _raycasting_scene([bones["tibia"]]), _raycasting_scene([bones["femur"]])
     parts = []
     n_phi, n_r = 18, 4
@@ -641,7 +636,7 @@ def split_patella(mesh, R_femur_patella):
 def operating_room(ax, table_top, rng, *, wall_distance_mm, equipment_distance_mm, floor_below_table_mm, drape_material):
     """Floor, walls, ceiling and equipment around the table (SceneMesh list, label background)."""
     up = ax.up
-    along = _unit(ax.thigh_up - (ax.thigh_up @ up) * up)
+    along = unit(ax.thigh_up - (ax.thigh_up @ up) * up)
     side = np.cross(up, along)
     H = np.stack([along, side, up], 1)
     floor_h = rng.uniform(*floor_below_table_mm)

@@ -18,6 +18,8 @@ import copy
 
 import numpy as np
 
+from mreg.geometry.normals import vertex_normals
+from mreg.geometry.se3_np import inverse
 from mreg.sim.blocks import block_rows, hit_column_span
 
 INVALID_ID = np.uint32(0xFFFFFFFF)
@@ -51,13 +53,6 @@ def _check_T(T, name):
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or abs(np.linalg.det(R) - 1) > 1e-5:
         raise RenderError(f"{name} must be a rigid transform (orthonormal rotation, det +1)")
     return T
-
-
-def _inv(T):
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 class SceneRaycaster:
@@ -121,7 +116,7 @@ class SceneRaycaster:
         self._ray_cache = {}
         self._shading = {}  # the lazily built shading table (shared by ``posed`` copies)
         self.T_world_scene = _check_T(np.eye(4) if T_world_scene is None else T_world_scene, "T_world_scene")
-        self.T_scene_world = _inv(self.T_world_scene)
+        self.T_scene_world = inverse(self.T_world_scene)
         # Open3D commits the scene (builds the BVH) lazily on the first query; do it now, so that
         # queries from several threads (capture_frame's colour worker) never race on it.
         self._scene.test_occlusions(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
@@ -130,7 +125,7 @@ class SceneRaycaster:
         """The same scene under another pose (shares the Open3D scene; no rebuild)."""
         other = copy.copy(self)
         other.T_world_scene = _check_T(T_world_scene, "T_world_scene")
-        other.T_scene_world = _inv(other.T_world_scene)
+        other.T_scene_world = inverse(other.T_world_scene)
         return other
 
     def triangle_rows(self, geometry_ids, primitive_ids):
@@ -327,7 +322,7 @@ class GroupedRaycaster(SceneRaycaster):
             for m, T in zip(self.members, self._T_member_scene):
                 n, pl = m._tri_normals[:-1], m._tri_plane[:-1]
                 if T is not None:  # n_s = R_scene_member n; n_s . v0_s = n . v0 + n_s . t_scene_member
-                    T_sm = _inv(T)
+                    T_sm = inverse(T)
                     n = _rotate_rows(n, T_sm[:3, :3])
                     pl = pl + n.astype(np.float64) @ T_sm[:3, 3]
                 normals.append(n)
@@ -379,7 +374,7 @@ class GroupedRaycaster(SceneRaycaster):
                 gid = np.where(gid != INVALID_ID, gid + np.uint32(g0), gid)
             normals = raw["primitive_normals"][sel]
             if T is not None:
-                normals = _rotate_rows(normals, _inv(T)[:3, :3])
+                normals = _rotate_rows(normals, inverse(T)[:3, :3])
             if isinstance(sel, slice):
                 out["geometry_ids"], out["primitive_normals"] = gid, normals
                 continue
@@ -429,16 +424,6 @@ _BONE_MATERIALS = ("bone", "cartilage")
 _SOFT_MATERIALS = ("skin", "fat", "muscle", "remnant")
 
 
-def _vertex_normals(V, F, n_face, area):
-    """(V, 3) float64 unit area-weighted vertex normals of a mesh (zero for unused vertices)."""
-    acc = np.zeros((len(V), 3))
-    w = n_face * area[:, None]
-    for k in range(3):
-        np.add.at(acc, F[:, k], w)
-    ln = np.linalg.norm(acc, axis=1, keepdims=True)
-    return np.divide(acc, ln, out=np.zeros_like(acc), where=ln > 0)
-
-
 def _contact_distances(parts):
     """Per part: ((V,) float64 distance of its vertices to the nearest surface of the other tissue class (mm),
     (V,) int16 material id of that surface, -1 where none)."""
@@ -486,7 +471,7 @@ def _shading_table(parts):
         ln = np.linalg.norm(cr, axis=1)
         ok = ln > 1e-12
         n_face = np.divide(cr, ln[:, None], out=np.zeros_like(cr), where=ok[:, None])
-        vn = _vertex_normals(V, F, n_face, 0.5 * ln)
+        vn = vertex_normals(V, F)
         corner = vn[F]  # (F, 3 corners, 3)
         sharp = np.einsum("fkj,fj->fk", corner, n_face) < cos_crease
         corner = np.where(sharp[..., None], n_face[:, None, :], corner)
@@ -846,23 +831,6 @@ def render_view(raycaster, K, T_world_cam, width, height, fields=None, nthreads=
     """
     return render_views(raycaster, [(K, T_world_cam, width, height)], fields=[fields], nthreads=nthreads,
                         adaptive=adaptive)[0]
-
-
-def look_at(eye, target, up):
-    """T_world_cam (4, 4) of a camera at ``eye`` looking at ``target`` with ``up`` (world, mm) towards the image top."""
-    eye, target, up = (np.asarray(a, np.float64).reshape(3) for a in (eye, target, up))
-    z = target - eye
-    if np.linalg.norm(z) < 1e-9:
-        raise RenderError("look_at: eye and target coincide")
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        raise RenderError("look_at: up is parallel to the viewing direction")
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    T[:3, 3] = eye
-    return T
 
 
 def blocked_segments(raycaster, T_world_frame, origin, points, tol_mm=0.5, nthreads=0):

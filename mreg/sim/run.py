@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mreg.geometry.se3_np import look_at
 from mreg.io.frames import save_frame
 
 
@@ -66,7 +67,7 @@ def protocol_frames(bench, cfg):
                                        tracker_time_offset_s=float(h.tracker_time_offset_s), seed=int(cfg.seed))
         distal0 = T0[:3, :3] @ fr.distal_centre + T0[:3, 3]
         eye = distal0 + float(h.camera_distance_mm) * (T0[:3, :3] @ axes.up)
-        T_world_cam = motion.look_at(eye, distal0, T0[:3, :3] @ axes.thigh_up)
+        T_world_cam = look_at(eye, distal0, T0[:3, :3] @ axes.thigh_up)
         frame_motion = motion_effects.FrameMotion(motion.StillCameraLegPoses(traj["leg_motion"], T_world_cam, traj),
                                                   leg_only=bool(h.leg_only))
         return [dict(T_world_cam=T_world_cam, T_world_femur=traj["T_world_femur"][i],

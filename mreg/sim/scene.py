@@ -22,6 +22,7 @@ import dataclasses
 
 import numpy as np
 
+from mreg.geometry.se3_np import unit
 from mreg.io.frames import LABELS, LABEL_NAMES
 from mreg.sim.anatomy import Mesh
 
@@ -66,11 +67,6 @@ class SceneMesh:
 # --------------------------------------------------------------------------- small mesh helpers
 
 
-def _unit(v):
-    v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
 def _mesh(vertices, triangles, name):
     return Mesh(vertices=np.asarray(vertices, np.float64), triangles=np.asarray(triangles, np.int32), name=name, source="parametric")
 
@@ -100,9 +96,9 @@ def _from_o3d(m, name):
 
 def _frame_z_to(direction):
     """Rotation (3, 3) whose third column is ``direction``."""
-    z = _unit(direction)
+    z = unit(direction)
     x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
-    x = _unit(x)
+    x = unit(x)
     return np.stack([x, np.cross(z, x), z], 1)
 
 
@@ -201,19 +197,19 @@ def leg_axes(knee):
     med, lat = _landmark(knee, "medial_epicondyle"), _landmark(knee, "lateral_epicondyle")
     troch = _landmark(knee, "trochlea")
     plateau, ankle = _landmark(knee, "tibia_plateau_centre"), _landmark(knee, "ankle_centre")
-    a_t = _unit(hip - dc)
-    a_s = _unit(plateau - ankle)
-    m = _unit(lat - med)
-    m_t = _unit(m - (m @ a_t) * a_t)
-    n_t = _unit(np.cross(a_t, m_t))
+    a_t = unit(hip - dc)
+    a_s = unit(plateau - ankle)
+    m = unit(lat - med)
+    m_t = unit(m - (m @ a_t) * a_t)
+    n_t = unit(np.cross(a_t, m_t))
     sign = 1.0 if n_t @ (troch - dc) >= 0 else -1.0
     n_t = sign * n_t
-    m_s = _unit(m - (m @ a_s) * a_s)
-    n_s = sign * _unit(np.cross(a_s, m_s))
+    m_s = unit(m - (m @ a_s) * a_s)
+    n_s = sign * unit(np.cross(a_s, m_s))
     pivot = (med + lat) / 2
     shin_point = plateau + ((pivot - plateau) @ a_s) * a_s
     return LegAxes(pivot=pivot, shin_point=shin_point, thigh_up=a_t, shin_up=a_s, lateral=m_t, thigh_anterior=n_t,
-                   shin_anterior=n_s, up=_unit(n_t + n_s), hip_s=float((hip - pivot) @ a_t),
+                   shin_anterior=n_s, up=unit(n_t + n_s), hip_s=float((hip - pivot) @ a_t),
                    ankle_s=float((ankle - shin_point) @ a_s))
 
 
@@ -231,10 +227,10 @@ def _centreline(ax, s, blend_mm=50.0):
         return (q * q * (3 - 2 * q))[:, None]
 
     c = c_of(s)
-    T = _unit(c_of(s + 0.5) - c_of(s - 0.5))
+    T = unit(c_of(s + 0.5) - c_of(s - 0.5))
     N = np.cross(T, ax.lateral)
-    N = _unit(N) * np.sign(np.sum(N * (w * ax.thigh_anterior + (1 - w) * ax.shin_anterior), -1, keepdims=True))
-    B = _unit(np.cross(N, T)) 
+    N = unit(N) * np.sign(np.sum(N * (w * ax.thigh_anterior + (1 - w) * ax.shin_anterior), -1, keepdims=True))
+    B = unit(np.cross(N, T)) 
     B = B * np.sign(B @ ax.lateral)[:, None]
     return c, T, N, B
 
@@ -304,7 +300,7 @@ class Envelope:
         """Centre, anterior, lateral (each (..., 3)) interpolated at arc coordinates s."""
         s = np.asarray(s, float)
         out = [np.stack([np.interp(s, self.s, a[:, k]) for k in range(3)], -1) for a in (self.centre, self.anterior, self.lateral)]
-        return out[0], _unit(out[1]), _unit(out[2])
+        return out[0], unit(out[1]), unit(out[2])
 
     def point_at(self, s, theta):
         c, n, b = self.frame_at(s)
@@ -482,8 +478,8 @@ def _wound(env, inc, bone_scene, rng, n=160, exposure=0.7):
     Pc, ec = env.point_at(np.array([sc]), np.array([inc.theta_c]))
     # Tangential direction towards the wound centre.
     to_c = Pc - P0
-    to_c = _unit(to_c - np.sum(to_c * e, -1, keepdims=True) * e)
-    d = _unit(-e + (0.45 - 0.2 * exposure) * to_c)
+    to_c = unit(to_c - np.sum(to_c * e, -1, keepdims=True) * e)
+    d = unit(-e + (0.45 - 0.2 * exposure) * to_c)
     t, _ = _cast(bone_scene, P0, d)
     r_here = env.radius_at(s, th)
     depth = np.where(np.isfinite(t), np.minimum(t, r_here - 4.0), r_here - 4.0)
@@ -550,7 +546,7 @@ def _remnants(femur, rim_bottom, rng, n_patches=8):
         pm = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(V[used], np.float64)), o3d.utility.Vector3iVector(np.array(remap[ftri], np.int32)))
         pm.vertex_normals = o3d.utility.Vector3dVector(np.array(nrm[used], np.float64))
         pm = pm.subdivide_midpoint(1)
-        pv, pn = np.asarray(pm.vertices), _unit(np.asarray(pm.vertex_normals))
+        pv, pn = np.asarray(pm.vertices), unit(np.asarray(pm.vertex_normals))
         q = np.clip(np.linalg.norm(pv - V[i], axis=1) / rho, 0, 1)
         lift = 0.3 + h * (1 - q**2) ** 2 * (1 + 0.25 * rng.standard_normal(len(pv)))
         patches.append(_mesh(pv + lift[:, None] * pn, np.asarray(pm.triangles), f"remnant_{k}"))
@@ -564,9 +560,9 @@ def _sweep_rect(path, width_dir, widths, thicks, name):
     """Closed box-section tube along ``path`` (P, 3); width along ``width_dir`` (P, 3)."""
     path = np.asarray(path, float)
     tang = np.gradient(path, axis=0)
-    tang = _unit(tang)
+    tang = unit(tang)
     w = width_dir - np.sum(width_dir * tang, -1, keepdims=True) * tang
-    w = _unit(w)
+    w = unit(w)
     h = np.cross(tang, w)
     corners = []
     for sw, sh in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
@@ -591,7 +587,7 @@ def _polyline_spline(ctrl, n=40):
 def _retractor(P0, e, Pb, to_c, rng, name):
     """A Hohmann-style retractor: blade down the wound wall with a hooked tip, bent over the rim, handle outwards."""
     out = -to_c
-    wall = _unit(Pb - P0)
+    wall = unit(Pb - P0)
     deep = P0 + 0.85 * (Pb - P0)
     ctrl = [
         deep + 3.0 * to_c + 3.0 * wall,  # hooked tip, over the bone edge
@@ -608,7 +604,7 @@ def _retractor(P0, e, Pb, to_c, rng, name):
     widths = np.interp(frac, [0, 0.03, 0.45, 0.6, 1], [14.0, 20.0, 20.0, 13.0, 13.0])
     thicks = np.interp(frac, [0, 0.45, 0.6, 1], [1.4, 1.6, 3.0, 3.0])
     blade = _sweep_rect(path, width_dir, widths, thicks, name)
-    grip_dir = _unit(path[-1] - path[-4])
+    grip_dir = unit(path[-1] - path[-4])
     grip = _cylinder(path[-1] - 5 * grip_dir, path[-1] + 80 * grip_dir, 9.0, 20, name + "_grip")
     return _concat([blade, grip], name)
 
@@ -636,7 +632,7 @@ def _table_and_sheet(env, ax, rng):
     """Table box under the leg and a wavy drape sheet on it. Returns (table, sheet, table_top_point)."""
     P = env.points().reshape(-1, 3)
     up = ax.up
-    along = _unit(ax.thigh_up - (ax.thigh_up @ up) * up)
+    along = unit(ax.thigh_up - (ax.thigh_up @ up) * up)
     side = np.cross(up, along)
     h = float(np.min(P @ up)) - 2.0
     proj = P @ along
@@ -682,7 +678,7 @@ def _rig(env, ax, table_top, rng):
     socket = ball_c + 10.0 * T_top
     foot = socket - (socket @ up - h_table) * up
     parts.append(_cylinder(ball_c, foot, 14.0, 20, "hip_post"))
-    parts.append(_box(foot + 6.0 * up, np.stack([T_top - (T_top @ up) * up + 1e-9, np.cross(up, _unit(T_top - (T_top @ up) * up + 1e-9)), up], 1)
+    parts.append(_box(foot + 6.0 * up, np.stack([T_top - (T_top @ up) * up + 1e-9, np.cross(up, unit(T_top - (T_top @ up) * up + 1e-9)), up], 1)
                       if abs(T_top @ up) < 0.99 else np.eye(3), [60.0, 60.0, 6.0], "hip_base"))
     # Shin holder: a cradle (half tube) under the distal shin on a post.
     s_h = ax.ankle_s + 70.0
@@ -912,7 +908,7 @@ def exposed_femur_points(knee, exposure=1.0, n=2000, seed=0, *, n_views=64, rays
     hits = []
     for _ in range(n_views):
         while True:
-            d = _unit(rng.standard_normal(3))
+            d = unit(rng.standard_normal(3))
             if d @ ec > np.cos(np.radians(55)):
                 break
         origin = Pc + rng.uniform(250, 450) * d
@@ -920,7 +916,7 @@ def exposed_femur_points(knee, exposure=1.0, n=2000, seed=0, *, n_views=64, rays
         w = rng.dirichlet(np.ones(3), rays_per_view)
         idx = rng.integers(0, len(rim), (rays_per_view, 2))
         tgt = w[:, :1] * Pc + w[:, 1:2] * rim[idx[:, 0]] + w[:, 2:3] * rim[idx[:, 1]]
-        dirs = _unit(tgt - origin)
+        dirs = unit(tgt - origin)
         t, gid = _cast(scene, np.broadcast_to(origin, dirs.shape), dirs)
         ok = np.isfinite(t)
         ok[ok] = labels[gid[ok]] == LABELS["femur"]

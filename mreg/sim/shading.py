@@ -16,6 +16,7 @@ import functools
 
 import numpy as np
 
+from mreg.geometry.se3_np import inverse
 from mreg.sim.blocks import hit_column_span
 from mreg.sim.scene import MATERIALS
 
@@ -160,13 +161,6 @@ def _view_grid(fx, fy, cx, cy, W, H):
     return xn, yn, V, bg
 
 
-def _inv(T):
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
 def _tile_index(a, b, freq):
     """Flat TILE x TILE texel index of surface coordinates a, b (mm) at ``freq`` texels per mm (intp: np.take's own type)."""
     i = np.multiply(a, freq).astype(np.intp)
@@ -254,11 +248,11 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
     bloody_all = tissue.view(bool) | ((code == 2) & near.view(bool))
     del code, tissue, near
     # Scene-frame position p_s = z * (R d) + t (texture coordinates).
-    T_scene_cam = _inv(np.asarray(render_out["T_world_scene"], np.float64)) @ T_world_cam
+    T_scene_cam = inverse(np.asarray(render_out["T_world_scene"], np.float64)) @ T_world_cam
     R, t = T_scene_cam[:3, :3], T_scene_cam[:3, 3]
     # Light in the camera frame.
     if light.position_world is not None:
-        T_cam_world = _inv(T_world_cam)
+        T_cam_world = inverse(T_world_cam)
         Lp = T_cam_world[:3, :3] @ np.asarray(light.position_world, float) + T_cam_world[:3, 3]
         La = T_cam_world[:3, :3] @ np.asarray(light.aim_world if light.aim_world is not None else T_world_cam[:3, 3], float) + T_cam_world[:3, 3]
     else:
@@ -543,7 +537,7 @@ def _material_ids(names):
 def _light_cam(light, T_world_cam):
     """(position (3,), unit spot axis (3,)) of a SurgicalLight in the camera frame."""
     if light.position_world is not None:
-        T_cam_world = _inv(T_world_cam)
+        T_cam_world = inverse(T_world_cam)
         Lp = T_cam_world[:3, :3] @ np.asarray(light.position_world, float) + T_cam_world[:3, 3]
         La = T_cam_world[:3, :3] @ np.asarray(light.aim_world, float) + T_cam_world[:3, 3]
     else:
@@ -671,7 +665,7 @@ def shade_session(render_out, T_world_cam, colour, *, raycaster=None, frame_seed
     blood_ok = _material_ids(_BLOOD_MATERIALS)
     blood_rgb = [f32(x) for x in colour.blood_rgb]
     tex_table, spec_table = _texture_table(), _spec_table()
-    T_scene_cam = _inv(np.asarray(render_out["T_world_scene"], np.float64)) @ T_world_cam
+    T_scene_cam = inverse(np.asarray(render_out["T_world_scene"], np.float64)) @ T_world_cam
     R, t = T_scene_cam[:3, :3], T_scene_cam[:3, 3] + np.asarray(colour.tex_offset_mm)
     m_all = render_out["material"].astype(np.intp)
     m_all += 1

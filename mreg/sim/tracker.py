@@ -23,12 +23,12 @@ import dataclasses
 
 import numpy as np
 
+from mreg.geometry.normals import point_cloud_normals
+from mreg.geometry.se3_np import axis_angle, from_rt, inverse, transform_points, unit
+
 
 class TrackerError(ValueError):
     """Bad tracker, marker or probe input, or a marker outside the working volume when that is enforced."""
-
-
-# ----------------------------------------------------------------------------- small SE(3) helpers (float64)
 
 
 def _as_pose(T, name="T"):
@@ -38,54 +38,6 @@ def _as_pose(T, name="T"):
     if not np.all(np.isfinite(T)):
         raise TrackerError(f"{name} holds NaN or inf")
     return T
-
-
-def rigid_inverse(T):
-    """Inverse of rigid transforms (..., 4, 4), float64 NumPy."""
-    T = np.asarray(T, dtype=np.float64)
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ T[..., :3, 3:])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def _from_rt(R, t):
-    R = np.asarray(R, dtype=np.float64)
-    T = np.zeros(R.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def axis_angle_matrix(axis, angle_rad):
-    """Rotation matrix (3, 3) about a unit axis (3,) by angle_rad (Rodrigues)."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + np.sin(angle_rad) * K + (1.0 - np.cos(angle_rad)) * (K @ K)
-
-
-def rotation_angle_deg(R):
-    """Angle (deg) of rotation matrices (..., 3, 3), robust near 0 and pi."""
-    R = np.asarray(R, dtype=np.float64)
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    return np.degrees(np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), 0.5 * (tr - 1.0)))
-
-
-def _transform(T, p):
-    return p @ T[..., :3, :3].swapaxes(-1, -2) + T[..., None, :3, 3]
-
-
-def _unit(v):
-    v = np.asarray(v, dtype=np.float64)
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    if np.any(n < 1e-12):
-        raise TrackerError("zero-length direction vector")
-    return v / n
 
 
 def kabsch(points_src, points_dst, weights=None):
@@ -110,7 +62,7 @@ def kabsch(points_src, points_dst, weights=None):
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     D = np.diag([1.0, 1.0, d if d != 0 else 1.0])
     R = Vt.T @ D @ U.T
-    return _from_rt(R, cq - R @ cp)
+    return from_rt(R, cq - R @ cp)
 
 
 # ----------------------------------------------------------------------------- markers
@@ -235,7 +187,7 @@ def in_working_volume(points_tracker, model):
 def marker_visible(T_tracker_marker, marker, model):
     """True if all fiducials are in the working volume and the marker faces the tracker."""
     T = _as_pose(T_tracker_marker, "T_tracker_marker")
-    f = _transform(T, marker.fiducials_mm)
+    f = transform_points(T, marker.fiducials_mm)
     if not np.all(in_working_volume(f, model)):
         return False
     to_tracker = -T[:3, 3] / max(np.linalg.norm(T[:3, 3]), 1e-9)
@@ -274,7 +226,7 @@ def measure_marker(T_tracker_marker_true, marker, model, rng, return_visible=Fal
             f"marker {marker.name!r} at {np.round(T[:3, 3], 1).tolist()} mm (tracker frame) is outside the "
             f"working volume or faces away from the tracker"
         )
-    f = _transform(T, marker.fiducials_mm)
+    f = transform_points(T, marker.fiducials_mm)
     if model.fiducial_rms_mm > 0:
         f = f + fiducial_noise(f, model, rng)
         T = kabsch(marker.fiducials_mm, f)
@@ -299,11 +251,11 @@ def default_T_camMarker_cam():
     that its fiducials face up and backwards (+z_marker = camera (0, -0.766, -0.643), i.e. 50 deg
     from straight up, towards the back), which is where the tracker usually stands.
     """
-    z = _unit(np.array([0.0, -np.cos(np.radians(40.0)), -np.sin(np.radians(40.0))]))
+    z = unit(np.array([0.0, -np.cos(np.radians(40.0)), -np.sin(np.radians(40.0))]))
     x = np.array([1.0, 0.0, 0.0])
     y = np.cross(z, x)
-    T_cam_camMarker = _from_rt(np.stack([x, y, z], 1), np.array([15.0, -75.0, -35.0]))
-    return rigid_inverse(T_cam_camMarker)
+    T_cam_camMarker = from_rt(np.stack([x, y, z], 1), np.array([15.0, -75.0, -35.0]))
+    return inverse(T_cam_camMarker)
 
 
 def perturb_calibration(T, rot_err_deg, trans_err_mm, rng, return_error=False):
@@ -317,9 +269,9 @@ def perturb_calibration(T, rot_err_deg, trans_err_mm, rng, return_error=False):
     T = _as_pose(T, "T")
     if rot_err_deg < 0 or trans_err_mm < 0:
         raise TrackerError(f"calibration errors must be >= 0, got {rot_err_deg} deg, {trans_err_mm} mm")
-    axis = _unit(rng.standard_normal(3))
-    direction = _unit(rng.standard_normal(3))
-    E = _from_rt(axis_angle_matrix(axis, np.radians(rot_err_deg)), direction * trans_err_mm)
+    axis = unit(rng.standard_normal(3))
+    direction = unit(rng.standard_normal(3))
+    E = from_rt(axis_angle(axis, np.radians(rot_err_deg)), direction * trans_err_mm)
     T_cal = T @ E
     return (T_cal, E) if return_error else T_cal
 
@@ -351,25 +303,25 @@ def femur_marker_mount(
     """
     P = np.asarray(femur_points, dtype=np.float64)
     h, d = np.asarray(head_centre, float), np.asarray(distal_centre, float)
-    axis = _unit(h - d)
-    lat = _unit(np.asarray(lateral_dir, float) - (np.asarray(lateral_dir, float) @ axis) * axis)
-    ant = _unit(np.cross(axis, lat))
+    axis = unit(h - d)
+    lat = unit(np.asarray(lateral_dir, float) - (np.asarray(lateral_dir, float) @ axis) * axis)
+    ant = unit(np.cross(axis, lat))
     if ant @ np.asarray(anterior_dir, float) < 0:
         ant = -ant
     height = (P - d) @ axis
     band = np.abs(height - pin_height_mm) < 6.0
     if band.sum() < 3:
         raise TrackerError(f"no femur surface points within 6 mm of the pin height {pin_height_mm} mm")
-    pin_dir = _unit(np.cos(np.radians(standoff_anterior_deg)) * lat + np.sin(np.radians(standoff_anterior_deg)) * ant)
+    pin_dir = unit(np.cos(np.radians(standoff_anterior_deg)) * lat + np.sin(np.radians(standoff_anterior_deg)) * ant)
     q = P[band]
     entry = q[np.argmax((q - d) @ pin_dir)]
     origin = entry + standoff_mm * pin_dir
-    z = ant if face_dir is None else _unit(np.asarray(face_dir, float))
-    z = _unit(z - (z @ pin_dir) * pin_dir)
+    z = ant if face_dir is None else unit(np.asarray(face_dir, float))
+    z = unit(z - (z @ pin_dir) * pin_dir)
     x = pin_dir
     y = np.cross(z, x)
-    T_femur_femurMarker = _from_rt(np.stack([x, y, z], 1), origin)
-    return rigid_inverse(T_femur_femurMarker)
+    T_femur_femurMarker = from_rt(np.stack([x, y, z], 1), origin)
+    return inverse(T_femur_femurMarker)
 
 
 # ----------------------------------------------------------------------------- the chain (paper eq. 1)
@@ -384,7 +336,7 @@ def T_cam_femurMarker_from_tracker(T_tracker_camMarker, T_tracker_femurMarker, T
     a = _as_pose(T_tracker_camMarker, "T_tracker_camMarker")
     b = _as_pose(T_tracker_femurMarker, "T_tracker_femurMarker")
     c = _as_pose(T_camMarker_cam, "T_camMarker_cam")
-    return rigid_inverse(c) @ rigid_inverse(a) @ b
+    return inverse(c) @ inverse(a) @ b
 
 
 def T_cam_femur_from_tracker(T_tracker_camMarker, T_tracker_femurMarker, T_camMarker_cam, T_femurMarker_femur):
@@ -393,32 +345,7 @@ def T_cam_femur_from_tracker(T_tracker_camMarker, T_tracker_femurMarker, T_camMa
     return T_cam_femurMarker_from_tracker(T_tracker_camMarker, T_tracker_femurMarker, T_camMarker_cam) @ d
 
 
-def look_at_tracker(target, eye, image_up=(0.0, 0.0, 1.0)):
-    """``T_world_tracker`` for a tracker at ``eye`` looking at ``target`` (world, mm), z forward, y down."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = _unit(target - eye)
-    x = np.cross(z, np.asarray(image_up, float))
-    if np.linalg.norm(x) < 1e-9:
-        raise TrackerError("look_at_tracker: image_up is parallel to the viewing direction")
-    x = _unit(x)
-    return _from_rt(np.stack([x, np.cross(z, x), z], 1), eye)
-
-
 # ----------------------------------------------------------------------------- the digitising probe
-
-
-def estimate_normals(points, k=12):
-    """Outward-ish unit normals (N, 3) by local PCA, oriented away from the cloud's centroid."""
-    from scipy.spatial import cKDTree
-
-    P = np.asarray(points, dtype=np.float64)
-    k = min(k, len(P))
-    _, idx = cKDTree(P).query(P, k)
-    nb = P[idx] - P[idx].mean(1, keepdims=True)
-    _, _, vt = np.linalg.svd(np.einsum("nki,nkj->nij", nb, nb))
-    n = vt[:, 2]
-    flip = np.sum(n * (P - P.mean(0)), 1) < 0
-    return np.where(flip[:, None], -n, n)
 
 
 def paint_strokes(points, n_points, rng, spacing_mm=None, stroke_length=40, max_turn_deg=35.0):
@@ -471,7 +398,7 @@ def paint_strokes(points, n_points, rng, spacing_mm=None, stroke_length=40, max_
             cand, d, dist = cand[ok], d[ok], dist[ok]
             dirs = d / dist[:, None]
             if heading is None:
-                score = dirs @ _unit(rng.standard_normal(3))
+                score = dirs @ unit(rng.standard_normal(3))
             else:
                 score = dirs @ heading
                 if not (score >= cos_turn).any():
@@ -479,7 +406,7 @@ def paint_strokes(points, n_points, rng, spacing_mm=None, stroke_length=40, max_
                 score = np.where(score >= cos_turn, score, -np.inf)
             score = score + 0.1 * rng.standard_normal(len(score)) - 0.3 * np.abs(dist / step - 1.0)
             j = int(np.argmax(score))
-            heading = dirs[j] if heading is None else _unit(0.5 * (dirs[j] + heading))
+            heading = dirs[j] if heading is None else unit(0.5 * (dirs[j] + heading))
             cur = int(cand[j])
         for k in mine:
             min_prev = np.minimum(min_prev, np.linalg.norm(P - P[k], axis=1))
@@ -490,14 +417,14 @@ def paint_strokes(points, n_points, rng, spacing_mm=None, stroke_length=40, max_
 
 def _probe_pose(tip_tracker, shaft_dir, to_tracker, probe):
     """T_tracker_probe with the tip at tip_tracker, tip axis along shaft_dir, fiducials facing the tracker."""
-    y = -_unit(shaft_dir)  # the probe's -y runs from the marker to the tip
+    y = -unit(shaft_dir)  # the probe's -y runs from the marker to the tip
     z = to_tracker - (to_tracker @ y) * y
     if np.linalg.norm(z) < 1e-6:
         z = np.cross(y, [1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.cross(y, [0.0, 1.0, 0.0])
-    z = _unit(z)
+    z = unit(z)
     x = np.cross(y, z)
     R = np.stack([x, y, z], 1)
-    return _from_rt(R, tip_tracker - R @ probe.tip_mm)
+    return from_rt(R, tip_tracker - R @ probe.tip_mm)
 
 
 def digitise(
@@ -536,14 +463,14 @@ def digitise(
         raise TrackerError(f"tip_noise_mm must be >= 0, got {tip_noise_mm}")
     T_fm_f = _as_pose(T_femurMarker_femur, "T_femurMarker_femur")
     if surface_normals_femur is None:
-        normals = estimate_normals(P)
+        normals = point_cloud_normals(P)
     else:
         normals = np.asarray(surface_normals_femur, dtype=np.float64)
         if normals.shape != P.shape:
             raise TrackerError(f"surface_normals_femur shape {normals.shape} != points shape {P.shape}")
-        normals = _unit(normals)
+        normals = unit(normals)
     idx, stroke = paint_strokes(P, n_points, rng, spacing_mm=spacing_mm)
-    true_fm = _transform(T_fm_f, P[idx])
+    true_fm = transform_points(T_fm_f, P[idx])
     tips_fm = true_fm + rng.standard_normal(true_fm.shape) * (tip_noise_mm / np.sqrt(3.0))
     if model is not None:
         if T_tracker_femurMarker is None:
@@ -554,22 +481,22 @@ def digitise(
         if probe.tip_mm is None:
             raise TrackerError(f"marker {probe.name!r} has no tip_mm: not a probe")
         n_t = normals[idx] @ (T_t_fm[:3, :3] @ T_fm_f[:3, :3]).T
-        tips_t = _transform(T_t_fm, tips_fm)
+        tips_t = transform_points(T_t_fm, tips_fm)
         out = np.empty_like(tips_fm)
         cos_max = np.cos(np.radians(max_tilt_deg))
         for i in range(len(idx)):
             # Shaft direction: into the surface, tilted by a random angle <= max_tilt_deg.
             while True:
                 s = -n_t[i] + np.tan(np.radians(max_tilt_deg)) * rng.uniform(-1, 1, 3)
-                s = _unit(s)
+                s = unit(s)
                 if -s @ n_t[i] >= cos_max:
                     break
-            to_tracker = _unit(-tips_t[i])
+            to_tracker = unit(-tips_t[i])
             T_t_probe = _probe_pose(tips_t[i], s, to_tracker, probe)
             T_t_probe_meas = measure_marker(T_t_probe, probe, model, rng)
             T_t_fm_meas = measure_marker(T_t_fm, femur_marker, model, rng)
             tip_meas = T_t_probe_meas[:3, :3] @ probe.tip_mm + T_t_probe_meas[:3, 3]
-            out[i] = rigid_inverse(T_t_fm_meas)[:3, :3] @ tip_meas + rigid_inverse(T_t_fm_meas)[:3, 3]
+            out[i] = inverse(T_t_fm_meas)[:3, :3] @ tip_meas + inverse(T_t_fm_meas)[:3, 3]
         tips_fm = out
     if return_details:
         return tips_fm, {"indices": idx, "stroke_id": stroke, "true_points_femurMarker": true_fm}

@@ -13,22 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from mreg.geometry.se3_np import minimal_rotation
 from mreg.io.frames import LABELS
 
 
 class ViewError(ValueError):
     """Bad arguments to the view helpers (shapes, pixel outside the image, empty label)."""
-
-
-def _minimal_rotation(a, b):
-    """Rotation (3, 3) taking unit vector a onto unit vector b by the smallest angle."""
-    from mreg.sim.motion import rotvec_to_matrix
-
-    c = np.cross(a, b)
-    s = np.linalg.norm(c)
-    if s < 1e-12:
-        return np.eye(3)
-    return rotvec_to_matrix(c / s * np.arctan2(s, float(a @ b)))
 
 
 def aim_target_at_pixel(T_world_cam, target_world, K, target_rc):
@@ -49,7 +39,7 @@ def aim_target_at_pixel(T_world_cam, target_world, K, target_rc):
     if n < 1e-9:
         raise ViewError("the target lies at the camera centre")
     out = T.copy()
-    out[:3, :3] = T[:3, :3] @ _minimal_rotation(ray, to_target / n)
+    out[:3, :3] = T[:3, :3] @ minimal_rotation(ray, to_target / n)
     return out
 
 

@@ -149,7 +149,7 @@ def truth_at(truth, t):
         return truth[-1][1] if t - ts[-1] < 0.05 else None
     (t0, T0), (t1, T1) = truth[k - 1], truth[k]
     a = (t - t0) / max(t1 - t0, 1e-12)
-    return T0 @ se3_np.exp(a * se3_np.log(se3_np.inverse(T0) @ T1))
+    return se3_np.interpolate(T0, T1, a)
 
 
 def track(cfg, out_dir, pipeline=None, source=None, progress=True):
