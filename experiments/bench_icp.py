@@ -67,7 +67,8 @@ def measure(args, n_cpus):
     from mreg.registration import field as F
     from mreg.registration import icp as I
     from mreg.registration import synthetic as S
-    from mreg.sim.anatomy import load_bone, to_open3d
+    from mreg.io.mesh import to_open3d
+    from mreg.sim.anatomy import load_bone
 
     mesh = load_bone("femur")
     t = time.perf_counter()

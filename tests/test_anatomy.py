@@ -9,8 +9,10 @@ from scipy.spatial import cKDTree
 
 from mreg.geometry import se3_np
 from mreg.sim import anatomy as A
-from mreg.sim.anatomy import (AnatomyError, MeshError, assemble_knee, femur_anatomical_frame, load_bone,
-                              load_mesh, mesh_volume_mm3, mirror_mesh, parametric_femur)
+from mreg.io.mesh import Mesh, MeshError, load_mesh, raycasting_scene, to_open3d
+from mreg.sim.anatomy import assemble_knee, load_bone, mesh_volume_mm3, mirror_mesh
+from mreg.sim.femur_frame import FEMUR_LANDMARKS, AnatomyError, femur_anatomical_frame, femur_axes_guess
+from mreg.sim.parametric import marching_tetrahedra, parametric_femur
 
 HAVE_BONES = A._bones_present(None)
 needs_bones = pytest.mark.skipif(not HAVE_BONES, reason="shared anatomy meshes not found")
@@ -37,7 +39,7 @@ def _inside_count(knee, a, b):
     """Vertices of b inside a (Open3D occupancy)."""
     import open3d as o3d
 
-    scene = A._raycast_scene(knee.bone_in_femur(a))
+    scene = raycasting_scene([knee.bone_in_femur(a)])
     q = o3d.core.Tensor(knee.bone_in_femur(b).vertices.astype(np.float32))
     return int(scene.compute_occupancy(q, nsamples=3).numpy().sum())
 
@@ -68,7 +70,7 @@ def test_units_detected_or_refused(tmp_path, femur):
     import open3d as o3d
 
     def write(scale, name):
-        m = A.to_open3d(dataclasses.replace(femur, vertices=femur.vertices / 1000.0 * scale))
+        m = to_open3d(dataclasses.replace(femur, vertices=femur.vertices / 1000.0 * scale))
         path = tmp_path / name
         assert o3d.io.write_triangle_mesh(str(path), m)
         return path
@@ -109,7 +111,7 @@ def test_femur_frame_sizes_and_landmarks(femur, frame):
     assert R[1, 0] < -0.95  # x: subject's right = lateral = -y of a right femur file
     assert R[0, 1] > 0.95 and R[2, 2] > 0.95  # y anterior (+x file), z superior (+z file)
     lm = {k: (v - frame.distal_centre) @ R for k, v in frame.landmarks.items()}  # in anat coords
-    assert set(lm) == set(A.FEMUR_LANDMARKS)
+    assert set(lm) == set(FEMUR_LANDMARKS)
     assert np.allclose(lm["distal_centre"], 0.0)
     assert lm["lateral_epicondyle"][0] > 30 and lm["medial_epicondyle"][0] < -30
     assert np.allclose(frame.landmarks["distal_centre"],
@@ -137,7 +139,7 @@ def test_mirrored_femur_gives_left_frame(femur, frame):
     assert np.allclose(R_l, M3 @ R_r @ np.diag([-1.0, 1.0, 1.0]), atol=1e-9)
     assert R_l[1, 0] < -0.95  # x still towards -y (the subject's right) ...
     assert lf.transepicondylar_axis[1] > 0.95 and frame.transepicondylar_axis[1] < -0.95  # ... lateral flips
-    for k in A.FEMUR_LANDMARKS:
+    for k in FEMUR_LANDMARKS:
         assert np.allclose(lf.landmarks[k], M3 @ frame.landmarks[k], atol=1e-9), k
     assert lf.length_mm == pytest.approx(frame.length_mm)
     with pytest.raises(MeshError, match="right femur"):
@@ -164,7 +166,7 @@ def _angle_deg(Ra, Rb):
 def test_frame_moves_with_the_mesh(femur, frame, seed):
     T = _rigid(seed)
     moved = femur_anatomical_frame(femur.transformed(T), "right")
-    for k in A.FEMUR_LANDMARKS:
+    for k in FEMUR_LANDMARKS:
         assert np.linalg.norm(se3_np.transform_points(T, frame.landmarks[k]) - moved.landmarks[k]) < 0.01, k
     assert _angle_deg(T[:3, :3] @ frame.T_femur_anat[:3, :3], moved.T_femur_anat[:3, :3]) < 0.01
     assert moved.length_mm == pytest.approx(frame.length_mm) and moved.head_radius_mm == pytest.approx(frame.head_radius_mm)
@@ -176,7 +178,7 @@ def test_frame_moves_with_the_mesh(femur, frame, seed):
 
 
 def test_axes_guess_finds_the_long_axis_and_the_head(femur, frame):
-    up, medial = A.femur_axes_guess(femur.vertices)
+    up, medial = femur_axes_guess(femur.vertices)
     assert up @ frame.mechanical_axis > 0.98  # the shaft (anatomical) axis runs some 5-10 deg off the mechanical axis
     assert medial @ -frame.transepicondylar_axis > 0.9  # the head sits medially (and a little anterior)
 
@@ -339,7 +341,7 @@ def test_parametric_femur_is_watertight_with_valid_frame(pfemur):
     assert pfemur.source == "parametric" and "parametric" in pfemur.name
     assert _closed_manifold(pfemur)
     assert mesh_volume_mm3(pfemur) > 3e5
-    m = A.to_open3d(pfemur)  # works on the cached, read-only arrays
+    m = to_open3d(pfemur)  # works on the cached, read-only arrays
     assert m.is_edge_manifold() and m.is_vertex_manifold() and m.is_orientable()
     ff = femur_anatomical_frame(pfemur, "right")
     assert ff.length_mm == pytest.approx(430.0, abs=10.0)
@@ -364,13 +366,13 @@ def test_parametric_bad_arguments():
 def test_marching_tetrahedra_sphere():
     g = np.arange(-12.0, 12.01, 1.0)
     P = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1)
-    v, f = A.marching_tetrahedra(np.linalg.norm(P, axis=-1) - 8.0, np.array([-12.0] * 3), 1.0)
-    mesh = A.Mesh(vertices=v, triangles=f)
+    v, f = marching_tetrahedra(np.linalg.norm(P, axis=-1) - 8.0, np.array([-12.0] * 3), 1.0)
+    mesh = Mesh(vertices=v, triangles=f)
     assert _closed_manifold(mesh)
     assert np.allclose(np.linalg.norm(v, axis=1), 8.0, atol=0.2)
     assert mesh_volume_mm3(mesh) == pytest.approx(4 / 3 * np.pi * 8.0**3, rel=0.03)
     with pytest.raises(MeshError, match="boundary"):
-        A.marching_tetrahedra(np.linalg.norm(P, axis=-1) - 20.0, np.array([-12.0] * 3), 1.0)
+        marching_tetrahedra(np.linalg.norm(P, axis=-1) - 20.0, np.array([-12.0] * 3), 1.0)
 
 
 @pytest.mark.slow
@@ -399,7 +401,7 @@ def _random_move(rng):
 def _write_stl(mesh, path, T=np.eye(4), scale=1.0):
     import open3d as o3d
 
-    m = A.to_open3d(mesh.transformed(T))
+    m = to_open3d(mesh.transformed(T))
     m.vertices = o3d.utility.Vector3dVector(np.asarray(m.vertices) * scale)
     assert o3d.io.write_triangle_mesh(str(path), m)
     return path

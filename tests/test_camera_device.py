@@ -9,7 +9,7 @@ import pytest
 from mreg.config import load_config
 from mreg.io.frames import LABELS
 from mreg.sim import camera as C, capture, d415_device as D, scene
-from mreg.sim.anatomy import Mesh
+from mreg.io.mesh import Mesh
 from mreg.sim.defaults import sim_config
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.scene import SceneMesh
@@ -289,7 +289,7 @@ def test_population_off_is_the_bench_without_a_unit_and_the_unit_changes_depth_o
 def test_moved_view_matches_a_render_of_the_moved_camera():
     import cv2
 
-    from mreg.sim.anatomy import parametric_femur
+    from mreg.sim.parametric import parametric_femur
 
     from mreg.geometry.se3_np import look_at
 

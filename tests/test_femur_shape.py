@@ -6,8 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from mreg.io.mesh import to_open3d
 from mreg.sim import anatomy as A
 from mreg.sim import femur_shape as FS
+from mreg.sim.femur_frame import femur_anatomical_frame
 from mreg.sim.defaults import sim_config
 
 needs_bones = pytest.mark.skipif(not A._bones_present(None), reason="shared anatomy meshes not found")
@@ -17,7 +19,7 @@ needs_bp3d = pytest.mark.skipif(not BP3D.is_file(), reason="BodyParts3D femur no
 
 def _twin(path):
     mesh, _, _ = A._twin_femur(str(path.resolve()), A._dir_key(None), "")
-    return mesh, A.femur_anatomical_frame(mesh, "right")
+    return mesh, femur_anatomical_frame(mesh, "right")
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +28,7 @@ def femur_r():
 
 
 def _closed(mesh):
-    o = A.to_open3d(mesh)
+    o = to_open3d(mesh)
     return o.is_watertight() and o.is_edge_manifold() and o.is_vertex_manifold() and not o.is_self_intersecting()
 
 
@@ -48,7 +50,7 @@ def test_zero_amplitude_is_the_identity(femur_r):
 def test_scale_factors_measured_on_the_result_match_the_drawn_ones(femur_r):
     mesh, ff = femur_r
     s = FS.FemurShape(ml_scale=1.08, ap_scale=0.92, length_scale=1.05)
-    fd = A.femur_anatomical_frame(FS.deform_femur(mesh, ff, s), "right")
+    fd = femur_anatomical_frame(FS.deform_femur(mesh, ff, s), "right")
     assert fd.epicondylar_width_mm / ff.epicondylar_width_mm == pytest.approx(1.08, abs=0.005)
     assert fd.length_mm / ff.length_mm == pytest.approx(1.05, abs=0.005)
     assert fd.ap_depth_mm / ff.ap_depth_mm == pytest.approx(0.92, abs=0.02)  # the distal 35 mm band moves a little
@@ -71,7 +73,7 @@ def test_drawn_shapes_keep_a_closed_plausible_femur(path):
         assert _closed(md), s
         vol = A.mesh_volume_mm3(md) / A.mesh_volume_mm3(mesh) / (s.ml_scale * s.ap_scale * s.length_scale)
         assert abs(vol - 1.0) < 0.05, (vol, s)  # beyond the scale factors the volume changes by < 5 %
-        fd = A.femur_anatomical_frame(md, "right")  # landmarks recomputed on the deformed bone
+        fd = femur_anatomical_frame(md, "right")  # landmarks recomputed on the deformed bone
         assert abs(fd.epicondylar_width_mm / ff.epicondylar_width_mm / s.ml_scale - 1.0) < 0.05
         assert abs(fd.length_mm / ff.length_mm / s.length_scale - 1.0) < 0.02
         assert 18.0 < fd.head_radius_mm < 32.0

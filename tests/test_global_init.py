@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import pytest
 from scipy.spatial.transform import Rotation
 
+from mreg.io.mesh import Mesh, MeshError, to_open3d
 from mreg.registration import bone_model as B
 from mreg.registration import field as F
 from mreg.registration import global_init as G
@@ -86,17 +87,17 @@ def test_bone_model_cuts_the_field_along_the_mechanical_axis(femur, moved_model,
 
 
 def test_bad_models_give_clear_errors(femur, cache, tmp_path):
-    with pytest.raises(A.MeshError, match="wrong units"):
-        B.load_bone_model(A.Mesh(vertices=femur.vertices * 0.1, triangles=femur.triangles), cache_dir=cache)
+    with pytest.raises(MeshError, match="wrong units"):
+        B.load_bone_model(Mesh(vertices=femur.vertices * 0.1, triangles=femur.triangles), cache_dir=cache)
     import open3d as o3d
 
-    o3d.io.write_triangle_mesh(str(tmp_path / "cm.stl"), A.to_open3d(A.Mesh(femur.vertices * 0.1, femur.triangles)))
-    with pytest.raises(A.MeshError, match="plausible size"):
+    o3d.io.write_triangle_mesh(str(tmp_path / "cm.stl"), to_open3d(Mesh(femur.vertices * 0.1, femur.triangles)))
+    with pytest.raises(MeshError, match="plausible size"):
         B.load_bone_model(tmp_path / "cm.stl", cache_dir=cache)
     tibia = A.load_bone("tibia")
-    with pytest.raises(A.MeshError, match="not usable as a right femur"):
+    with pytest.raises(MeshError, match="not usable as a right femur"):
         B.load_bone_model(tibia, cache_dir=cache)
-    with pytest.raises(A.MeshError, match="not found"):
+    with pytest.raises(MeshError, match="not found"):
         B.load_bone_model(tmp_path / "missing.stl", cache_dir=cache)
 
 
@@ -159,7 +160,7 @@ def test_register_command_from_scratch_in_another_file_frame(moved_model, cache,
 
     from mreg.config import load_config
 
-    o3d.io.write_triangle_mesh(str(tmp_path / "femur_moved.stl"), A.to_open3d(moved_model.mesh))
+    o3d.io.write_triangle_mesh(str(tmp_path / "femur_moved.stl"), to_open3d(moved_model.mesh))
     pts, T_true = camera_view(moved_model, 21)
     np.savez(tmp_path / "p.npz", points=pts)
     rng = np.random.default_rng(0)

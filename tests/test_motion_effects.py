@@ -8,7 +8,7 @@ import pytest
 from mreg.config import load_config
 from mreg.io.frames import LABELS
 from mreg.sim import capture, motion_effects as mfx
-from mreg.sim.anatomy import Mesh
+from mreg.io.mesh import Mesh
 from mreg.sim.render import GroupedRaycaster, SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames
 from mreg.sim.scene import SceneMesh

@@ -122,7 +122,8 @@ def test_batched_matches_loop(frame_and_gt):
 
 
 def test_accepts_femur_frame_and_checks_side():
-    from mreg.sim.anatomy import femur_anatomical_frame, parametric_femur
+    from mreg.sim.femur_frame import femur_anatomical_frame
+    from mreg.sim.parametric import parametric_femur
 
     ff = femur_anatomical_frame(parametric_femur(grid_mm=3.0), "right")
     T = np.eye(4)

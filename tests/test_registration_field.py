@@ -54,7 +54,7 @@ def test_field_agrees_with_brute_force_within_half_a_voxel_diagonal(mesh, small_
     # brute force over densely sampled surface points as an independent oracle for the distances
     q, _, inside = (np.asarray(a) for a in F.lookup_nearest(fld, jnp.asarray(x, jnp.float32)))
     import open3d as o3d
-    from mreg.sim.anatomy import to_open3d
+    from mreg.io.mesh import to_open3d
 
     o3d.utility.random.seed(0)
     dense = np.asarray(to_open3d(mesh).sample_points_uniformly(200_000).points)

@@ -10,7 +10,8 @@ from mreg.registration import diff as D
 from mreg.registration import field as F
 from mreg.registration import icp as I
 from mreg.registration import synthetic as S
-from mreg.sim.anatomy import load_bone, to_open3d
+from mreg.io.mesh import to_open3d
+from mreg.sim.anatomy import load_bone
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,8 @@ import pytest
 
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.io.frames import LABELS
-from mreg.sim.anatomy import Mesh, load_bone
+from mreg.io.mesh import Mesh
+from mreg.sim.anatomy import load_bone
 from mreg.geometry.se3_np import look_at
 from mreg.sim.render import (FIELDS, RenderError, SceneRaycaster, blocked_segments, render_view, render_views,
                               visible_from)

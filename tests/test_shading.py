@@ -8,7 +8,7 @@ import pytest
 from mreg.config import load_config
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.sim import capture, shading
-from mreg.sim.anatomy import Mesh
+from mreg.io.mesh import Mesh
 from mreg.geometry.se3_np import look_at
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames

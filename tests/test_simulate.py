@@ -10,8 +10,8 @@ from mreg import cli
 from mreg.geometry import se3_np
 from mreg.config import load_config
 from mreg.io.frames import LABELS, load_frame
+from mreg.io.mesh import to_open3d
 from mreg.sim import capture, scene, tracker
-from mreg.sim.anatomy import to_open3d
 from mreg.sim.run import protocol_frames
 
 CFG = "experiments/configs/simulate.py"

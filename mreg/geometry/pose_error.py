@@ -79,7 +79,7 @@ def pose_errors(T_est_cam_femur, T_gt_cam_femur, femur_frame_or_T_femur_anat, si
     """Pose errors of estimated femur poses against the truth (Table 4 metrics).
 
     T_est_cam_femur, T_gt_cam_femur: (..., 4, 4), mm, broadcast together.
-    femur_frame_or_T_femur_anat: a FemurFrame (mreg.sim.anatomy) or its (4, 4) T_femur_anat.
+    femur_frame_or_T_femur_anat: a FemurFrame (mreg.sim.femur_frame) or its (4, 4) T_femur_anat.
     side: 'right' or 'left'; None takes the FemurFrame's side ('right' for a bare matrix).
     Returns a dict of (...) float64 arrays keyed by ERROR_KEYS (see the module docstring).
     """

@@ -1,7 +1,7 @@
 """The pre-operative femur model as registration needs it, in the model file's own frame.
 
 ``load_bone_model`` reads a femur mesh (any orientation and position, mm or m), finds its
-anatomical frame (``mreg.sim.anatomy.femur_anatomical_frame``) and builds (or reads from the
+anatomical frame (``mreg.sim.femur_frame.femur_anatomical_frame``) and builds (or reads from the
 cache) the closest-point field over the distal region *along the mechanical axis*: the
 vertices within ``length_mm`` of the distal-most vertex, heights measured along
 ``FemurFrame.mechanical_axis``, plus ``margin_mm`` (``field.region_bounds``). The distal
@@ -17,14 +17,15 @@ from typing import NamedTuple
 import numpy as np
 
 from mreg.geometry.normals import vertex_normals
+from mreg.io.mesh import EXTENT_RANGE_MM, MeshError, load_mesh
 from mreg.registration import field as F
 
 
 class BoneModel(NamedTuple):
     """A femur model: mesh, anatomical frame, closest-point field of the distal region (model frame, mm)."""
 
-    mesh: object                 # mreg.sim.anatomy.Mesh (vertices mm)
-    frame: object                # mreg.sim.anatomy.FemurFrame
+    mesh: object                 # mreg.io.mesh.Mesh (vertices mm)
+    frame: object                # mreg.sim.femur_frame.FemurFrame
     field: F.ClosestPointField   # over the distal region (+ margin)
     field_path: str              # its cache file
     distal_vertices: np.ndarray  # (M, 3) float64: vertices within length_mm of the distal end
@@ -46,26 +47,26 @@ def load_bone_model(mesh_or_path, side="right", voxel_mm=1.0, length_mm=120.0, m
     region: "distal" (the field over the distal length_mm along the mechanical axis) or "full"
     (the whole bone; distal_vertices are still the distal ones).
 
-    Raises mreg.sim.anatomy.MeshError when the file is missing or unreadable, the size fits
+    Raises mreg.io.mesh.MeshError when the file is missing or unreadable, the size fits
     neither mm nor m for a femur, or the shape is not that of a femur of this side.
     """
-    from mreg.sim import anatomy
+    from mreg.sim.femur_frame import femur_anatomical_frame
 
     if isinstance(mesh_or_path, (str, Path)):
-        mesh = anatomy.load_mesh(mesh_or_path, bone="femur", units=units)
+        mesh = load_mesh(mesh_or_path, bone="femur", units=units)
     else:
         mesh = mesh_or_path
         extent = float(np.max(np.ptp(np.asarray(mesh.vertices), 0)))
-        lo, hi = anatomy.EXTENT_RANGE_MM["femur"]
+        lo, hi = EXTENT_RANGE_MM["femur"]
         if not lo <= extent <= hi:
-            raise anatomy.MeshError(f"femur model is {extent:.1f} mm long (expected {lo:g}-{hi:g} mm): wrong units?")
+            raise MeshError(f"femur model is {extent:.1f} mm long (expected {lo:g}-{hi:g} mm): wrong units?")
     name = getattr(mesh, "source", "") or getattr(mesh, "name", "") or "the mesh"
     try:
-        frame = anatomy.femur_anatomical_frame(mesh, side)
-    except anatomy.MeshError as e:
-        raise anatomy.MeshError(f"{name}: not usable as a {side} femur model: {e}") from None
+        frame = femur_anatomical_frame(mesh, side)
+    except MeshError as e:
+        raise MeshError(f"{name}: not usable as a {side} femur model: {e}") from None
     except (ValueError, IndexError, np.linalg.LinAlgError) as e:  # e.g. a hull or fit on a shape unlike a femur
-        raise anatomy.MeshError(f"{name}: not usable as a {side} femur model: its shape does not fit a femur "
+        raise MeshError(f"{name}: not usable as a {side} femur model: its shape does not fit a femur "
                                 f"({type(e).__name__}: {e})") from None
     field, path = F.cached_field(mesh, voxel_mm=voxel_mm, region=region, length_mm=length_mm, margin_mm=margin_mm,
                                  cache_dir=cache_dir, axis=frame.mechanical_axis)

@@ -104,7 +104,7 @@ def run(cfg, out_dir, args):
     from mreg.registration import icp as I
     from mreg.registration import init as INIT
     from mreg.registration import synthetic as S
-    from mreg.sim.anatomy import MeshError
+    from mreg.io.mesh import MeshError
 
     try:
         pts, w = load_points(args.points)

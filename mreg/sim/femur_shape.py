@@ -17,7 +17,7 @@ Each step's displacement has a Lipschitz constant below 1 (checked; ``FemurShape
 0.8), so each map is injective: a closed mesh stays closed and free of self-intersections, with
 the same connectivity (watertight stays watertight). ``FemurShape()`` is the identity and
 ``deform_femur`` then returns the mesh itself. Landmarks of a deformed femur are recomputed from
-its geometry (``anatomy.femur_anatomical_frame``) by whoever needs them.
+its geometry (``femur_frame.femur_anatomical_frame``) by whoever needs them.
 """
 
 from __future__ import annotations

@@ -33,9 +33,10 @@ import numpy as np
 
 from mreg.geometry.se3_np import axis_angle, orthogonalise, unit
 from mreg.io.frames import LABELS
+from mreg.io.mesh import raycasting_scene
 from mreg.sim import scene as scenelib
 from mreg.sim.scene import SceneError, SceneMesh, _box, _concat, _cylinder, _grid_triangles, _mesh, _polyline_spline, \
-    _raycasting_scene, _sphere, _sweep_rect
+    _sphere, _sweep_rect
 
 CLEARANCE_MM = 1.0  # least distance of a lifted prop's vertices from the bones
 SPHERE_RADIUS_MM = 5.75  # passive reflective marker sphere (11.5 mm)
@@ -150,7 +151,7 @@ class BoneClearance:
         import open3d as o3d
 
         self._o3d = o3d
-        self.scene = _raycasting_scene(list(bone_meshes))
+        self.scene = raycasting_scene(list(bone_meshes))
 
     def too_close(self, points, clearance_mm=CLEARANCE_MM):
         """(N,) bool: points inside a bone or within clearance_mm of one."""
@@ -360,7 +361,7 @@ def wound_coverage(wound, meshes, spacing_mm=1.5):
     if len(rows) == 0 or not meshes:
         return 0.0
     pts = wound.centre + (lo[0] + cols * spacing_mm)[:, None] * u + (lo[1] + rows * spacing_mm)[:, None] * v + 400.0 * n
-    sc = _raycasting_scene(list(meshes))
+    sc = raycasting_scene(list(meshes))
     rays = np.concatenate([pts, np.broadcast_to(-n, pts.shape)], 1).astype(np.float32)
     t = sc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     return float(np.isfinite(t).mean())
@@ -446,7 +447,7 @@ def femur_marker(femur_mesh, T_femur_femurMarker, fiducials_marker, clearance=No
     T = np.asarray(T_femur_femurMarker, float)
     R, o = T[:3, :3], T[:3, 3]
     x, y, z = R[:, 0], R[:, 1], R[:, 2]
-    fem = _raycasting_scene([femur_mesh])
+    fem = raycasting_scene([femur_mesh])
     parts = []
     pins = []
     ends = []
@@ -550,7 +551,7 @@ def menisci(knee, bones, rng):
     ax = scenelib.leg_axes(knee)
     plateau = np.asarray(knee.landmarks["tibia_plateau_centre"], float)
     up, lat, ant = ax.shin_up, unit(ax.lateral - (ax.lateral @ ax.shin_up) * ax.shin_up), ax.shin_anterior
-    tib, fem = _raycasting_scene([bones["tibia"]]), _raycasting_scene([bones["femur"]])
+    tib, fem = raycasting_scene([bones["tibia"]]), raycasting_scene([bones["femur"]])
     parts = []
     n_phi, n_r = 18, 4
     for side, nm in ((1.0, "lateral"), (-1.0, "medial")):

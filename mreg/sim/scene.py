@@ -24,7 +24,7 @@ import numpy as np
 
 from mreg.geometry.se3_np import unit
 from mreg.io.frames import LABELS, LABEL_NAMES
-from mreg.sim.anatomy import Mesh
+from mreg.io.mesh import Mesh, raycasting_scene
 
 MATERIALS = ("bone", "cartilage", "skin", "fat", "muscle", "remnant", "metal", "drape", "table", "rig",
              # the clutter of props.py (appended: the first ten keep their ids)
@@ -139,15 +139,6 @@ def _smooth_noise(rng, shape, sigma, wrap_axes=()):
     mode = ["wrap" if a in wrap_axes else "reflect" for a in range(len(shape))]
     f = gaussian_filter(f, sigma, mode=mode)
     return (f - f.mean()) / (f.std() + 1e-12)
-
-
-def _raycasting_scene(meshes):
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    for m in meshes:
-        scene.add_triangles(o3d.core.Tensor(m.vertices.astype(np.float32)), o3d.core.Tensor(m.triangles.astype(np.uint32)))
-    return scene
 
 
 def _cast(scene, origins, directions):
@@ -336,7 +327,7 @@ def build_envelope(knee, bones=None, *, n_theta=112, seed=0):
     c, T, N, B = _centreline(ax, s)
     e = np.cos(theta)[None, :, None] * N[:, None] + np.sin(theta)[None, :, None] * B[:, None]
     prof = _profile_radius(s, theta)
-    scene = _raycasting_scene(list(bones.values()))
+    scene = raycasting_scene(list(bones.values()))
     t, _ = _cast(scene, c[:, None] + _CAST_R * e, -e)
     r_bone = np.where(np.isfinite(t), _CAST_R - t, 0.0)
     # Inner (posterior) side of a strong bend: rays there may reach the other segment's bone.
@@ -776,7 +767,7 @@ def build_scene(knee, *, exposure=0.7, n_retractors=2, remnants=True, seed=0, dr
                 parts.append(SceneMesh(sub, BONE_LABELS[name], mat, sub.name))
         else:
             parts.append(SceneMesh(mesh, BONE_LABELS.get(name, LABELS["background"]), "bone", name))
-    bone_scene = _raycasting_scene(list(bones.values()))
+    bone_scene = raycasting_scene(list(bones.values()))
     env = build_envelope(knee, bones, seed=int(rng.integers(1 << 31)))
     inc = make_incision(knee, env, float(exposure))
     if on:  # the arthrotomy runs on to the tibial tuberosity
@@ -791,7 +782,7 @@ def build_scene(knee, *, exposure=0.7, n_retractors=2, remnants=True, seed=0, dr
         parts.append(SceneMesh(mesh, LABELS["soft_tissue"], mat, mesh.name))
     if remnants:
         # Loop points that lie on the femur.
-        fscene = _raycasting_scene([bones["femur"]])
+        fscene = raycasting_scene([bones["femur"]])
         import open3d as o3d
 
         dist = fscene.compute_distance(o3d.core.Tensor(Pb.astype(np.float32))).numpy()
@@ -896,7 +887,7 @@ def exposed_femur_points(knee, exposure=1.0, n=2000, seed=0, *, n_views=64, rays
                         n_retractors=n_retractors)
     anatomy_labels = {LABELS[k] for k in ("femur", "tibia", "patella", "soft_tissue")}
     parts = [p for p in parts if p.label in anatomy_labels]
-    scene = _raycasting_scene([p.mesh for p in parts])
+    scene = raycasting_scene([p.mesh for p in parts])
     labels = np.array([p.label for p in parts])
     env = build_envelope(knee, seed=0)
     inc = make_incision(knee, env, exposure)

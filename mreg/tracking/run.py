@@ -305,8 +305,8 @@ def run(cfg, out_dir, args=None):
     from mreg.inference import InferenceError
     from mreg.io.frames import FrameError
     from mreg.io.sources import SourceError
+    from mreg.io.mesh import MeshError
     from mreg.registration.icp import RegistrationError
-    from mreg.sim.anatomy import MeshError
     from mreg.tracking.viewer import ViewerError
 
     try:

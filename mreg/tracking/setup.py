@@ -12,6 +12,7 @@ def femur_mesh_for(cfg, sim_knee=None):
     moved into the twin's femur frame (``tracking.run.open_source`` hands it to the twin). Else
     ``cfg.anatomy.femur``, else FemurR.stl of the sim config's anatomy folder.
     """
+    from mreg.io.mesh import load_mesh
     from mreg.sim import anatomy
 
     if sim_knee is None and str(cfg.source) == "sim":
@@ -21,7 +22,7 @@ def femur_mesh_for(cfg, sim_knee=None):
     if sim_knee is not None:
         return sim_knee.meshes["femur"], sim_knee.side
     if cfg.anatomy.femur:
-        return anatomy.load_mesh(cfg.anatomy.femur, bone="femur"), cfg.anatomy.side
+        return load_mesh(cfg.anatomy.femur, bone="femur"), cfg.anatomy.side
     return anatomy.load_bone("femur", cfg.sim.anatomy.dir or None), cfg.anatomy.side
 
 
