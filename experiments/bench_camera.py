@@ -1,4 +1,4 @@
-"""Timing of the D415 model (mreg/sim/camera.py) at 1280x720 and 640x360.
+"""Timing of the D415 model (mreg/sim/d415.py, d415_noise.py, d415_invalid.py) at 1280x720 and 640x360.
 
     python experiments/bench_camera.py --out runs/bench_camera [--repeats 10]
 
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import numpy as np
 import open3d as o3d
 
-from mreg.sim import camera as C
+from mreg.sim import d415, d415_invalid, d415_noise
 
 
 def scene_plane_box():
@@ -74,22 +74,22 @@ def main(argv=None):
     vis = visible_fn_of(scene)
     results = {"platform": platform.platform(), "processor": platform.processor(), "repeats": args.repeats, "modes": {}}
     for w, h in ((1280, 720), (640, 360)):
-        cam = C.d415(w, h)
+        cam = d415.d415(w, h)
         depth, normals = render(scene, cam)
         rng = np.random.default_rng(0)
         light = np.array([100.0, -300.0, 0.0])
         spec = np.full(depth.shape, 0.8, np.float32)
-        cfg = C.default_noise_config()
+        cfg = d415_noise.default_noise_config()
         r = {
-            "apply_depth_noise_ms": median_ms(lambda: C.apply_depth_noise(depth, cam, rng, cfg), args.repeats),
+            "apply_depth_noise_ms": median_ms(lambda: d415_noise.apply_depth_noise(depth, cam, rng, cfg), args.repeats),
             "invalid_masks_no_visibility_ms": median_ms(
-                lambda: C.invalid_masks(depth, normals, cam, None, rng, cfg, spec, light), args.repeats),
+                lambda: d415_invalid.invalid_masks(depth, normals, cam, None, rng, cfg, spec, light), args.repeats),
             "invalid_masks_with_open3d_visibility_ms": median_ms(
-                lambda: C.invalid_masks(depth, normals, cam, vis, rng, cfg, spec, light), args.repeats),
-            "flying_pixels_ms": median_ms(lambda: C.flying_pixels(depth, rng, cfg), args.repeats),
-            "align_depth_to_colour_ms": median_ms(lambda: C.align_depth_to_colour(depth, cam), args.repeats),
+                lambda: d415_invalid.invalid_masks(depth, normals, cam, vis, rng, cfg, spec, light), args.repeats),
+            "flying_pixels_ms": median_ms(lambda: d415_invalid.flying_pixels(depth, rng, cfg), args.repeats),
+            "align_depth_to_colour_ms": median_ms(lambda: d415.align_depth_to_colour(depth, cam), args.repeats),
             "capture_depth_with_open3d_visibility_ms": median_ms(
-                lambda: C.capture_depth(depth, normals, None, cam, vis, rng, cfg, light), args.repeats),
+                lambda: d415.capture_depth(depth, normals, None, cam, vis, rng, cfg, light), args.repeats),
         }
         results["modes"][f"{w}x{h}"] = {k: round(v[0], 2) for k, v in r.items()}
         results["modes"][f"{w}x{h}"].update({k.replace("_ms", "_cpu_ms"): round(v[1], 2) for k, v in r.items()})

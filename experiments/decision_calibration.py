@@ -71,7 +71,7 @@ def twin_frames(cfg):
 def synthetic_frames(cfg, model, rng, n):
     """n ray-cast views of the model placed as in the twin's set-up, with the D415's depth noise."""
     from mreg.registration import synthetic as S
-    from mreg.sim.camera import expected_depth_noise_mm
+    from mreg.sim.d415 import expected_depth_noise_mm
 
     for k in range(n):
         T_fc = S.setup_camera(model.frame, rng)

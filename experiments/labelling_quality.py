@@ -53,7 +53,7 @@ def main():
     from mreg.data.labelling import (COLOUR_KEYS, GATE_KEYS, LabellingError, auto_label, averaged_frame, label_from_mesh,
                                      label_kwargs, mask_iou, refine_with_colour)
     from mreg.data.make import session_plan
-    from mreg.sim import capture, motion, scene, tracker
+    from mreg.sim import capture, motion, optical_tracker, scene
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
@@ -93,7 +93,7 @@ def main():
         b_clean = dataclasses.replace(b, noise_cfg=clean_noise)
         fem = b.knee.meshes["femur"]
         # one error direction per session, scaled to each level
-        calibs = [tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([args.seed, s, 5]))
+        calibs = [optical_tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([args.seed, s, 5]))
                   for d, t in ERRORS]
         for i, p in enumerate(poses):
             # the camera held still for n_avg frames; the labeller runs on their mean point map, and

@@ -19,7 +19,7 @@ import numpy as np
 from experiments.configs.dataset import get_config
 from mreg.data.make import session_plan
 from mreg.io.frames import LABELS
-from mreg.sim import anatomy, capture, motion, props, scene
+from mreg.sim import anatomy, capture, d415, motion, props, scene
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.view import femur_crop_share, view_kwargs
 
@@ -56,7 +56,7 @@ def main():
         elif not a.tidy:
             covers.append(0.0)
         bench = capture.make_bench(cfg, s, flexion_deg=flexion, exposure=exposure) if (a.frames and s == 0) else None
-        cam = capture.d415cam.d415(int(cfg.camera.width), int(cfg.camera.height))
+        cam = d415.d415(int(cfg.camera.width), int(cfg.camera.height))
         fake = type("B", (), {"cam": cam, "session": s})
         fr, ax = knee.femur_frame, scene.leg_axes(knee)
         poses = motion.static_protocol(a.poses, 1, fr.distal_centre, rng=np.random.default_rng([int(cfg.seed), s, 11]),

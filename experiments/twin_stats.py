@@ -77,7 +77,7 @@ def femur_crop_share(label, centre_rc, size):
 def device_of(bench, depth_mm):
     """(unit id, bias-field RMS at ``depth_mm``) of a bench's D415 (its drawn unit, or the config's single one)."""
     from mreg.sim import d415_device
-    from mreg.sim.camera import bias_field_mm
+    from mreg.sim.d415_noise import bias_field_mm
 
     if bench.device is not None:
         return int(bench.device.unit_id), float(d415_device.bias_rms_mm_at(bench.device, depth_mm))

@@ -8,19 +8,19 @@ import pytest
 
 from mreg.config import load_config
 from mreg.io.frames import LABELS
-from mreg.sim import camera as C, capture, d415_device as D, scene
 from mreg.io.mesh import Mesh
+from mreg.sim import capture, d415, d415_device as D, d415_noise, scene
 from mreg.sim.defaults import sim_config
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.scene import SceneMesh
 
-CAM = C.d415()
+CAM = d415.d415()
 H, W = CAM.depth.height, CAM.depth.width
 CFG = "experiments/configs/simulate.py"
 
 
 def _unit(**kw):
-    u = D.draw_unit(sim_config().camera.device, 0, 0, C.default_noise_config(), scene.MATERIALS)
+    u = D.draw_unit(sim_config().camera.device, 0, 0, d415_noise.default_noise_config(), scene.MATERIALS)
     return dataclasses.replace(u, **kw)
 
 
@@ -34,7 +34,7 @@ def _null_unit(**kw):
 
 def _exact_noise(**kw):
     """Noise on (so the unit acts) but no random part: no disparity noise, dropout, flying pixels, quantisation."""
-    return C.resolve_noise_config(dict(dict(subpixel_rms_px=0.0, bias_rms_mm=0.0, quantise=False, dropout_rate=0.0,
+    return d415_noise.resolve_noise_config(dict(dict(subpixel_rms_px=0.0, bias_rms_mm=0.0, quantise=False, dropout_rate=0.0,
                                             edge_flying_prob=0.0, edge_invalid_prob=0.0), **kw))
 
 
@@ -43,7 +43,7 @@ def _plane_depth(z_mm):
 
 
 def _units(cfg_device, seed, sessions):
-    return [D.draw_unit(cfg_device, seed, s, C.default_noise_config(), scene.MATERIALS) for s in sessions]
+    return [D.draw_unit(cfg_device, seed, s, d415_noise.default_noise_config(), scene.MATERIALS) for s in sessions]
 
 
 # --------------------------------------------------------------------------- the draw
@@ -104,7 +104,7 @@ def test_bias_field_rms_at_500_mm_matches_the_drawn_value_and_grows_as_z_squared
         # depth to first order, z b / z_ref^2 <= 1 % at 500 mm and ~3 % at 1000 mm
         for z, rtol in ((500.0, 0.02), (1000.0, 0.06)):
             depth, normals = _plane_depth(z)
-            meas, valid = C.capture_depth(depth, normals, None, CAM, None, np.random.default_rng(0), _exact_noise(),
+            meas, valid = d415.capture_depth(depth, normals, None, CAM, None, np.random.default_rng(0), _exact_noise(),
                                           unit=u)
             err = (meas - z)[valid].astype(np.float64)
             assert valid.mean() > 0.85
@@ -151,7 +151,7 @@ def test_subsurface_bias_reads_deeper_by_material_along_the_ray():
     depth, normals = _plane_depth(500.0)
     mat = np.full((H, W), skin, np.int16)
     mat[:, : W // 2] = metal
-    meas, valid = C.capture_depth(depth, normals, mat, CAM, None, np.random.default_rng(0), _exact_noise(), unit=u)
+    meas, valid = d415.capture_depth(depth, normals, mat, CAM, None, np.random.default_rng(0), _exact_noise(), unit=u)
     v, uu = int(round(CAM.depth.cy)), int(round(CAM.depth.cx)) + 40
     assert abs(meas[v, uu] - 500.0 - 1.0 / np.sqrt(1 + ((uu - CAM.depth.cx) / CAM.depth.fx) ** 2
                                                      + ((v - CAM.depth.cy) / CAM.depth.fy) ** 2)) < 1e-3
@@ -170,7 +170,7 @@ def test_edge_fattening_moves_the_discontinuity_outward_by_the_configured_px():
         assert np.all(row[:300 + r] == 400.0) and np.all(row[300 + r:] == 600.0)
         assert spill.sum() == r * (H - 50) and np.all(out[:50] == 0)
         _, normals = _plane_depth(1.0)
-        meas, valid = C.capture_depth(depth, normals, None, CAM, None, np.random.default_rng(0), _exact_noise(),
+        meas, valid = d415.capture_depth(depth, normals, None, CAM, None, np.random.default_rng(0), _exact_noise(),
                                       unit=_null_unit(edge_fattening_px=r))
         assert np.all(meas[100, 300:300 + r] == 400.0) and meas[100, 300 + r] == 600.0
     out, spill = D.fatten_edges(depth, 0, 10.0, 0.02)

@@ -10,7 +10,7 @@ from mreg.registration import bone_model as B
 from mreg.registration import decision as DEC
 from mreg.registration import icp as I
 from mreg.registration import synthetic as S
-from mreg.sim import camera as CAM
+from mreg.sim import d415
 from mreg.sim.anatomy import load_bone
 
 
@@ -23,7 +23,7 @@ def model(request):
 def view(model):
     rng = np.random.default_rng(3)
     T_fc = S.setup_camera(model.frame, rng, distance_mm=(450.0, 450.0))
-    pts, _ = S.partial_view(model.mesh, T_fc, n_points=2500, noise_mm=CAM.expected_depth_noise_mm, seed=3,
+    pts, _ = S.partial_view(model.mesh, T_fc, n_points=2500, noise_mm=d415.expected_depth_noise_mm, seed=3,
                             axis=model.frame.mechanical_axis)
     return pts.astype(np.float32), T_fc
 
@@ -35,12 +35,12 @@ def judge(model, pts, T, iterations=0):
 
 
 def test_expected_depth_noise_is_intels_model_with_quantisation():
-    cam = CAM.d415()
+    cam = d415.d415()
     z = np.array([300.0, 500.0, 700.0])
     rms = z ** 2 * 0.08 / (cam.depth.fx * cam.baseline_mm)
-    np.testing.assert_allclose(CAM.expected_depth_noise_mm(z), np.sqrt(rms ** 2 + 1.0 / 12.0))
-    np.testing.assert_allclose(CAM.expected_depth_noise_mm(z, noise_cfg={"quantise": False}), rms)
-    assert np.all(CAM.expected_depth_noise_mm(z, noise_cfg={"enabled": False}) == 0)
+    np.testing.assert_allclose(d415.expected_depth_noise_mm(z), np.sqrt(rms ** 2 + 1.0 / 12.0))
+    np.testing.assert_allclose(d415.expected_depth_noise_mm(z, noise_cfg={"quantise": False}), rms)
+    assert np.all(d415.expected_depth_noise_mm(z, noise_cfg={"enabled": False}) == 0)
 
 
 def test_expected_residual_is_the_depth_noise_along_the_normal(model, view):
@@ -55,7 +55,7 @@ def test_expected_residual_is_the_depth_noise_along_the_normal(model, view):
     n_cam = np.asarray(n, np.float64) @ T[:3, :3]
     np.testing.assert_allclose(r, np.abs(np.sum(d * n_cam, 1)), rtol=1e-5)
     r2 = DEC.expected_residual_mm(model.field, pts, T)  # the D415's noise by default
-    np.testing.assert_allclose(r2, r * CAM.expected_depth_noise_mm(pts[:, 2]), rtol=1e-5)
+    np.testing.assert_allclose(r2, r * d415.expected_depth_noise_mm(pts[:, 2]), rtol=1e-5)
 
 
 def test_true_pose_accepted_and_a_10_degree_perturbation_refused(model, view):

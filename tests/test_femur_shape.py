@@ -8,7 +8,7 @@ import pytest
 
 from mreg.io.mesh import to_open3d
 from mreg.sim import anatomy as A
-from mreg.sim import femur_shape as FS
+from mreg.sim import d415, femur_shape as FS
 from mreg.sim.femur_frame import femur_anatomical_frame
 from mreg.sim.defaults import sim_config
 
@@ -210,7 +210,7 @@ def test_a_drawn_knee_carries_its_provenance_into_frame_records(tmp_path):
     assert np.ptp(k.meshes["tibia"].vertices[:, 2]) == pytest.approx(src.bone_scale * np.ptp(tib0.vertices[:, 2]))
     # frame record keys (a dummy image: only the record's assembly is under test here)
     bench = dataclasses.make_dataclass("B", ["cam", "knee", "session", "exposure"])(
-        cam=capture.d415cam.d415(424, 240), knee=k, session=2, exposure=0.5)
+        cam=d415.d415(424, 240), knee=k, session=2, exposure=0.5)
     H, W = 240, 424
     rec = capture._frame_record(bench, np.eye(4), np.eye(4), 0.0, np.zeros((H, W, 3), np.uint8),
                                 np.zeros((H, W, 3), np.float32), np.zeros((H, W), bool), np.zeros((H, W), np.uint8),

@@ -17,7 +17,7 @@ from mreg.registration import icp as I
 from mreg.registration import register_cli
 from mreg.registration import synthetic as S
 from mreg.sim import anatomy as A
-from mreg.sim.camera import expected_depth_noise_mm
+from mreg.sim.d415 import expected_depth_noise_mm
 
 
 def random_rigid(seed):

@@ -67,7 +67,7 @@ def test_scene_with_clutter_stays_lean_and_has_every_kind_of_prop(knee):
 
 def test_marker_spheres_sit_at_the_benchs_mounted_fiducials(knee):
     from mreg.sim.capture import make_bench
-    from mreg.sim.tracker import default_femur_marker
+    from mreg.sim.optical_tracker import default_femur_marker
 
     cfg = sim_config()
     cfg.tracker.probe_points = 50
@@ -171,10 +171,10 @@ def test_the_room_leaves_no_void_around_the_table(knee):
 
 
 def test_drapes_take_several_colours_and_every_material_is_shaded():
-    from mreg.sim import camera, shading
+    from mreg.sim import d415_noise, shading
 
     assert set(MATERIALS) <= set(shading._MAT)
-    assert tuple(camera.SPECULARITY_BY_MATERIAL) == tuple(MATERIALS)
+    assert tuple(d415_noise.SPECULARITY_BY_MATERIAL) == tuple(MATERIALS)
     knee = assemble_knee(flexion_deg=20.0, side="right")
     seen = set()
     for session in range(8):

@@ -11,7 +11,7 @@ from mreg.geometry import se3_np
 from mreg.config import load_config
 from mreg.io.frames import LABELS, load_frame
 from mreg.io.mesh import to_open3d
-from mreg.sim import capture, scene, tracker
+from mreg.sim import capture, optical_tracker, scene
 from mreg.sim.run import protocol_frames
 
 CFG = "experiments/configs/simulate.py"
@@ -75,13 +75,13 @@ def test_tracker_chain_recovers_the_ground_truth_within_the_noise(bench, frames)
     _, b = bench
     for f in frames:
         # with the true hand-eye calibration only the tracker's ~0.1 mm marker noise remains
-        T = tracker.T_cam_femur_from_tracker(f["T_tracker_camMarker"], f["T_tracker_femurMarker"], b.T_camMarker_cam,
+        T = optical_tracker.T_cam_femur_from_tracker(f["T_tracker_camMarker"], f["T_tracker_femurMarker"], b.T_camMarker_cam,
                                              b.T_femurMarker_femur)
         c = b.knee.femur_frame.distal_centre
         err = np.linalg.norm((T[:3, :3] - f["T_cam_femur"][:3, :3]) @ c + T[:3, 3] - f["T_cam_femur"][:3, 3])
         assert err < 6.0  # ~1.8 mm RMS (rotation noise of the markers over ~0.5 m lever arms)
         # with the calibrated (erroneous) hand-eye transform the error grows by the calibration error
-        Tc = tracker.T_cam_femur_from_tracker(f["T_tracker_camMarker"], f["T_tracker_femurMarker"],
+        Tc = optical_tracker.T_cam_femur_from_tracker(f["T_tracker_camMarker"], f["T_tracker_femurMarker"],
                                               b.T_camMarker_cam_calibrated, b.T_femurMarker_femur)
         assert not np.allclose(Tc, T)
 
@@ -92,7 +92,7 @@ def test_tracker_chain_is_exact_without_noise(bench):
     b = capture.make_bench(cfg, 0)
     T_world_cam = se3_np.look_at(np.array([0.0, 0.0, 500.0]), np.zeros(3), np.array([1.0, 0, 0]))
     T_tc, T_tf = capture._measure_markers(b, T_world_cam, np.eye(4), np.random.default_rng(0))
-    T = tracker.T_cam_femur_from_tracker(T_tc, T_tf, b.T_camMarker_cam, b.T_femurMarker_femur)
+    T = optical_tracker.T_cam_femur_from_tracker(T_tc, T_tf, b.T_camMarker_cam, b.T_femurMarker_femur)
     np.testing.assert_allclose(T, np.linalg.inv(T_world_cam), atol=1e-9)
 
 

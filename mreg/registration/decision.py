@@ -16,7 +16,7 @@ A registration is accepted only when every test passes (each failed test adds a 
 | prediction | when ``T_predicted`` is given (tracking): the pose moves ``centre_model`` by at most ``max_pred_mm`` from where the prediction puts it, and the rotation between them is at most ``max_pred_deg`` |
 
 The expected residual noise of a point is its depth noise (the D415 model,
-``mreg.sim.camera.expected_depth_noise_mm``: Intel's ``sigma_z = z^2 subpixel / (f_px baseline)``
+``mreg.sim.d415.expected_depth_noise_mm``: Intel's ``sigma_z = z^2 subpixel / (f_px baseline)``
 and the depth unit's quantisation) times ``|d . n|``: a depth error ``e`` moves the point
 ``p = z d`` (``d = p / z``, the ray with unit z) by ``e d``, whose component along the model's
 normal ``n`` (in the camera frame) is the point-to-plane residual. The thresholds are calibrated
@@ -89,7 +89,7 @@ def expected_residual_mm(field, points_cam, T_model_points, depth_noise_mm=None)
     p = np.asarray(points_cam, np.float64)
     T = np.asarray(T_model_points, np.float64)
     if depth_noise_mm is None:
-        from mreg.sim.camera import expected_depth_noise_mm
+        from mreg.sim.d415 import expected_depth_noise_mm
 
         depth_noise_mm = expected_depth_noise_mm(p[:, 2])
     # one jitted lookup per point-count bucket (an eager lookup compiles each op for every new count)

@@ -61,7 +61,7 @@ def partial_view(mesh, T_femur_cam=None, n_points=3000, noise_mm=0.0, distal_mm=
     Keeps hits within distal_mm of the distal end (lowest along axis: a file axis index or the
     proximal direction, e.g. the mechanical axis), draws n_points of them at random (all if
     fewer) and adds Gaussian noise along the viewing rays (depth): noise_mm RMS, or a callable
-    of the depth (mm) giving the RMS per point (e.g. ``mreg.sim.camera.expected_depth_noise_mm``).
+    of the depth (mm) giving the RMS per point (e.g. ``mreg.sim.d415.expected_depth_noise_mm``).
     """
     import open3d as o3d
 

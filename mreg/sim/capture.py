@@ -25,7 +25,7 @@ import numpy as np
 from mreg.geometry.camera import deproject_depth
 from mreg.geometry.se3_np import look_at
 from mreg.io.frames import LABELS
-from mreg.sim import anatomy, camera as d415cam, d415_device, motion_effects, scene as scenelib, tracker as trk
+from mreg.sim import anatomy, d415, d415_device, d415_noise, motion_effects, optical_tracker, scene as scenelib
 from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.femur_shape import session_knee
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
@@ -45,16 +45,16 @@ class Bench:
     knee: anatomy.Knee
     exposure: float
     parts: list  # SceneMesh, femur frame
-    cam: d415cam.D415
+    cam: d415.D415
     noise_cfg: object
     T_world_tracker: np.ndarray
     T_camMarker_cam: np.ndarray  # true hand-eye transform
     T_camMarker_cam_calibrated: np.ndarray  # as the bench's calibration found it (with error)
     T_femurMarker_femur: np.ndarray  # true marker mount (unknown to the method)
     probe_points_femurMarker: np.ndarray  # (N, 3) digitised femur surface, marker frame
-    tracker_model: trk.TrackerModel
-    camera_marker: trk.Marker
-    femur_marker: trk.Marker
+    tracker_model: optical_tracker.TrackerModel
+    camera_marker: optical_tracker.Marker
+    femur_marker: optical_tracker.Marker
     align: str  # "resample" | "rs_align"
     adaptive_cast: bool = True  # render.render_view(adaptive=...): fill pixels between samples on one triangle
     colour_worker: str = "thread"  # "thread" | "process": where the colour camera is rendered and shaded
@@ -72,18 +72,18 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     exposure = float(cfg.scene.exposure if exposure is None else exposure)
     parts = scenelib.build_scene(knee, exposure=exposure, n_retractors=int(cfg.scene.n_retractors), seed=seed * 1000 + session,
                                  clutter=cfg.scene, clutter_key=(seed, session))
-    cam = d415cam.d415(int(cfg.camera.width), int(cfg.camera.height))
-    noise_cfg = d415cam.default_noise_config()
+    cam = d415.d415(int(cfg.camera.width), int(cfg.camera.height))
+    noise_cfg = d415_noise.default_noise_config()
     noise_cfg.enabled = bool(cfg.camera.noise)
     noise_cfg.device_seed = int(cfg.camera.get("device_seed", noise_cfg.device_seed))  # one D415 per bench
 
     fr = knee.femur_frame
     tr = cfg.tracker
-    model = trk.TrackerModel.for_marker_rms(float(tr.fiducial_noise_mm), 4)
-    T_camMarker_cam = trk.default_T_camMarker_cam()
-    T_cal = trk.perturb_calibration(T_camMarker_cam, float(tr.calib_rot_err_deg), float(tr.calib_trans_err_mm), rng)
+    model = optical_tracker.TrackerModel.for_marker_rms(float(tr.fiducial_noise_mm), 4)
+    T_camMarker_cam = optical_tracker.default_T_camMarker_cam()
+    T_cal = optical_tracker.perturb_calibration(T_camMarker_cam, float(tr.calib_rot_err_deg), float(tr.calib_trans_err_mm), rng)
     fem = knee.meshes["femur"]
-    T_femurMarker_femur = trk.femur_marker_mount(fem.vertices, fr.head_centre, fr.distal_centre,
+    T_femurMarker_femur = optical_tracker.femur_marker_mount(fem.vertices, fr.head_centre, fr.distal_centre,
                                                  lateral_dir=fr.lateral_axis, anterior_dir=fr.anterior_axis)
     # The tracker stands above and beyond the foot of the table, looking at the knee.
     axes = scenelib.leg_axes(knee)
@@ -95,11 +95,11 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     surf = scenelib.exposed_femur_points(knee, exposure=1.0, n=8 * n_probe, seed=seed * 1000 + session,
                                          clutter=cfg.scene, clutter_key=(seed, session),
                                          n_retractors=int(cfg.scene.n_retractors))
-    P_f = trk.digitise(surf, None, n_probe, T_femurMarker_femur, rng=rng, tip_noise_mm=float(tr.probe_tip_noise_mm))
+    P_f = optical_tracker.digitise(surf, None, n_probe, T_femurMarker_femur, rng=rng, tip_noise_mm=float(tr.probe_tip_noise_mm))
     return Bench(session=session, knee=knee, exposure=exposure, parts=parts, cam=cam, noise_cfg=noise_cfg,
                  T_world_tracker=T_world_tracker, T_camMarker_cam=T_camMarker_cam, T_camMarker_cam_calibrated=T_cal,
                  T_femurMarker_femur=T_femurMarker_femur, probe_points_femurMarker=P_f, tracker_model=model,
-                 camera_marker=trk.default_camera_marker(), femur_marker=trk.default_femur_marker(),
+                 camera_marker=optical_tracker.default_camera_marker(), femur_marker=optical_tracker.default_femur_marker(),
                  align=str(cfg.camera.get("align", "resample")),
                  adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")),
                  colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")),
@@ -242,8 +242,8 @@ def _measure_markers(bench, T_world_cam, T_world_femur, rng):
     T_tracker_world = np.linalg.inv(bench.T_world_tracker)
     T_tracker_camMarker = T_tracker_world @ T_world_cam @ np.linalg.inv(bench.T_camMarker_cam)
     T_tracker_femurMarker = T_tracker_world @ T_world_femur @ np.linalg.inv(bench.T_femurMarker_femur)
-    m_cam = trk.measure_marker(T_tracker_camMarker, bench.camera_marker, bench.tracker_model, rng)
-    m_fem = trk.measure_marker(T_tracker_femurMarker, bench.femur_marker, bench.tracker_model, rng)
+    m_cam = optical_tracker.measure_marker(T_tracker_camMarker, bench.camera_marker, bench.tracker_model, rng)
+    m_fem = optical_tracker.measure_marker(T_tracker_femurMarker, bench.femur_marker, bench.tracker_model, rng)
     return np.asarray(m_cam, np.float64), np.asarray(m_fem, np.float64)
 
 
@@ -339,7 +339,7 @@ def _depth_branch(bench, rc, T_world_cam, timestamp_s, rng, nthreads=0, occlusio
 
 def _measure_depth(bench, dv, rng, timestamp_s):
     """The D415 model on the depth imager's view (noise and invalid pixels but the stereo occlusion)."""
-    return d415cam.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], bench.cam, None, rng, bench.noise_cfg,
+    return d415.capture_depth(dv["depth_mm"], dv["normal_cam"], dv["material"], bench.cam, None, rng, bench.noise_cfg,
                                  light_pos_cam=LIGHT_POS_DEPTH_MM, time_s=float(timestamp_s), unit=bench.device)
 
 
@@ -361,8 +361,8 @@ def _colour_point_map(bench, cv, dv, depth_meas, valid_d):
     cam_rep = _reported_cam(bench)
     cam = cam_rep or bench.cam
     if bench.align == "rs_align":
-        aligned, valid = d415cam.align_depth_to_colour(depth_meas, cam)
-        return d415cam.colour_point_map(aligned, cam), valid
+        aligned, valid = d415.align_depth_to_colour(depth_meas, cam)
+        return d415.colour_point_map(aligned, cam), valid
     if cam_rep is not None:  # T_colour_reportedColour = T_colour_depth @ T_depth_reportedColour
         cv = d415_device.moved_view(cv, cam.K_colour, bench.cam.T_colour_depth @ cam_rep.T_depth_colour)
     return _resample_to_colour(cv, dv["depth_mm"], depth_meas, valid_d, cam)

@@ -3,7 +3,7 @@
 A unit (``D415Unit``, frozen) is drawn per capture session by ``draw_unit`` from its own random
 stream ``np.random.default_rng([seed, session, 183])`` (with ``units = N > 0``: that stream picks
 one of N units, each drawn from ``default_rng([seed, 183, index, 1])``, so sessions revisit
-units). ``camera.capture_depth(..., unit=unit)`` applies it; ``reported_cam`` gives the camera
+units). ``d415.capture_depth(..., unit=unit)`` applies it; ``reported_cam`` gives the camera
 with the unit's (wrong) depth-to-colour extrinsics that the alignment uses. Effects, in the
 depth imager's frame (pixels (u, v), principal point (cx, cy), normalised radius
 r = |((u - cx) / fx, (v - cy) / fy)|):
@@ -38,10 +38,10 @@ import cv2
 import numpy as np
 
 from mreg.geometry.se3_np import so3_exp, so3_log
-from mreg.sim import camera as d415cam
+from mreg.sim.d415_noise import CameraError, smooth_unit_field
 
 
-class DeviceError(d415cam.CameraError):
+class DeviceError(CameraError):
     """Bad device-population config or unit."""
 
 
@@ -198,7 +198,7 @@ def ring_field(unit, intrinsics):
 def _static_bias_mm(unit, intrinsics):
     H, W = intrinsics.height, intrinsics.width
     rows, cols = unit.bias_grid
-    wavy = d415cam._unit_field(H, W, unit.bias_seed, rows, cols).astype(np.float64)
+    wavy = smooth_unit_field(H, W, unit.bias_seed, rows, cols).astype(np.float64)
     f = np.sqrt(1.0 - unit.ring_fraction) * wavy + np.sqrt(unit.ring_fraction) * ring_field(unit, intrinsics)
     f = (unit.bias_rms_mm * _normalised(f)).astype(np.float32)
     f.setflags(write=False)
@@ -220,8 +220,8 @@ def bias_field_mm(unit, intrinsics, time_s=0.0):
     p = unit.drift_phase_rad
     w1 = np.float32(unit.drift_rms_mm * (np.cos(a) - np.cos(p)))
     w2 = np.float32(unit.drift_rms_mm * (np.sin(a) - np.sin(p)))
-    out = d415cam._unit_field(H, W, unit.bias_seed + 1, rows, cols) * w1
-    out += d415cam._unit_field(H, W, unit.bias_seed + 2, rows, cols) * w2
+    out = smooth_unit_field(H, W, unit.bias_seed + 1, rows, cols) * w1
+    out += smooth_unit_field(H, W, unit.bias_seed + 2, rows, cols) * w2
     out += f
     return out
 

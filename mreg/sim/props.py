@@ -11,9 +11,9 @@ Pure functions of the knee, the wound's geometry and a random generator, each re
   grip. A resting hand's reach is set so that the hands together cover a drawn fraction of the
   wound opening (``wound_coverage``: seen along the wound's outward normal). Label background.
 - ``femur_marker``: the optical tracker's femur marker where the bench mounts it
-  (``tracker.femur_marker_mount``): two bicortical pins from the anterolateral femoral shaft, a
+  (``optical_tracker.femur_marker_mount``): two bicortical pins from the anterolateral femoral shaft, a
   clamp, a rod and a four-armed array with a reflective sphere (5.75 mm radius) centred at each
-  fiducial of ``tracker.default_femur_marker``. Label instrument.
+  fiducial of ``optical_tracker.default_femur_marker``. Label instrument.
 - ``sponges``: crumpled gauze pads on the margin or tucked into the wound, white or soaked.
 - ``suction``: a Yankauer tip reaching into the wound and its tube over the drapes.
 - ``wound_contents``: the menisci on the tibial plateau (under the femoral condyles, never
@@ -428,10 +428,10 @@ def gloved_hands(wound, grips, up, clearance, rng, *, n_hands, cover_range, hold
 
 def femur_marker_pose(knee):
     """``T_femurMarker_femur`` of the bench's femur marker (as ``capture.make_bench`` mounts it)."""
-    from mreg.sim import tracker
+    from mreg.sim import optical_tracker
 
     fr = knee.femur_frame
-    return tracker.femur_marker_mount(knee.meshes["femur"].vertices, fr.head_centre, fr.distal_centre,
+    return optical_tracker.femur_marker_mount(knee.meshes["femur"].vertices, fr.head_centre, fr.distal_centre,
                                       lateral_dir=fr.lateral_axis, anterior_dir=fr.anterior_axis)
 
 

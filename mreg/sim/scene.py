@@ -843,7 +843,7 @@ def _clutter(knee, bones, ax, wound, grips, table_top, sleeve_mat, cfg, prng):
         out += props.fat_pad(knee, clearance, prng)
     if bool(cfg.femur_marker):
         T = np.linalg.inv(props.femur_marker_pose(knee))
-        from mreg.sim.tracker import default_femur_marker
+        from mreg.sim.optical_tracker import default_femur_marker
 
         out += props.femur_marker(bones["femur"], T, default_femur_marker().fiducials_mm)
     n_hands = int(prng.integers(0, int(cfg.n_hands_max) + 1))

@@ -5,7 +5,7 @@ import pytest
 
 from mreg.geometry import se3_np
 from mreg.geometry.normals import point_cloud_normals
-from mreg.sim import tracker as tk
+from mreg.sim import optical_tracker
 from mreg.sim.anatomy import load_bone
 
 
@@ -50,8 +50,8 @@ def scene(femur):
     from mreg.sim.motion import look_at
 
     T_world_cam = look_at([-60.0, 40.0, 450.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
-    T_camMarker_cam = tk.default_T_camMarker_cam()
-    T_femurMarker_femur = tk.femur_marker_mount(V, head, distal)
+    T_camMarker_cam = optical_tracker.default_T_camMarker_cam()
+    T_femurMarker_femur = optical_tracker.femur_marker_mount(V, head, distal)
     T_w_t_inv = se3_np.inverse(T_world_tracker)
     return {
         "T_world_femur": T_world_femur,
@@ -72,30 +72,30 @@ def test_kabsch_recovers_pose_exactly_without_noise():
         T = random_pose(rng)
         P = rng.standard_normal((5, 3)) * 40.0
         Q = P @ T[:3, :3].T + T[:3, 3]
-        np.testing.assert_allclose(tk.kabsch(P, Q), T, atol=1e-9)
+        np.testing.assert_allclose(optical_tracker.kabsch(P, Q), T, atol=1e-9)
     # Planar fiducials (as on real markers) work too, and a mirror image never gives a reflection.
-    m = tk.default_femur_marker()
+    m = optical_tracker.default_femur_marker()
     T = random_pose(rng)
-    np.testing.assert_allclose(tk.kabsch(m.fiducials_mm, m.fiducials_mm @ T[:3, :3].T + T[:3, 3]), T, atol=1e-9)
+    np.testing.assert_allclose(optical_tracker.kabsch(m.fiducials_mm, m.fiducials_mm @ T[:3, :3].T + T[:3, 3]), T, atol=1e-9)
     Q = P * np.array([1.0, 1.0, -1.0])
-    assert np.linalg.det(tk.kabsch(P, Q)[:3, :3]) == pytest.approx(1.0)
+    assert np.linalg.det(optical_tracker.kabsch(P, Q)[:3, :3]) == pytest.approx(1.0)
 
 
 def test_kabsch_and_marker_reject_bad_input():
-    with pytest.raises(tk.TrackerError, match="collinear"):
-        tk.kabsch(np.outer(np.arange(4.0), [1.0, 2.0, 3.0]), np.outer(np.arange(4.0), [1.0, 2.0, 3.0]))
-    with pytest.raises(tk.TrackerError):
-        tk.kabsch(np.zeros((4, 3)), np.zeros((5, 3)))
-    with pytest.raises(tk.TrackerError, match="4..6"):
-        tk.Marker(np.zeros((3, 3)))
-    with pytest.raises(tk.TrackerError, match="collinear"):
-        tk.Marker(np.outer(np.arange(4.0) * 30, [1.0, 0.0, 0.0]))
-    with pytest.raises(tk.TrackerError, match="apart"):
-        tk.Marker(np.array([[0, 0, 0], [1.0, 0, 0], [0, 50.0, 0], [50.0, 50, 0]]))
+    with pytest.raises(optical_tracker.TrackerError, match="collinear"):
+        optical_tracker.kabsch(np.outer(np.arange(4.0), [1.0, 2.0, 3.0]), np.outer(np.arange(4.0), [1.0, 2.0, 3.0]))
+    with pytest.raises(optical_tracker.TrackerError):
+        optical_tracker.kabsch(np.zeros((4, 3)), np.zeros((5, 3)))
+    with pytest.raises(optical_tracker.TrackerError, match="4..6"):
+        optical_tracker.Marker(np.zeros((3, 3)))
+    with pytest.raises(optical_tracker.TrackerError, match="collinear"):
+        optical_tracker.Marker(np.outer(np.arange(4.0) * 30, [1.0, 0.0, 0.0]))
+    with pytest.raises(optical_tracker.TrackerError, match="apart"):
+        optical_tracker.Marker(np.array([[0, 0, 0], [1.0, 0, 0], [0, 50.0, 0], [50.0, 50, 0]]))
 
 
 def test_default_markers_are_distinct_and_plausible():
-    cam, fem, probe = tk.default_camera_marker(), tk.default_femur_marker(), tk.default_probe_marker()
+    cam, fem, probe = optical_tracker.default_camera_marker(), optical_tracker.default_femur_marker(), optical_tracker.default_probe_marker()
     for m in (cam, fem, probe):
         assert 4 <= m.n_fiducials <= 6
         np.testing.assert_allclose(m.fiducials_mm.mean(0), 0.0, atol=1e-12)  # origin at the centroid
@@ -109,18 +109,18 @@ def test_default_markers_are_distinct_and_plausible():
 
 
 def test_measure_marker_without_noise_is_exact(scene):
-    model = tk.TrackerModel(fiducial_rms_mm=0.0)
+    model = optical_tracker.TrackerModel(fiducial_rms_mm=0.0)
     T = scene["T_tracker_femurMarker"]
-    np.testing.assert_allclose(tk.measure_marker(T, tk.default_femur_marker(), model, np.random.default_rng(0)), T, atol=1e-12)
+    np.testing.assert_allclose(optical_tracker.measure_marker(T, optical_tracker.default_femur_marker(), model, np.random.default_rng(0)), T, atol=1e-12)
 
 
 @pytest.mark.parametrize("anisotropy", [1.0, 3.0])
 def test_marker_pose_noise_is_0p1mm_rms_at_origin(scene, anisotropy):
     rng = np.random.default_rng(1)
-    marker = tk.default_femur_marker()
-    model = tk.TrackerModel.for_marker_rms(0.1, marker.n_fiducials, depth_anisotropy=anisotropy)
+    marker = optical_tracker.default_femur_marker()
+    model = optical_tracker.TrackerModel.for_marker_rms(0.1, marker.n_fiducials, depth_anisotropy=anisotropy)
     T = scene["T_tracker_femurMarker"]
-    Tm = tk.measure_markers(np.broadcast_to(T, (3000, 4, 4)), marker, model, rng)
+    Tm = optical_tracker.measure_markers(np.broadcast_to(T, (3000, 4, 4)), marker, model, rng)
     err = Tm[:, :3, 3] - T[:3, 3]
     rms = np.sqrt(np.mean(np.sum(err**2, 1)))
     assert rms == pytest.approx(0.1, rel=0.06)
@@ -135,41 +135,41 @@ def test_marker_pose_noise_is_0p1mm_rms_at_origin(scene, anisotropy):
 
 
 def test_working_volume_flag(scene):
-    marker = tk.default_femur_marker()
-    model = tk.TrackerModel()
+    marker = optical_tracker.default_femur_marker()
+    model = optical_tracker.TrackerModel()
     T = scene["T_tracker_femurMarker"]
-    assert tk.marker_visible(T, marker, model)
-    assert tk.marker_visible(scene["T_tracker_camMarker"], tk.default_camera_marker(), model)
-    _, vis = tk.measure_marker(T, marker, model, np.random.default_rng(0), return_visible=True)
+    assert optical_tracker.marker_visible(T, marker, model)
+    assert optical_tracker.marker_visible(scene["T_tracker_camMarker"], optical_tracker.default_camera_marker(), model)
+    _, vis = optical_tracker.measure_marker(T, marker, model, np.random.default_rng(0), return_visible=True)
     assert vis
     far = T.copy()
     far[:3, 3] = T[:3, 3] / np.linalg.norm(T[:3, 3]) * 3500.0
-    assert not tk.marker_visible(far, marker, model)
-    _, vis = tk.measure_marker(far, marker, model, np.random.default_rng(0), return_visible=True)
+    assert not optical_tracker.marker_visible(far, marker, model)
+    _, vis = optical_tracker.measure_marker(far, marker, model, np.random.default_rng(0), return_visible=True)
     assert not vis
     away = T.copy()
     away[:3, :3] = T[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # fiducials face away from the tracker
-    assert not tk.marker_visible(away, marker, model)
-    with pytest.raises(tk.TrackerError, match="working volume"):
-        tk.measure_marker(far, marker, tk.TrackerModel(enforce_working_volume=True), np.random.default_rng(0))
+    assert not optical_tracker.marker_visible(away, marker, model)
+    with pytest.raises(optical_tracker.TrackerError, match="working volume"):
+        optical_tracker.measure_marker(far, marker, optical_tracker.TrackerModel(enforce_working_volume=True), np.random.default_rng(0))
 
 
 def test_perturb_calibration_error_is_exactly_requested():
     rng = np.random.default_rng(2)
-    T = tk.default_T_camMarker_cam()
+    T = optical_tracker.default_T_camMarker_cam()
     for rot, trans in [(0.0, 0.0), (1.5, 2.0), (5.0, 0.5), (0.3, 10.0)]:
-        T_cal, E = tk.perturb_calibration(T, rot, trans, rng, return_error=True)
+        T_cal, E = optical_tracker.perturb_calibration(T, rot, trans, rng, return_error=True)
         D = se3_np.inverse(T) @ T_cal
         np.testing.assert_allclose(D, E, atol=1e-12)
         assert se3_np.rotation_angle_deg(D[:3, :3]) == pytest.approx(rot, abs=1e-9)
         assert np.linalg.norm(D[:3, 3]) == pytest.approx(trans, abs=1e-9)
         np.testing.assert_allclose(T_cal[:3, :3].T @ T_cal[:3, :3], np.eye(3), atol=1e-12)
-    with pytest.raises(tk.TrackerError):
-        tk.perturb_calibration(T, -1.0, 0.0, rng)
+    with pytest.raises(optical_tracker.TrackerError):
+        optical_tracker.perturb_calibration(T, -1.0, 0.0, rng)
 
 
 def test_camera_marker_mount_is_plausible():
-    T_cam_camMarker = se3_np.inverse(tk.default_T_camMarker_cam())
+    T_cam_camMarker = se3_np.inverse(optical_tracker.default_T_camMarker_cam())
     t = T_cam_camMarker[:3, 3]
     assert 50.0 < np.linalg.norm(t) < 150.0 and t[1] < 0  # above the camera body (y down)
     z = T_cam_camMarker[:3, 2]
@@ -193,21 +193,21 @@ def test_femur_marker_mount_distal_lateral_with_standoff(femur, scene):
 
 def test_chain_zero_noise_is_exact(scene):
     s = scene
-    T = tk.T_cam_femur_from_tracker(s["T_tracker_camMarker"], s["T_tracker_femurMarker"], s["T_camMarker_cam"],
+    T = optical_tracker.T_cam_femur_from_tracker(s["T_tracker_camMarker"], s["T_tracker_femurMarker"], s["T_camMarker_cam"],
                                     s["T_femurMarker_femur"])
     np.testing.assert_allclose(T, s["T_cam_femur"], atol=1e-9)
     # Eq. (1) literally: P_c = T_cam_camMarker @ inv(T_tracker_camMarker) @ T_tracker_femurMarker @ P_f.
     P_f = np.random.default_rng(0).standard_normal((10, 3)) * 50
     P_c_eq1 = (se3_np.inverse(s["T_camMarker_cam"]) @ np.linalg.inv(s["T_tracker_camMarker"])
                @ s["T_tracker_femurMarker"] @ np.c_[P_f, np.ones(10)].T).T[:, :3]
-    Tc = tk.T_cam_femurMarker_from_tracker(s["T_tracker_camMarker"], s["T_tracker_femurMarker"], s["T_camMarker_cam"])
+    Tc = optical_tracker.T_cam_femurMarker_from_tracker(s["T_tracker_camMarker"], s["T_tracker_femurMarker"], s["T_camMarker_cam"])
     np.testing.assert_allclose(P_f @ Tc[:3, :3].T + Tc[:3, 3], P_c_eq1, atol=1e-9)
     # Broadcasting over stacks.
-    Ts = tk.T_cam_femurMarker_from_tracker(np.stack([s["T_tracker_camMarker"]] * 3), s["T_tracker_femurMarker"],
+    Ts = optical_tracker.T_cam_femurMarker_from_tracker(np.stack([s["T_tracker_camMarker"]] * 3), s["T_tracker_femurMarker"],
                                            s["T_camMarker_cam"])
     assert Ts.shape == (3, 4, 4)
-    with pytest.raises(tk.TrackerError, match="4x4"):
-        tk.T_cam_femurMarker_from_tracker(np.eye(3), np.eye(4), np.eye(4))
+    with pytest.raises(optical_tracker.TrackerError, match="4x4"):
+        optical_tracker.T_cam_femurMarker_from_tracker(np.eye(3), np.eye(4), np.eye(4))
 
 
 def test_chain_with_tracker_noise(scene):
@@ -218,19 +218,19 @@ def test_chain_with_tracker_noise(scene):
 
     def distal_rms(model, seed):
         rng = np.random.default_rng(seed)
-        Tc = tk.measure_markers(np.broadcast_to(s["T_tracker_camMarker"], (n, 4, 4)), tk.default_camera_marker(), model, rng)
-        Tf = tk.measure_markers(np.broadcast_to(s["T_tracker_femurMarker"], (n, 4, 4)), tk.default_femur_marker(), model, rng)
-        T = tk.T_cam_femur_from_tracker(Tc, Tf, s["T_camMarker_cam"], s["T_femurMarker_femur"])
+        Tc = optical_tracker.measure_markers(np.broadcast_to(s["T_tracker_camMarker"], (n, 4, 4)), optical_tracker.default_camera_marker(), model, rng)
+        Tf = optical_tracker.measure_markers(np.broadcast_to(s["T_tracker_femurMarker"], (n, 4, 4)), optical_tracker.default_femur_marker(), model, rng)
+        T = optical_tracker.T_cam_femur_from_tracker(Tc, Tf, s["T_camMarker_cam"], s["T_femurMarker_femur"])
         p_est = T[:, :3, :3] @ d + T[:, :3, 3]
         rot = se3_np.rotation_angle_deg(np.einsum("ij,njk->nik", s["T_cam_femur"][:3, :3].T, T[:, :3, :3]))
         return np.sqrt(np.mean(np.sum((p_est - p_true) ** 2, 1))), np.sqrt(np.mean(rot**2))
 
-    rms, rot = distal_rms(tk.TrackerModel(), 3)  # 0.1 mm RMS at the 4-fiducial marker origins
+    rms, rot = distal_rms(optical_tracker.TrackerModel(), 3)  # 0.1 mm RMS at the 4-fiducial marker origins
     # Two marker readings of 0.1 mm each at their origins, plus lever arms (~150-500 mm) times their
     # rotation noise: a few tenths of a mm to ~2 mm at the distal femur.
     assert 0.14 < rms < 3.0 and rot < 0.5
     # Small-noise regime: the error is linear in the fiducial noise.
-    rms_half, _ = distal_rms(tk.TrackerModel(fiducial_rms_mm=0.1), 4)
+    rms_half, _ = distal_rms(optical_tracker.TrackerModel(fiducial_rms_mm=0.1), 4)
     assert rms / rms_half == pytest.approx(2.0, rel=0.1)
 
 
@@ -238,13 +238,13 @@ def test_chain_propagates_calibration_error_exactly(scene):
     s = scene
     rng = np.random.default_rng(4)
     rot_deg, trans_mm = 2.0, 3.0
-    T_cal = tk.perturb_calibration(s["T_camMarker_cam"], rot_deg, trans_mm, rng)
-    T = tk.T_cam_femur_from_tracker(s["T_tracker_camMarker"], s["T_tracker_femurMarker"], T_cal, s["T_femurMarker_femur"])
+    T_cal = optical_tracker.perturb_calibration(s["T_camMarker_cam"], rot_deg, trans_mm, rng)
+    T = optical_tracker.T_cam_femur_from_tracker(s["T_tracker_camMarker"], s["T_tracker_femurMarker"], T_cal, s["T_femurMarker_femur"])
     r, t = pose_error(T, s["T_cam_femur"])  # error in the camera frame: exactly inv(E)
     assert r == pytest.approx(rot_deg, abs=1e-9)
     assert t == pytest.approx(trans_mm, abs=1e-9)
     # Point errors are the calibration error E propagated: p_est = inv(E) @ p_true in the camera frame.
-    _, E = tk.perturb_calibration(s["T_camMarker_cam"], rot_deg, trans_mm, np.random.default_rng(4), return_error=True)
+    _, E = optical_tracker.perturb_calibration(s["T_camMarker_cam"], rot_deg, trans_mm, np.random.default_rng(4), return_error=True)
     V = load_bone("femur").vertices[::50]
     p_true = V @ s["T_cam_femur"][:3, :3].T + s["T_cam_femur"][:3, 3]
     p_est = V @ T[:3, :3].T + T[:3, 3]
@@ -284,7 +284,7 @@ def test_digitise_points_on_surface_with_tip_noise(exposed, scene):
     mesh, P, N = exposed
     T_fm_f = scene["T_femurMarker_femur"]
     rng = np.random.default_rng(5)
-    P_f, det = tk.digitise(P, N, 500, T_fm_f, rng=rng, tip_noise_mm=0.25, return_details=True)
+    P_f, det = optical_tracker.digitise(P, N, 500, T_fm_f, rng=rng, tip_noise_mm=0.25, return_details=True)
     assert P_f.shape == (500, 3)
     res = P_f - det["true_points_femurMarker"]
     assert np.sqrt(np.mean(np.sum(res**2, 1))) == pytest.approx(0.25, rel=0.1)
@@ -311,18 +311,18 @@ def test_digitise_points_on_surface_with_tip_noise(exposed, scene):
 def test_digitise_with_tracker_noise_and_estimated_normals(exposed, scene):
     mesh, P, _ = exposed
     rng = np.random.default_rng(6)
-    P_f, det = tk.digitise(P, None, 300, scene["T_femurMarker_femur"], rng=rng, tip_noise_mm=0.25,
-                           model=tk.TrackerModel(), T_tracker_femurMarker=scene["T_tracker_femurMarker"],
+    P_f, det = optical_tracker.digitise(P, None, 300, scene["T_femurMarker_femur"], rng=rng, tip_noise_mm=0.25,
+                           model=optical_tracker.TrackerModel(), T_tracker_femurMarker=scene["T_tracker_femurMarker"],
                            return_details=True)
     err = np.linalg.norm(P_f - det["true_points_femurMarker"], axis=1)
     rms = np.sqrt(np.mean(err**2))
     assert 0.3 < rms < 1.2  # tip noise plus probe and femur-marker tracking over ~140 mm lever arms
-    with pytest.raises(tk.TrackerError, match="T_tracker_femurMarker"):
-        tk.digitise(P, None, 10, scene["T_femurMarker_femur"], rng=rng, model=tk.TrackerModel())
-    with pytest.raises(tk.TrackerError):
-        tk.digitise(P[:, :2], None, 10, scene["T_femurMarker_femur"], rng=rng)
-    with pytest.raises(tk.TrackerError, match="distinct"):
-        tk.digitise(P[:5], None, 10, scene["T_femurMarker_femur"], rng=rng)
+    with pytest.raises(optical_tracker.TrackerError, match="T_tracker_femurMarker"):
+        optical_tracker.digitise(P, None, 10, scene["T_femurMarker_femur"], rng=rng, model=optical_tracker.TrackerModel())
+    with pytest.raises(optical_tracker.TrackerError):
+        optical_tracker.digitise(P[:, :2], None, 10, scene["T_femurMarker_femur"], rng=rng)
+    with pytest.raises(optical_tracker.TrackerError, match="distinct"):
+        optical_tracker.digitise(P[:5], None, 10, scene["T_femurMarker_femur"], rng=rng)
 
 
 def test_estimated_normals_match_mesh_normals(exposed):
