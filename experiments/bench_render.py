@@ -27,7 +27,8 @@ from mreg.geometry.camera import intrinsics_matrix  # noqa: E402
 from mreg.geometry.se3_np import look_at  # noqa: E402
 from mreg.sim.anatomy import assemble_knee  # noqa: E402
 from mreg.sim.render import SceneRaycaster, render_view, render_views  # noqa: E402
-from mreg.sim.scene import build_scene, leg_axes, scene_triangle_count  # noqa: E402
+from mreg.sim.leg import leg_axes  # noqa: E402
+from mreg.sim.scene import build_scene, scene_triangle_count  # noqa: E402
 from mreg.sim.shading import shade_rgb  # noqa: E402
 
 DEPTH_FIELDS = ("normal_cam", "material")  # what the D415 noise model reads

@@ -29,14 +29,15 @@ import numpy as np
 
 def _setup(width, height, n_poses, cast="adaptive", colour_worker="thread"):
     from mreg.config import load_config
-    from mreg.sim import capture, motion, scene
+    from mreg.sim import capture, motion
+    from mreg.sim.leg import leg_axes
 
     cfg = load_config(Path(__file__).parent / "configs" / "simulate.py",
                       [f"camera.width={width}", f"camera.height={height}", "tracker.probe_points=300", f"camera.cast={cast}",
                       f"camera.colour_worker={colour_worker}"])
     b = capture.make_bench(cfg, 0)
     fr = b.knee.femur_frame
-    axes = scene.leg_axes(b.knee)
+    axes = leg_axes(b.knee)
     rng = np.random.default_rng(0)
     poses = motion.static_protocol(n_poses, 1, fr.distal_centre, rng=rng, up_world=axes.up, image_up_world=axes.thigh_up,
                                    distance_range_mm=(450.0, 550.0))

@@ -53,7 +53,8 @@ def main():
     from mreg.data.labelling import (COLOUR_KEYS, GATE_KEYS, LabellingError, auto_label, averaged_frame, label_from_mesh,
                                      label_kwargs, mask_iou, refine_with_colour)
     from mreg.data.make import session_plan
-    from mreg.sim import capture, motion, optical_tracker, scene
+    from mreg.sim import capture, motion, optical_tracker
+    from mreg.sim.leg import leg_axes
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
@@ -82,7 +83,7 @@ def main():
     for s in range(args.sessions):
         flexion, exposure = session_plan(cfg, s)
         b = capture.make_bench(cfg, s, flexion_deg=flexion, exposure=exposure)
-        axes = scene.leg_axes(b.knee)
+        axes = leg_axes(b.knee)
         rng = np.random.default_rng([args.seed, s])
         poses = motion.static_protocol(args.poses, 1, b.knee.femur_frame.distal_centre, rng=rng,
                                        distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),

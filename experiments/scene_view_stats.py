@@ -20,6 +20,7 @@ from experiments.configs.dataset import get_config
 from mreg.data.make import session_plan
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, capture, d415, motion, props, scene
+from mreg.sim.leg import leg_axes
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.view import femur_crop_share, view_kwargs
 
@@ -58,7 +59,7 @@ def main():
         bench = capture.make_bench(cfg, s, flexion_deg=flexion, exposure=exposure) if (a.frames and s == 0) else None
         cam = d415.d415(int(cfg.camera.width), int(cfg.camera.height))
         fake = type("B", (), {"cam": cam, "session": s})
-        fr, ax = knee.femur_frame, scene.leg_axes(knee)
+        fr, ax = knee.femur_frame, leg_axes(knee)
         poses = motion.static_protocol(a.poses, 1, fr.distal_centre, rng=np.random.default_rng([int(cfg.seed), s, 11]),
                                        distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
                                        up_world=ax.up, image_up_world=ax.thigh_up, **view_kwargs(cfg, fake))

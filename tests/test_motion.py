@@ -262,7 +262,7 @@ def test_hand_held_protocol_flexion_varies_within_the_configured_range():
     # the leg starts lifted off the table, the camera looks at the lifted knee
     fr = b.knee.femur_frame
     T_wf0 = specs[0]["T_world_femur"]
-    from mreg.sim.scene import leg_axes
+    from mreg.sim.leg import leg_axes
 
     up = leg_axes(b.knee).up
     lift = (T_wf0[:3, :3] @ fr.distal_centre + T_wf0[:3, 3] - fr.distal_centre) @ up

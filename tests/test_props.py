@@ -151,7 +151,7 @@ def test_the_room_leaves_no_void_around_the_table(knee):
     from mreg.geometry.camera import intrinsics_matrix
     from mreg.geometry.se3_np import look_at
     from mreg.sim.render import SceneRaycaster, render_view
-    from mreg.sim.scene import leg_axes
+    from mreg.sim.leg import leg_axes
 
     ax = leg_axes(knee)
     K = intrinsics_matrix(200.0, 200.0, 160.0, 90.0)
@@ -185,7 +185,7 @@ def test_drapes_take_several_colours_and_every_material_is_shaded():
 
 
 def test_bad_clutter_settings_raise(knee):
-    from mreg.sim.scene import SceneError
+    from mreg.sim.leg import SceneError
 
     with pytest.raises(SceneError, match="retractor shapes"):
         cluttered(knee, 0, retractor_shapes=("hook",), retractor_count_range=(2, 2))
@@ -201,7 +201,8 @@ def test_the_everted_patellas_cartilage_and_the_plateau_show_in_the_wound():
     from mreg.geometry.camera import intrinsics_matrix
     from mreg.geometry.se3_np import look_at
     from mreg.sim.render import SceneRaycaster, render_view
-    from mreg.sim.scene import MATERIAL_IDS, leg_axes
+    from mreg.sim.leg import leg_axes
+    from mreg.sim.scene import MATERIAL_IDS
 
     knee = assemble_knee(flexion_deg=60.0, side="right")
     K = intrinsics_matrix(600.0, 600.0, 320.0, 180.0)

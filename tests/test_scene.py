@@ -11,8 +11,8 @@ from mreg.io.frames import LABELS
 from mreg.sim.anatomy import assemble_knee
 from mreg.geometry.se3_np import look_at
 from mreg.sim.render import SceneRaycaster, render_view
-from mreg.sim.scene import (MATERIALS, SceneError, build_envelope, build_scene, exposed_femur_points, leg_axes,
-                            scene_triangle_count)
+from mreg.sim.leg import SceneError, build_envelope, leg_axes
+from mreg.sim.scene import MATERIALS, build_scene, exposed_femur_points, scene_triangle_count
 
 
 def make_knee(flexion_deg=20.0):
@@ -69,12 +69,12 @@ def test_envelope_radii_are_anatomical_and_cover_the_bones(knee):
     assert 45 <= mean_r(-15, 15) <= 65  # knee
     assert 35 <= mean_r(ax.ankle_s + 60, -60) <= 55  # shin
     # No bone vertex outside the (uncut) envelope: every one is inside the closed skin.
-    from mreg.sim.scene import _bone_meshes, _envelope_mesh
+    from mreg.sim.leg import envelope_mesh, posed_bone_meshes
 
-    skin = _envelope_mesh(env, None)
+    skin = envelope_mesh(env, None)
     sc = o3d.t.geometry.RaycastingScene()
     sc.add_triangles(o3d.core.Tensor(skin.vertices.astype(np.float32)), o3d.core.Tensor(skin.triangles.astype(np.uint32)))
-    for name, m in _bone_meshes(knee).items():
+    for name, m in posed_bone_meshes(knee).items():
         occ = sc.compute_occupancy(o3d.core.Tensor(m.vertices[::3].astype(np.float32))).numpy()
         assert occ.mean() > 0.995, name
 

@@ -8,6 +8,7 @@ import pytest
 from mreg.config import load_config
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.sim import capture, shading
+from mreg.sim.leg import leg_axes
 from mreg.io.mesh import Mesh
 from mreg.geometry.se3_np import look_at
 from mreg.sim.render import SceneRaycaster, render_view
@@ -137,7 +138,7 @@ def test_session_draws_repeat_per_session_and_differ_between_sessions(benches):
     sat = np.array([(max(c.albedo[bone]) - min(c.albedo[bone])) / max(c.albedo[bone]) for c in many])
     assert sat[emb > 0.7].mean() < 0.8 * sat[emb < 0.3].mean()
     assert on.colour == draw_session_colour(cfg.colour, int(cfg.seed), 0, on.knee.femur_frame.distal_centre,
-                                            capture.scenelib.leg_axes(on.knee).up)
+                                            leg_axes(on.knee).up)
 
 
 def test_frames_of_a_session_vary_by_drift_and_noise_only(benches):

@@ -8,7 +8,8 @@ import pytest
 from mreg.config import load_config
 from mreg.data.make import capture_to_record
 from mreg.models import ModelMismatchError
-from mreg.sim import capture, motion, scene
+from mreg.sim import capture, motion
+from mreg.sim.leg import leg_axes
 from mreg.train import checkpoint as C, loop as L, steps as St
 from mreg.train.commands import gt_arrays
 
@@ -19,7 +20,7 @@ MODELS = Path(__file__).resolve().parents[1] / "models"
 def fresh_capture():
     cfg = load_config("experiments/configs/dataset.py", ["seed=777", "tracker.probe_points=800"])
     b = capture.make_bench(cfg, 0, flexion_deg=45.0, exposure=0.8)
-    axes = scene.leg_axes(b.knee)
+    axes = leg_axes(b.knee)
     poses = motion.static_protocol(2, 1, b.knee.femur_frame.distal_centre, rng=np.random.default_rng(777),
                                    distance_range_mm=(400.0, 550.0), up_world=axes.up, image_up_world=axes.thigh_up)
     rc = capture.raycaster_for(b, np.eye(4))

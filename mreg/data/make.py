@@ -31,13 +31,14 @@ def session_plan(cfg, session):
 
 def session_views(cfg, session):
     """(bench, camera poses) of a dataset session: its set-up and its static-protocol views (femur frame = world)."""
-    from mreg.sim import capture, motion, scene
+    from mreg.sim import capture, motion
+    from mreg.sim.leg import leg_axes
     from mreg.sim.view import view_kwargs
 
     flexion, exposure = session_plan(cfg, session)
     bench = capture.make_bench(cfg, session, flexion_deg=flexion, exposure=exposure)
     fr = bench.knee.femur_frame
-    axes = scene.leg_axes(bench.knee)
+    axes = leg_axes(bench.knee)
     rng = np.random.default_rng([int(cfg.seed), session, 11])
     poses = motion.static_protocol(int(cfg.poses_per_session), 1, fr.distal_centre, rng=rng,
                                    distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),

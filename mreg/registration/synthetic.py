@@ -40,7 +40,7 @@ def setup_camera(frame, rng, distance_mm=(300.0, 700.0), cone_deg=35.0, flexion_
     frame: the femur's FemurFrame. The camera looks at the distal centre (+ a jitter in a ball of
     aim_jitter_mm) from distance_mm (uniform), from a direction uniform on the cap of cone_deg
     about the leg's 'up' (anterior tilted distally by half a flexion uniform in flexion_deg, as
-    ``mreg.sim.scene.leg_axes`` gives it), image up along the femur's long axis rolled by roll_deg
+    ``mreg.sim.leg.leg_axes`` gives it), image up along the femur's long axis rolled by roll_deg
     (uniform), turned upside down with probability flip_prob.
     """
     from mreg.sim import motion

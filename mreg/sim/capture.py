@@ -26,6 +26,7 @@ from mreg.geometry.camera import deproject_depth
 from mreg.geometry.se3_np import look_at
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, d415, d415_device, d415_noise, motion_effects, optical_tracker, scene as scenelib
+from mreg.sim.leg import leg_axes
 from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.femur_shape import session_knee
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
@@ -86,7 +87,7 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     T_femurMarker_femur = optical_tracker.femur_marker_mount(fem.vertices, fr.head_centre, fr.distal_centre,
                                                  lateral_dir=fr.lateral_axis, anterior_dir=fr.anterior_axis)
     # The tracker stands above and beyond the foot of the table, looking at the knee.
-    axes = scenelib.leg_axes(knee)
+    axes = leg_axes(knee)
     target = fr.distal_centre
     distal_dir = (fr.distal_centre - fr.head_centre) / np.linalg.norm(fr.distal_centre - fr.head_centre)
     eye = target + 1500.0 * axes.up + 600.0 * distal_dir

@@ -140,12 +140,12 @@ class LegRig:
     """A bench's scene as two posed groups: the world-fixed parts and the leg at a flexion (``raycaster``); one per bench (``leg_rig``)."""
 
     def __init__(self, bench):
-        from mreg.sim import scene as scenelib
+        from mreg.sim.leg import leg_axes
 
         self.bench = bench
         knee = bench.knee
         self.flexion0_deg = float(knee.flexion_deg)
-        ax = scenelib.leg_axes(knee)
+        ax = leg_axes(knee)
         normal = ax.thigh_up + ax.shin_up
         normal = normal / np.linalg.norm(normal)
         self._leg = []  # (SceneMesh, group name, tibia vertex weights or None), the leg's parts

@@ -34,9 +34,11 @@ import numpy as np
 from mreg.geometry.se3_np import axis_angle, orthogonalise, unit
 from mreg.io.frames import LABELS
 from mreg.io.mesh import raycasting_scene
-from mreg.sim import scene as scenelib
-from mreg.sim.scene import SceneError, SceneMesh, _box, _concat, _cylinder, _grid_triangles, _mesh, _polyline_spline, \
-    _sphere, _sweep_rect
+from mreg.sim.leg import leg_axes
+from mreg.sim.leg import SceneError
+from mreg.sim.mesh_primitives import (box, concat_meshes, cylinder, frame_z_to, grid_triangles, make_mesh, polyline_spline,
+                                      sphere, sweep_rect)
+from mreg.sim.scene import SceneMesh
 
 CLEARANCE_MM = 1.0  # least distance of a lifted prop's vertices from the bones
 SPHERE_RADIUS_MM = 5.75  # passive reflective marker sphere (11.5 mm)
@@ -117,17 +119,17 @@ def _tube(path, radii, n_sides=8, name="tube"):
     ring = np.cos(phi)[None, :, None] * u[:, None] + np.sin(phi)[None, :, None] * v[:, None]
     V = path[:, None] + radii[:, None, None] * ring
     P = len(path)
-    tri = _grid_triangles(P, n_sides, wrap_cols=True)
+    tri = grid_triangles(P, n_sides, wrap_cols=True)
     j = np.arange(n_sides)
     a, b = P * n_sides, P * n_sides + 1
     caps = np.concatenate([np.stack([np.full(n_sides, a), (j + 1) % n_sides, j], -1),
                            np.stack([np.full(n_sides, b), (P - 1) * n_sides + j, (P - 1) * n_sides + (j + 1) % n_sides], -1)])
-    return _mesh(np.concatenate([V.reshape(-1, 3), path[:1], path[-1:]]), np.concatenate([tri, caps]), name)
+    return make_mesh(np.concatenate([V.reshape(-1, 3), path[:1], path[-1:]]), np.concatenate([tri, caps]), name)
 
 
 def _ellipsoid(centre, axes, radii, resolution=8, rng=None, roughness_mm=0.0, name="ellipsoid"):
     """Ellipsoid with semi-axes ``radii`` along the columns of ``axes`` (3, 3); optional radial roughness."""
-    m = _sphere(np.zeros(3), 1.0, resolution, name)
+    m = sphere(np.zeros(3), 1.0, resolution, name)
     v = m.vertices * np.asarray(radii, float)
     if rng is not None and roughness_mm > 0:
         v = v + roughness_mm * rng.uniform(-1, 1, (len(v), 1)) * unit(m.vertices)
@@ -181,7 +183,7 @@ def _retractor_path(wound, j, rng, depth=0.75):
     ctrl = [deep + 3.0 * to_c + 3.0 * wall, deep + 2.5 * to_c, P0 + 0.6 * depth * (Pb - P0) + 2.5 * to_c,
             P0 + 2.5 * to_c + 2.0 * e, P0 + 10.0 * out + 7.0 * e, P0 + 45.0 * out + 28.0 * e,
             P0 + (95.0 + rng.uniform(-10, 10)) * out + (60.0 + rng.uniform(-10, 15)) * e]
-    return _polyline_spline(ctrl, 36), out, e
+    return polyline_spline(ctrl, 36), out, e
 
 
 def _grip_of(path, length_mm, radius_mm):
@@ -196,10 +198,10 @@ def hohmann_retractor(wound, j, rng, name="retractor", depth=0.75):
     frac = np.linspace(0, 1, len(path))
     widths = np.interp(frac, [0, 0.03, 0.45, 0.6, 1], [14.0, 20.0, 20.0, 13.0, 13.0])
     thicks = np.interp(frac, [0, 0.45, 0.6, 1], [1.4, 1.6, 3.0, 3.0])
-    blade = _sweep_rect(path, width_dir, widths, thicks, name)
+    blade = sweep_rect(path, width_dir, widths, thicks, name)
     grip, d = _grip_of(path, 85.0, 9.0)
-    g = _cylinder(path[-1] - 5 * d, path[-1] + 80 * d, 9.0, 14, name + "_grip")
-    return _concat([blade, g], name), grip
+    g = cylinder(path[-1] - 5 * d, path[-1] + 80 * d, 9.0, 14, name + "_grip")
+    return concat_meshes([blade, g], name), grip
 
 
 def rake_retractor(wound, j, rng, name="retractor", depth=0.75):
@@ -209,19 +211,19 @@ def rake_retractor(wound, j, rng, name="retractor", depth=0.75):
     w = unit(np.cross(e, out))
     shank = path[len(path) // 3:]
     frac = np.linspace(0, 1, len(shank))
-    bar = _sweep_rect(shank, w[None].repeat(len(shank), 0), np.interp(frac, [0, 1], [10.0, 12.0]),
+    bar = sweep_rect(shank, w[None].repeat(len(shank), 0), np.interp(frac, [0, 1], [10.0, 12.0]),
                       np.full(len(shank), 3.0), name + "_shank")
     top = shank[0]
-    cross = _box(top, _frame_from(w, e), [16.0, 3.0, 2.0], name + "_bar")
+    cross = box(top, _frame_from(w, e), [16.0, 3.0, 2.0], name + "_bar")
     prongs = []
     deep = depth * (0.7 + 0.3 * rng.uniform())
     for k, off in enumerate((-12.0, -4.0, 4.0, 12.0)):
         c = [top + off * w, P0 + off * w + 3.0 * to_c, P0 + deep * (Pb - P0) + off * w + 3.0 * to_c,
              P0 + (deep + 0.05) * (Pb - P0) + off * w + 6.0 * to_c]
-        prongs.append(_tube(_polyline_spline(c, 10), 1.3, 6, f"{name}_prong{k}"))
+        prongs.append(_tube(polyline_spline(c, 10), 1.3, 6, f"{name}_prong{k}"))
     grip, d = _grip_of(shank, 85.0, 9.0)
-    g = _cylinder(shank[-1] - 5 * d, shank[-1] + 80 * d, 9.0, 14, name + "_grip")
-    return _concat([bar, cross, g] + prongs, name), grip
+    g = cylinder(shank[-1] - 5 * d, shank[-1] + 80 * d, 9.0, 14, name + "_grip")
+    return concat_meshes([bar, cross, g] + prongs, name), grip
 
 
 def _frame_from(x, z):
@@ -235,8 +237,8 @@ def rod_retractor(wound, j, rng, name="retractor", depth=0.75):
     path, _, _ = _retractor_path(wound, j, rng, 0.8 * depth)
     rod = _tube(path, 3.0, 8, name)
     grip, d = _grip_of(path, 80.0, 8.0)
-    g = _cylinder(path[-1] - 5 * d, path[-1] + 75 * d, 8.0, 12, name + "_grip")
-    return _concat([rod, g], name), grip
+    g = cylinder(path[-1] - 5 * d, path[-1] + 75 * d, 8.0, 12, name + "_grip")
+    return concat_meshes([rod, g], name), grip
 
 
 _RETRACTOR_FNS = {"hohmann": hohmann_retractor, "rake": rake_retractor, "rod": rod_retractor}
@@ -303,13 +305,13 @@ def hand_meshes(wrist, forward, dorsal, thumb_side, curl_rad, name="hand"):
     tb = wrist + 28.0 * f + 32.0 * l
     td = unit(0.6 * f + 0.75 * l - 0.25 * n)
     thumb = [tb, tb + 25.0 * td, tb + 45.0 * unit(td + 0.4 * f), tb + 60.0 * unit(td + 0.8 * f)]
-    parts.append(_tube(_polyline_spline(thumb, 7), np.array([11.0, 10.5, 10.0, 9.5, 9.0, 8.5, 4.5]), 8, name + "_thumb"))
-    cuff = _cylinder(wrist - 70.0 * f, wrist + 12.0 * f, 28.0, 12, name + "_cuff")
-    return _concat(parts + [cuff], name + "_glove"), wrist - 70.0 * f
+    parts.append(_tube(polyline_spline(thumb, 7), np.array([11.0, 10.5, 10.0, 9.5, 9.0, 8.5, 4.5]), 8, name + "_thumb"))
+    cuff = cylinder(wrist - 70.0 * f, wrist + 12.0 * f, 28.0, 12, name + "_cuff")
+    return concat_meshes(parts + [cuff], name + "_glove"), wrist - 70.0 * f
 
 
 def _sleeve(elbow_from, back_dir, name):
-    return _cylinder(elbow_from + 5.0 * back_dir, elbow_from + 260.0 * back_dir, 42.0, 12, name)
+    return cylinder(elbow_from + 5.0 * back_dir, elbow_from + 260.0 * back_dir, 42.0, 12, name)
 
 
 def resting_hand(wound, j, reach_mm, pitch_rad, thumb_side, curl_rad, name="hand"):
@@ -327,7 +329,7 @@ def resting_hand(wound, j, reach_mm, pitch_rad, thumb_side, curl_rad, name="hand
 def holding_hand(grip, up, thumb_side, name="hand"):
     """(glove, sleeve) of a hand round a retractor's grip: palm against it, fingers curled round."""
     a = grip.axis
-    side = unit(np.cross(a, up)) if np.linalg.norm(np.cross(a, up)) > 1e-6 else scenelib._frame_z_to(a)[:, 0]
+    side = unit(np.cross(a, up)) if np.linalg.norm(np.cross(a, up)) > 1e-6 else frame_z_to(a)[:, 0]
     # fingers wrap the grip: the hand's forward runs across the grip, its dorsal away from it
     dorsal = unit(up - (up @ a) * a)
     f = side
@@ -458,13 +460,13 @@ def femur_marker(femur_mesh, T_femur_femurMarker, fiducials_marker, clearance=No
             raise SceneError("the femur marker's pin axis misses the femur: check the marker mount")
         end = start - (float(hit) - 1.2) * x
         clamp_at = end + 45.0 * x
-        pins.append(_cylinder(end, clamp_at + 8.0 * x, 2.5, 10, f"{name}_pin{k}"))
+        pins.append(cylinder(end, clamp_at + 8.0 * x, 2.5, 10, f"{name}_pin{k}"))
         ends.append(clamp_at)
     clamp_c = 0.5 * (ends[0] + ends[1])
-    pins.append(_box(clamp_c, np.stack([x, y, z], 1), [9.0, 20.0, 8.0], f"{name}_clamp"))
+    pins.append(box(clamp_c, np.stack([x, y, z], 1), [9.0, 20.0, 8.0], f"{name}_clamp"))
     plate_c = o - 8.0 * z
-    pins.append(_cylinder(clamp_c + 8.0 * x, plate_c - 4.0 * z + 0.0 * x, 4.0, 10, f"{name}_rod"))
-    hardware = _concat(pins, f"{name}_pins")
+    pins.append(cylinder(clamp_c + 8.0 * x, plate_c - 4.0 * z + 0.0 * x, 4.0, 10, f"{name}_rod"))
+    hardware = concat_meshes(pins, f"{name}_pins")
     parts.append(SceneMesh(hardware, LABELS["instrument"], "metal", hardware.name))
     F = np.asarray(fiducials_marker, float) @ R.T + o
     arms = []
@@ -474,11 +476,11 @@ def femur_marker(femur_mesh, T_femur_femurMarker, fiducials_marker, clearance=No
         L = float(np.linalg.norm(d))
         if L > 1e-6:
             ax = _frame_from(d / L, z)
-            arms.append(_box(plate_c + d / 2, ax, [L / 2 + 5.0, 5.0, 2.0], f"{name}_arm{k}"))
-        arms.append(_cylinder(foot, p - 0.5 * SPHERE_RADIUS_MM * z, 2.0, 8, f"{name}_post{k}"))
-    array = _concat(arms, f"{name}_array")
+            arms.append(box(plate_c + d / 2, ax, [L / 2 + 5.0, 5.0, 2.0], f"{name}_arm{k}"))
+        arms.append(cylinder(foot, p - 0.5 * SPHERE_RADIUS_MM * z, 2.0, 8, f"{name}_post{k}"))
+    array = concat_meshes(arms, f"{name}_array")
     parts.append(SceneMesh(array, LABELS["instrument"], "plastic", array.name))
-    spheres = _concat([_sphere(p, SPHERE_RADIUS_MM, 8, f"{name}_sphere{k}") for k, p in enumerate(F)], f"{name}_spheres")
+    spheres = concat_meshes([sphere(p, SPHERE_RADIUS_MM, 8, f"{name}sphere{k}") for k, p in enumerate(F)], f"{name}_spheres")
     parts.append(SceneMesh(spheres, LABELS["instrument"], "marker", spheres.name))
     return parts
 
@@ -515,7 +517,7 @@ def suction(wound, clearance, table_top, up, rng):
     side = unit(np.cross(e, out))
     ctrl = [tip, tip + 30 * unit(-0.3 * to_c + e), P0 + 40 * out + 90 * e + 10 * side, P0 + 120 * out + 150 * e + 20 * side,
             P0 + 200 * out + 170 * e + 30 * side]
-    path = _polyline_spline(ctrl, 24)
+    path = polyline_spline(ctrl, 24)
     frac = np.linspace(0, 1, len(path))
     radii = np.interp(frac, [0, 0.03, 0.08, 0.4, 1.0], [3.0, 4.5, 3.5, 4.5, 6.5])
     handle = _tube(path, radii, 8, "suction_tip")
@@ -528,7 +530,7 @@ def suction(wound, clearance, table_top, up, rng):
     ground = end - (end @ up - h_table - 8.0) * up
     tube_ctrl = [end, end + 60 * out + 20 * side, ground + 150 * out + 60 * side + 40 * up,
                  ground + 320 * out + 120 * side + 10 * up, ground + 500 * out + 200 * side]
-    tube = _tube(_polyline_spline(tube_ctrl, 30), 4.5, 8, "suction_tube")
+    tube = _tube(polyline_spline(tube_ctrl, 30), 4.5, 8, "suction_tube")
     return [SceneMesh(handle, LABELS["background"], "plastic", "suction_tip"),
             SceneMesh(tube, LABELS["background"], "plastic", "suction_tube")]
 
@@ -548,7 +550,7 @@ def _surface_heights(scene, points, direction, reach_mm=60.0):
 
 def menisci(knee, bones, rng):
     """The medial and lateral menisci (SceneMesh list): C-shaped wedges on the plateau, under the condyles."""
-    ax = scenelib.leg_axes(knee)
+    ax = leg_axes(knee)
     plateau = np.asarray(knee.landmarks["tibia_plateau_centre"], float)
     up, lat, ant = ax.shin_up, unit(ax.lateral - (ax.lateral @ ax.shin_up) * ax.shin_up), ax.shin_anterior
     tib, fem = raycasting_scene([bones["tibia"]]), raycasting_scene([bones["femur"]])
@@ -577,8 +579,8 @@ def menisci(knee, bones, rng):
         top = (base + h[:, None] * up).reshape(n_phi, n_r, 3)
         bot = (base - 0.6 * up).reshape(n_phi, n_r, 3)
         V = np.concatenate([top.reshape(-1, 3), bot.reshape(-1, 3)])
-        t_top = _grid_triangles(n_phi, n_r)
-        t_bot = _grid_triangles(n_phi, n_r)[:, ::-1] + n_phi * n_r
+        t_top = grid_triangles(n_phi, n_r)
+        t_bot = grid_triangles(n_phi, n_r)[:, ::-1] + n_phi * n_r
         sides = []
         for col in (0, n_r - 1):  # inner and outer walls
             a = np.arange(n_phi) * n_r + col
@@ -590,7 +592,7 @@ def menisci(knee, bones, rng):
             b = a + n_phi * n_r
             s = np.concatenate([np.stack([a[:-1], a[1:], b[:-1]], 1), np.stack([a[1:], b[1:], b[:-1]], 1)])
             sides.append(s if row else s[:, ::-1])
-        m = _mesh(V, np.concatenate([t_top, t_bot] + sides), f"meniscus_{nm}")
+        m = make_mesh(V, np.concatenate([t_top, t_bot] + sides), f"meniscus_{nm}")
         if _clear_of(fem, m.vertices):
             parts.append(SceneMesh(m, LABELS["soft_tissue"], "cartilage", m.name))
     return parts
@@ -606,7 +608,7 @@ def _clear_of(scene, points, clearance_mm=0.3):
 
 def fat_pad(knee, clearance, rng):
     """The infrapatellar fat pad (SceneMesh list): a lumpy ellipsoid anterior to the plateau, above the tuberosity."""
-    ax = scenelib.leg_axes(knee)
+    ax = leg_axes(knee)
     plateau = np.asarray(knee.landmarks["tibia_plateau_centre"], float)
     tub = np.asarray(knee.landmarks["tibial_tuberosity"], float)
     c = 0.65 * plateau + 0.35 * tub + rng.uniform(8, 16) * ax.shin_anterior + 4.0 * ax.shin_up
@@ -627,7 +629,7 @@ def split_patella(mesh, R_femur_patella):
     out = []
     for sel, mat in ((~art, "bone"), (art, "cartilage")):
         if np.any(sel):
-            out.append((_mesh(mesh.vertices, mesh.triangles[sel], f"patella_{mat}"), mat))
+            out.append((make_mesh(mesh.vertices, mesh.triangles[sel], f"patella_{mat}"), mat))
     return out
 
 
@@ -650,7 +652,7 @@ def operating_room(ax, table_top, rng, *, wall_distance_mm, equipment_distance_m
     centre = knee_foot + cx * along + cy * side
     corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * [hx, hy]
     fl = centre + corners @ np.stack([along, side])
-    floor = _mesh(fl, [[0, 2, 1], [0, 3, 2]], "floor")
+    floor = make_mesh(fl, [[0, 2, 1], [0, 3, 2]], "floor")
     top = fl + ceiling * up
     V = np.concatenate([fl, top])
     tris = []
@@ -658,7 +660,7 @@ def operating_room(ax, table_top, rng, *, wall_distance_mm, equipment_distance_m
         a, b = i, (i + 1) % 4
         tris += [[a, b, 4 + b], [a, 4 + b, 4 + a]]
     tris += [[4, 5, 6], [4, 6, 7]]
-    room = _mesh(V, tris, "walls")
+    room = make_mesh(V, tris, "walls")
     parts = [SceneMesh(floor, LABELS["background"], "floor", "floor"),
              SceneMesh(room, LABELS["background"], "wall", "walls")]
     items = []
@@ -676,23 +678,23 @@ def operating_room(ax, table_top, rng, *, wall_distance_mm, equipment_distance_m
         return np.stack([np.cos(a) * along + np.sin(a) * side, -np.sin(a) * along + np.cos(a) * side, up], 1)
 
     p, a = spot()
-    items.append((_box(p + 700 * up, yaw(a), [330, 300, 700], "anaesthesia_machine"), "equipment"))
-    items.append((_box(p + 1550 * up + 100 * yaw(a)[:, 1], yaw(a), [260, 40, 180], "anaesthesia_monitor"), "equipment"))
+    items.append((box(p + 700 * up, yaw(a), [330, 300, 700], "anaesthesia_machine"), "equipment"))
+    items.append((box(p + 1550 * up + 100 * yaw(a)[:, 1], yaw(a), [260, 40, 180], "anaesthesia_monitor"), "equipment"))
     p, a = spot()
-    items.append((_box(p + 430 * up, yaw(a), [700, 350, 430], "back_table"), "equipment"))
-    items.append((_box(p + 880 * up, yaw(a), [760, 410, 20], "back_table_drape"), drape_material))
+    items.append((box(p + 430 * up, yaw(a), [700, 350, 430], "back_table"), "equipment"))
+    items.append((box(p + 880 * up, yaw(a), [760, 410, 20], "back_table_drape"), drape_material))
     p, a = spot()
     tray_h = floor_h + rng.uniform(100, 250)
-    items.append((_box(p + tray_h * up, yaw(a), [250, 180, 12], "mayo_tray"), "metal"))
-    items.append((_cylinder(p, p + tray_h * up, 18, 10, "mayo_pole"), "metal"))
+    items.append((box(p + tray_h * up, yaw(a), [250, 180, 12], "mayo_tray"), "metal"))
+    items.append((cylinder(p, p + tray_h * up, 18, 10, "mayo_pole"), "metal"))
     p, a = spot()
-    items.append((_cylinder(p, p + 2000 * up, 12, 8, "iv_pole"), "metal"))
-    items.append((_box(p + 1850 * up + 60 * yaw(a)[:, 0], yaw(a), [60, 30, 100], "iv_bag"), "plastic"))
+    items.append((cylinder(p, p + 2000 * up, 12, 8, "iv_pole"), "metal"))
+    items.append((box(p + 1850 * up + 60 * yaw(a)[:, 0], yaw(a), [60, 30, 100], "iv_bag"), "plastic"))
     p, a = spot()
-    items.append((_box(p + 650 * up, yaw(a), [300, 250, 650], "monitor_cart"), "equipment"))
+    items.append((box(p + 650 * up, yaw(a), [300, 250, 650], "monitor_cart"), "equipment"))
     lamp = knee_foot + rng.uniform(-600, 600) * along + rng.uniform(-600, 600) * side + (ceiling - 900) * up
-    items.append((_cylinder(lamp, lamp + 120 * up, 320, 16, "surgical_lamp"), "equipment"))
-    items.append((_cylinder(lamp + 120 * up, knee_foot + ceiling * up, 30, 8, "lamp_arm"), "equipment"))
+    items.append((cylinder(lamp, lamp + 120 * up, 320, 16, "surgical_lamp"), "equipment"))
+    items.append((cylinder(lamp + 120 * up, knee_foot + ceiling * up, 30, 8, "lamp_arm"), "equipment"))
     for m, mat in items:
         parts.append(SceneMesh(m, LABELS["instrument"] if mat == "metal" else LABELS["background"], mat, m.name))
     return parts

@@ -30,12 +30,13 @@ def protocol_frames(bench, cfg):
     ``motion``: None (static protocol) or the hand-held protocol's ``motion_effects.FrameMotion``
     (the frame is captured during it).
     """
-    from mreg.sim import anatomy, motion, motion_effects, scene
+    from mreg.sim import anatomy, motion, motion_effects
+    from mreg.sim.leg import leg_axes
     from mreg.sim.view import view_kwargs
 
     knee = bench.knee
     fr = knee.femur_frame
-    axes = scene.leg_axes(knee)
+    axes = leg_axes(knee)
     rng = np.random.default_rng([int(cfg.seed), bench.session, 11])
     if cfg.protocol == "static":
         s = cfg.static
