@@ -5,7 +5,6 @@ package docstring. This side serves the simulator and per-frame bookkeeping outs
 code (pose filters, the tracking state), where a 4x4 float64 product is cheaper than a device
 round trip and float32 would lose the sub-micron precision of a pose 0.5 m from the camera.
 ``exp``/``log`` broadcast over leading axes; ``adjoint`` satisfies ``T exp(xi) T^-1 = exp(Ad(T) xi)``.
-Cameras follow librealsense: x right, y down, z forward (the optical axis).
 """
 
 from __future__ import annotations

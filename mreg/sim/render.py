@@ -18,7 +18,7 @@ import copy
 
 import numpy as np
 
-from mreg.geometry.normals import vertex_normals
+from mreg.geometry.normals import triangle_normals, vertex_normals
 from mreg.geometry.se3_np import inverse
 from mreg.sim.blocks import block_rows, hit_column_span
 
@@ -94,9 +94,7 @@ class SceneRaycaster:
         for p in parts:
             V = np.asarray(p.mesh.vertices, np.float32).astype(np.float64)  # the coordinates Embree holds
             F = np.asarray(p.mesh.triangles)
-            n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-            ln = np.linalg.norm(n, axis=1, keepdims=True)
-            n = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0).astype(np.float32)
+            n = triangle_normals(V, F).astype(np.float32)
             normals.append(n)
             planes.append(np.einsum("ij,ij->i", n.astype(np.float64), V[F[:, 0]]))
             offs.append(offs[-1] + len(F))
