@@ -9,10 +9,10 @@ import pytest
 from mreg.config import load_config
 from mreg.io.frames import LABELS
 from mreg.io.mesh import Mesh
-from mreg.sim import capture, d415, d415_device as D, d415_noise, scene
+from mreg.sim import capture, d415, d415_device as D, d415_noise, scene_parts
 from mreg.sim.defaults import sim_config
 from mreg.sim.render import SceneRaycaster, render_view
-from mreg.sim.scene import SceneMesh
+from mreg.sim.scene_parts import SceneMesh
 
 CAM = d415.d415()
 H, W = CAM.depth.height, CAM.depth.width
@@ -20,13 +20,13 @@ CFG = "experiments/configs/simulate.py"
 
 
 def _unit(**kw):
-    u = D.draw_unit(sim_config().camera.device, 0, 0, d415_noise.default_noise_config(), scene.MATERIALS)
+    u = D.draw_unit(sim_config().camera.device, 0, 0, d415_noise.default_noise_config(), scene_parts.MATERIALS)
     return dataclasses.replace(u, **kw)
 
 
 def _null_unit(**kw):
     """A unit with every effect off (no bias, no drift, no subsurface, dry, no fattening, true extrinsics)."""
-    base = dict(bias_rms_mm=0.0, drift_rms_mm=0.0, subsurface_mm=(0.0,) * len(scene.MATERIALS), wetness=0.0,
+    base = dict(bias_rms_mm=0.0, drift_rms_mm=0.0, subsurface_mm=(0.0,) * len(scene_parts.MATERIALS), wetness=0.0,
                 edge_fattening_px=0, extrinsic_rotvec_err_rad=(0.0, 0.0, 0.0), extrinsic_trans_err_mm=(0.0, 0.0, 0.0))
     base.update(kw)
     return _unit(**base)
@@ -43,7 +43,7 @@ def _plane_depth(z_mm):
 
 
 def _units(cfg_device, seed, sessions):
-    return [D.draw_unit(cfg_device, seed, s, d415_noise.default_noise_config(), scene.MATERIALS) for s in sessions]
+    return [D.draw_unit(cfg_device, seed, s, d415_noise.default_noise_config(), scene_parts.MATERIALS) for s in sessions]
 
 
 # --------------------------------------------------------------------------- the draw
@@ -61,7 +61,7 @@ def test_sessions_draw_different_units_and_a_session_repeats():
     for u in a:
         assert 0.1 <= np.degrees(np.linalg.norm(u.extrinsic_rotvec_err_rad)) <= 0.3
         assert 0.5 <= np.linalg.norm(u.extrinsic_trans_err_mm) <= 1.0
-        sub = dict(zip(scene.MATERIALS, u.subsurface_mm))
+        sub = dict(zip(scene_parts.MATERIALS, u.subsurface_mm))
         assert sub["metal"] == 0 and sub["bone"] <= 0.15 and all(0.3 <= sub[m] <= 1.5 for m in ("skin", "fat", "cartilage", "muscle"))
     assert _units(dev, 1, [0]) != a[:1]  # another seed, another unit
 
@@ -88,7 +88,7 @@ def test_bad_device_config_raises_clear_errors():
     with pytest.raises(D.DeviceError, match="bias_rms_mm"):
         _units(dev, 0, [0])
     with pytest.raises(D.DeviceError, match="unknown materials"):
-        D.subsurface_table({"skni": 1.0}, scene.MATERIALS)
+        D.subsurface_table({"skni": 1.0}, scene_parts.MATERIALS)
 
 
 # --------------------------------------------------------------------------- bias field
@@ -145,8 +145,8 @@ def test_ring_component_is_radially_symmetric_about_the_principal_point():
 
 
 def test_subsurface_bias_reads_deeper_by_material_along_the_ray():
-    skin, metal = scene.MATERIAL_IDS["skin"], scene.MATERIAL_IDS["metal"]
-    sub = tuple(1.0 if m == "skin" else 0.0 for m in scene.MATERIALS)
+    skin, metal = scene_parts.MATERIAL_IDS["skin"], scene_parts.MATERIAL_IDS["metal"]
+    sub = tuple(1.0 if m == "skin" else 0.0 for m in scene_parts.MATERIALS)
     u = _null_unit(subsurface_mm=sub)
     depth, normals = _plane_depth(500.0)
     mat = np.full((H, W), skin, np.int16)

@@ -274,9 +274,9 @@ def test_specular_spot_where_the_light_mirrors_into_the_imager():
 
 
 def test_material_specularity_table_follows_the_scene_materials():
-    scene = pytest.importorskip("mreg.sim.scene")
-    assert tuple(d415_noise.SPECULARITY_BY_MATERIAL) == tuple(scene.MATERIALS)
-    ids = np.array([[-1, scene.MATERIAL_IDS["metal"], scene.MATERIAL_IDS["drape"], 99]])
+    scene_parts = pytest.importorskip("mreg.sim.scene_parts")
+    assert tuple(d415_noise.SPECULARITY_BY_MATERIAL) == tuple(scene_parts.MATERIALS)
+    ids = np.array([[-1, scene_parts.MATERIAL_IDS["metal"], scene_parts.MATERIAL_IDS["drape"], 99]])
     np.testing.assert_allclose(d415_invalid.material_specularity(ids), [[0.0, 1.0, 0.0, 0.0]])
 
 

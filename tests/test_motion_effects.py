@@ -11,7 +11,7 @@ from mreg.sim import capture, motion_effects as mfx
 from mreg.io.mesh import Mesh
 from mreg.sim.render import GroupedRaycaster, SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames
-from mreg.sim.scene import SceneMesh
+from mreg.sim.scene_parts import SceneMesh
 
 CFG = "experiments/configs/simulate.py"
 

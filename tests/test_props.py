@@ -9,7 +9,8 @@ from mreg.io.frames import LABELS
 from mreg.sim import props
 from mreg.sim.anatomy import assemble_knee
 from mreg.sim.defaults import sim_config
-from mreg.sim.scene import MATERIALS, build_scene, scene_triangle_count
+from mreg.sim.scene import build_scene, scene_triangle_count
+from mreg.sim.scene_parts import MATERIALS
 
 
 def scene_cfg(**kw):
@@ -185,7 +186,7 @@ def test_drapes_take_several_colours_and_every_material_is_shaded():
 
 
 def test_bad_clutter_settings_raise(knee):
-    from mreg.sim.leg import SceneError
+    from mreg.sim.scene_parts import SceneError
 
     with pytest.raises(SceneError, match="retractor shapes"):
         cluttered(knee, 0, retractor_shapes=("hook",), retractor_count_range=(2, 2))
@@ -202,7 +203,7 @@ def test_the_everted_patellas_cartilage_and_the_plateau_show_in_the_wound():
     from mreg.geometry.se3_np import look_at
     from mreg.sim.render import SceneRaycaster, render_view
     from mreg.sim.leg import leg_axes
-    from mreg.sim.scene import MATERIAL_IDS
+    from mreg.sim.scene_parts import MATERIAL_IDS
 
     knee = assemble_knee(flexion_deg=60.0, side="right")
     K = intrinsics_matrix(600.0, 600.0, 320.0, 180.0)

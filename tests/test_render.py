@@ -11,7 +11,7 @@ from mreg.sim.anatomy import load_bone
 from mreg.geometry.se3_np import look_at
 from mreg.sim.render import (FIELDS, RenderError, SceneRaycaster, blocked_segments, render_view, render_views,
                               visible_from)
-from mreg.sim.scene import SceneMesh
+from mreg.sim.scene_parts import SceneMesh
 from mreg.sim.shading import SurgicalLight, shade_rgb
 
 
@@ -258,7 +258,7 @@ def test_shading_is_blocking_invariant_and_uses_scene_normals_consistently(femur
 
 
 def test_shininess_table_matches_power():
-    from mreg.sim.scene import MATERIALS
+    from mreg.sim.scene_parts import MATERIALS
     from mreg.sim.shading import _MAT, _SPEC_Q, _spec_table
 
     tab = _spec_table().reshape(-1, _SPEC_Q)

@@ -11,8 +11,9 @@ from mreg.io.frames import LABELS
 from mreg.sim.anatomy import assemble_knee
 from mreg.geometry.se3_np import look_at
 from mreg.sim.render import SceneRaycaster, render_view
-from mreg.sim.leg import SceneError, build_envelope, leg_axes
-from mreg.sim.scene import MATERIALS, build_scene, exposed_femur_points, scene_triangle_count
+from mreg.sim.leg import build_envelope, leg_axes
+from mreg.sim.scene import build_scene, exposed_femur_points, scene_triangle_count
+from mreg.sim.scene_parts import MATERIALS, SceneError
 
 
 def make_knee(flexion_deg=20.0):

@@ -13,7 +13,7 @@ from mreg.io.mesh import Mesh
 from mreg.geometry.se3_np import look_at
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames
-from mreg.sim.scene import MATERIALS, SceneMesh
+from mreg.sim.scene_parts import MATERIALS, SceneMesh
 from mreg.sim.shading import (ShadingError, SessionColour, SurgicalLight, colour_edge_ratio, draw_session_colour,
                               render_fields, shade_rgb, shade_session, yuyv_round_trip)
 

@@ -26,10 +26,11 @@ from mreg.geometry.camera import deproject_depth
 from mreg.geometry.se3_np import look_at
 from mreg.io.frames import LABELS
 from mreg.sim import anatomy, d415, d415_device, d415_noise, motion_effects, optical_tracker, scene as scenelib
-from mreg.sim.leg import leg_axes
 from mreg.sim.blocks import block_rows, hit_column_span
 from mreg.sim.femur_shape import session_knee
+from mreg.sim.leg import leg_axes
 from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
+from mreg.sim.scene_parts import MATERIALS
 from mreg.sim.shading import draw_session_colour, render_fields, shade_rgb, shade_session
 
 
@@ -107,7 +108,7 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  motion_effects=motion_effects.motion_effects_config(cfg.camera.motion, seed, session),
                  knee_at=functools.partial(session_knee, cfg, session, seed=seed),
                  colour=draw_session_colour(cfg.colour, seed, session, fr.distal_centre, axes.up),
-                 device=d415_device.draw_unit(cfg.camera.device, seed, session, noise_cfg, scenelib.MATERIALS))
+                 device=d415_device.draw_unit(cfg.camera.device, seed, session, noise_cfg, MATERIALS))
 
 
 def _colour_worker_mode(mode):

@@ -56,7 +56,7 @@ class D415Unit:
     ``bias_ref_depth_mm`` (t = 0); ``ring_fraction`` share of its variance in the rings,
     ``ring_wavelength`` / ``ring_phase_rad`` of Ring(r) (r in normalised image units);
     ``drift_*`` the slow drift; ``subsurface_mm`` under-surface bias by material id (order of
-    scene.MATERIALS); ``wetness`` in [0, 1] and the ``wet_*`` lobe; ``edge_fattening_px``;
+    scene_parts.MATERIALS); ``wetness`` in [0, 1] and the ``wet_*`` lobe; ``edge_fattening_px``;
     ``extrinsic_rotvec_err_rad`` / ``extrinsic_trans_err_mm`` the calibration error.
     """
 
@@ -119,7 +119,7 @@ def draw_unit(device_cfg, seed, session, noise_cfg, materials):
     """The D415 unit of capture session ``session`` (``D415Unit``), or None when the population is off.
 
     ``device_cfg``: ``cfg.camera.device``; ``noise_cfg``: the bench's noise config (its
-    ``bias_ref_depth_mm`` and ``bias_grid``); ``materials``: scene.MATERIALS (ids of
+    ``bias_ref_depth_mm`` and ``bias_grid``); ``materials``: scene_parts.MATERIALS (ids of
     ``subsurface_mm``). Draws only from its own streams (see the module docstring).
     """
     c = device_cfg

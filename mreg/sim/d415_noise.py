@@ -24,7 +24,7 @@ class CameraError(ValueError):
 
 # Specularity of the scene's materials (modelling choice, not a measurement): wet cartilage and
 # metal retractors give the highlights that saturate the imagers; with the default threshold 0.5
-# a specularity <= 0.5 never does. Keys in the order of mreg.sim.scene.MATERIALS (material ids).
+# a specularity <= 0.5 never does. Keys in the order of mreg.sim.scene_parts.MATERIALS (material ids).
 SPECULARITY_BY_MATERIAL = {"bone": 0.7, "cartilage": 0.9, "skin": 0.3, "fat": 0.6, "muscle": 0.6,
                            "remnant": 0.6, "metal": 1.0, "drape": 0.0, "table": 0.8, "rig": 0.5,
                            "glove": 0.4, "gauze": 0.0, "gauze_bloody": 0.6, "plastic": 0.7, "marker": 1.0,
@@ -54,7 +54,7 @@ def default_noise_config():
     c.specular_threshold = 0.5  # invalid where specularity * (n.h)^shininess > threshold
     c.specular_shininess = 200.0
     # specularity in [0, 1] indexed by material id (ids outside the table, e.g. -1 = miss: 0);
-    # the default follows the order of mreg.sim.scene.MATERIALS (see SPECULARITY_BY_MATERIAL)
+    # the default follows the order of mreg.sim.scene_parts.MATERIALS (see SPECULARITY_BY_MATERIAL)
     c.material_specularity = tuple(SPECULARITY_BY_MATERIAL.values())
     c.edge_jump_mm = 10.0  # depth step that makes a depth edge: > max(edge_jump_mm, edge_jump_rel * z)
     c.edge_jump_rel = 0.02

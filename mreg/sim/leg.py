@@ -12,12 +12,9 @@ import numpy as np
 from mreg.geometry.se3_np import unit
 from mreg.io.mesh import raycasting_scene
 from mreg.sim.mesh_primitives import grid_triangles, make_mesh, ray_hits, smooth_noise
+from mreg.sim.scene_parts import SceneError
 
 _CAST_R = 130.0  # mm: envelope rays start this far from the centreline and look inwards
-
-
-class SceneError(ValueError):
-    """Bad scene parameters or a knee that lacks what the scene needs."""
 
 
 # --------------------------------------------------------------------------- the leg's axes

@@ -1,7 +1,7 @@
 """The clutter of a knee arthroplasty's wound and room, as SceneMesh parts in the femur frame (mm).
 
 Pure functions of the knee, the wound's geometry and a random generator, each returning
-``scene.SceneMesh`` parts that ``scene.build_scene`` adds when ``clutter`` is on:
+``scene_parts.SceneMesh`` parts that ``scene.build_scene`` adds when ``clutter`` is on:
 
 - ``retractors``: 0-4 retractors hooking the wound rim, of three shapes: ``hohmann`` (a
   blade down the wound wall with a hooked tip and a round grip), ``rake`` (four round prongs
@@ -35,10 +35,9 @@ from mreg.geometry.se3_np import axis_angle, orthogonalise, unit
 from mreg.io.frames import LABELS
 from mreg.io.mesh import raycasting_scene
 from mreg.sim.leg import leg_axes
-from mreg.sim.leg import SceneError
 from mreg.sim.mesh_primitives import (box, concat_meshes, cylinder, frame_z_to, grid_triangles, make_mesh, polyline_spline,
                                       sphere, sweep_rect)
-from mreg.sim.scene import SceneMesh
+from mreg.sim.scene_parts import SceneError, SceneMesh
 
 CLEARANCE_MM = 1.0  # least distance of a lifted prop's vertices from the bones
 SPHERE_RADIUS_MM = 5.75  # passive reflective marker sphere (11.5 mm)

@@ -65,7 +65,7 @@ class SceneRaycaster:
     def __init__(self, parts, T_world_scene=None):
         import open3d as o3d
 
-        from mreg.sim.scene import MATERIAL_IDS
+        from mreg.sim.scene_parts import MATERIAL_IDS
 
         parts = list(parts)
         if not parts:
@@ -427,7 +427,7 @@ def _contact_distances(parts):
     (V,) int16 material id of that surface, -1 where none)."""
     import open3d as o3d
 
-    from mreg.sim.scene import MATERIAL_IDS
+    from mreg.sim.scene_parts import MATERIAL_IDS
 
     groups = {"bone": [p for p in parts if p.material in _BONE_MATERIALS],
               "soft": [p for p in parts if p.material in _SOFT_MATERIALS]}

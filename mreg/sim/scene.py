@@ -14,7 +14,7 @@ suction, menisci, fat pad, drapes of several colours and the operating room.
 The caller poses the whole scene with one ``T_world_femur``.
 
 The leg's axes, envelope, incision and wound are built in ``mreg.sim.leg``, the procedural meshes
-in ``mreg.sim.mesh_primitives``. The scene's geometry is described in data_specs/scene.md.
+in ``mreg.sim.mesh_primitives``; materials, ``SceneMesh`` and ``SceneError`` are ``mreg.sim.scene_parts``. The scene's geometry is described in data_specs/scene.md.
 """
 
 from __future__ import annotations
@@ -24,44 +24,13 @@ import dataclasses
 import numpy as np
 
 from mreg.geometry.se3_np import unit
-from mreg.io.frames import LABELS, LABEL_NAMES
-from mreg.io.mesh import Mesh, raycasting_scene
-from mreg.sim.leg import (SceneError, build_envelope, envelope_mesh, leg_axes, make_incision, posed_bone_meshes,
+from mreg.io.frames import LABELS
+from mreg.io.mesh import raycasting_scene
+from mreg.sim.leg import (build_envelope, envelope_mesh, leg_axes, make_incision, posed_bone_meshes,
                           widen_incision_to, wound_walls)
 from mreg.sim.mesh_primitives import (box, concat_meshes, cylinder, grid_triangles, make_mesh, polyline_spline, ray_hits,
                                       smooth_noise, sphere, sweep_rect)
-
-MATERIALS = ("bone", "cartilage", "skin", "fat", "muscle", "remnant", "metal", "drape", "table", "rig",
-             # the clutter of props.py (appended: the first ten keep their ids)
-             "glove", "gauze", "gauze_bloody", "plastic", "marker", "drape_blue", "drape_green", "floor", "wall",
-             "equipment")
-DRAPE_MATERIALS = ("drape", "drape_blue", "drape_green")  # teal, blue, green
-MATERIAL_IDS = {m: i for i, m in enumerate(MATERIALS)}
-
-BONE_LABELS = {"femur": LABELS["femur"], "tibia": LABELS["tibia"], "fibula": LABELS["tibia"], "patella": LABELS["patella"]}
-
-
-@dataclasses.dataclass(frozen=True)
-class SceneMesh:
-    """One scene part: ``mesh`` (mm, femur frame), ground-truth ``label`` (LABELS) and ``material`` (MATERIALS)."""
-
-    mesh: Mesh
-    label: int
-    material: str
-    name: str = ""
-
-    def __post_init__(self):
-        if int(self.label) not in LABEL_NAMES:
-            raise SceneError(f"scene part {self.name!r}: label {self.label} is not one of {sorted(LABEL_NAMES)}")
-        if self.material not in MATERIAL_IDS:
-            raise SceneError(f"scene part {self.name!r}: material {self.material!r} is not one of {MATERIALS}")
-        if len(self.mesh.triangles) == 0:
-            raise SceneError(f"scene part {self.name!r} has no triangles")
-
-    @property
-    def material_id(self):
-        return MATERIAL_IDS[self.material]
-
+from mreg.sim.scene_parts import BONE_LABELS, DRAPE_MATERIALS, SceneError, SceneMesh
 
 # --------------------------------------------------------------------------- remnants
 
@@ -110,7 +79,6 @@ def _remnants(femur, rim_bottom, rng, n_patches=8):
 
 
 # --------------------------------------------------------------------------- retractors
-
 
 
 def _retractor(P0, e, Pb, to_c, rng, name):

@@ -18,7 +18,7 @@ import numpy as np
 
 from mreg.geometry.se3_np import inverse
 from mreg.sim.blocks import hit_column_span
-from mreg.sim.scene import MATERIALS
+from mreg.sim.scene_parts import MATERIALS
 
 TILE = 256
 
