@@ -1,8 +1,9 @@
 """The ``mreg`` command.
 
-Every subcommand takes ``--config PATH`` (an experiments/configs/*.py with
-``get_config()``), any number of ``--config.a.b=value`` overrides and
-``--out DIR``; it writes the resolved config and a results.json to DIR.
+Every subcommand takes ``--config PATH`` (a file with ``get_config()``; by
+default the command's own in ``mreg/configs``, shipped with the package), any
+number of ``--config.a.b=value`` overrides and ``--out DIR``; it writes the
+resolved config and a results.json to DIR.
 Subcommands are plain functions ``run(cfg, out_dir, args) -> results dict``
 registered in ``COMMANDS``; their modules are imported only when called.
 """
@@ -15,18 +16,12 @@ import json
 import sys
 from pathlib import Path
 
-from mreg.config import ConfigError, load_config, write_run_files
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIGS = REPO_ROOT / "experiments" / "configs"
+from mreg.config import ConfigError, UserError, load_config, write_run_files
+from mreg.configs import CONFIGS_DIR
 
 
 def _no_args(sp):
     pass
-
-
-def _positional(name, choices):
-    return lambda sp: sp.add_argument(name, choices=choices)
 
 
 def _track_args(sp):
@@ -74,10 +69,6 @@ COMMANDS = {
 RUN_FOLDER_COMMANDS = ("report",)  # commands that take a run folder (``dir``) instead of --config / --out
 
 
-class UserError(Exception):
-    """An error the user can fix; printed without a traceback."""
-
-
 def _split_overrides(argv):
     """Pull ``--config.a.b=v`` / ``--config.a.b v`` out of argv."""
     rest, overrides = [], []
@@ -104,10 +95,14 @@ def build_parser():
     for name, (_, cfg_file, help_, add_args) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_)
         if name not in RUN_FOLDER_COMMANDS:
-            sp.add_argument("--config", default=str(DEFAULT_CONFIGS / cfg_file) if cfg_file else None,
-                            help=f"experiment config (default experiments/configs/{cfg_file})")
+            sp.add_argument("--config", default=str(CONFIGS_DIR / cfg_file) if cfg_file else None,
+                            help=f"config file (default: mreg/configs/{cfg_file} of the package)")
             sp.add_argument("--out", default=f"runs/{name}", help="output directory")
         add_args(sp)
+    sp = sub.add_parser("experiment", help="run experiments/NAME.py (a full experiment or benchmark) with its own "
+                                           "--config / --config.a.b=v / --out; without NAME: the list")
+    sp.add_argument("name", nargs="?")
+    sp.add_argument("args", nargs=argparse.REMAINDER)
     return p
 
 
@@ -127,11 +122,44 @@ def _persistent_compilation_cache():
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
+def experiments_dir():
+    """The experiment scripts: $MREG_EXPERIMENTS_DIR, else ./experiments (a checkout of mreg)."""
+    import os
+
+    return Path(os.environ.get("MREG_EXPERIMENTS_DIR") or "experiments")
+
+
+def run_experiment(argv):
+    """``mreg experiment NAME [--config ...] --out DIR``: experiments/NAME.py run as a script with the
+    rest of the arguments (its own ``--config`` / ``--config.a.b=v`` / ``--out`` interface)."""
+    import runpy
+
+    root = experiments_dir()
+    names = sorted(p.stem for p in root.glob("*.py")) if root.is_dir() else []
+    if not argv or argv[0].startswith("-"):
+        raise UserError("usage: mreg experiment NAME [--config.a.b=v ...] --out DIR; experiments in "
+                        f"{root}: {', '.join(names) or 'none (run from a checkout or set MREG_EXPERIMENTS_DIR)'}")
+    if argv[0] not in names:
+        raise UserError(f"no experiment {argv[0]!r} in {root.resolve()} (known: {', '.join(names) or 'none'})")
+    script = root / f"{argv[0]}.py"
+    saved = sys.argv
+    sys.argv = [str(script), *argv[1:]]
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = saved
+    return 0
+
+
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if "jax" not in sys.modules:
         _persistent_compilation_cache()
     try:
+        if argv and argv[0] == "experiment":
+            return run_experiment(argv[1:])
         rest, overrides = _split_overrides(argv)
         args = build_parser().parse_args(rest)
         target = COMMANDS[args.command][0]

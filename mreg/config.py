@@ -19,6 +19,11 @@ class ConfigError(ValueError):
     """A config file or an override that cannot be used."""
 
 
+class UserError(Exception):
+    """An error the user can fix (an unusable input file, source or checkpoint); the ``mreg`` command
+    prints it without a traceback."""
+
+
 def load_config(path, overrides=()):
     """Load ``get_config()`` from ``path`` and apply ``["a.b=v", ...]`` overrides."""
     path = Path(path)
@@ -35,6 +40,11 @@ def load_config(path, overrides=()):
     cfg = module.get_config()
     if isinstance(cfg, dict):
         cfg = ml_collections.ConfigDict(cfg)
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg, overrides):
+    """Apply ``["a.b=v", ...]`` to ``cfg`` in place (typed as ``set_key`` types them); returns ``cfg``."""
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep:

@@ -14,7 +14,7 @@ from mreg.io.mesh import to_open3d
 from mreg.sim import capture, optical_tracker, scene
 from mreg.sim.run import protocol_frames
 
-CFG = "experiments/configs/simulate.py"
+CFG = "mreg/configs/simulate.py"
 
 
 @pytest.fixture(scope="module")

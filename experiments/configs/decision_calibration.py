@@ -1,6 +1,6 @@
 """Config of experiments/decision_calibration.py: which good and bad registrations to simulate.
 
-Twin frames (the twin as experiments/configs/simulate.py sets it up): ``sessions`` benches (one knee flexion and wound exposure each, from ``flexions_deg`` and ``exposures``), each with
+Twin frames (the twin as mreg/configs/simulate.py sets it up): ``sessions`` benches (one knee flexion and wound exposure each, from ``flexions_deg`` and ``exposures``), each with
 ``static_poses`` camera poses of the static protocol and every ``hand_held_stride``-th frame of
 ``hand_held_s`` seconds of the hand-held protocol. Synthetic views: ``synthetic_views`` ray-cast
 views (``registration.synthetic``) per model file, the model in ``file_frames`` random rigid
@@ -40,6 +40,7 @@ def get_config():
     c.success_deg = 5.0
     c.field_cache_dir = ""            # "" = $MREG_CACHE_DIR or ~/.cache/mreg
     c.seed = 0
+    c.rows_path = ""                  # rows.json of an earlier run: judge those rows again, simulate nothing ("" = simulate)
     c.global_init = ml_collections.ConfigDict(
         {k: v for k, v in GlobalConfig()._asdict().items() if k not in ("icp", "decision")})
     c.decision = ml_collections.ConfigDict(DecisionConfig()._asdict())

@@ -11,13 +11,15 @@ from pathlib import Path
 
 import numpy as np
 
+from mreg.config import UserError
 # Plausible largest bounding-box extent of each bone, in mm (adult, generous).
 EXTENT_RANGE_MM = {"femur": (300.0, 600.0), "tibia": (250.0, 500.0), "fibula": (250.0, 500.0),
                    "patella": (25.0, 80.0), None: (10.0, 1000.0)}
 
 
-class MeshError(ValueError):
-    """A mesh file that is missing, unreadable, empty or of implausible size."""
+class MeshError(UserError, ValueError):
+    """A mesh file that is missing, unreadable, empty or of implausible size (a UserError: the ``mreg``
+    command prints it without a traceback)."""
 
 
 @dataclasses.dataclass(frozen=True)
