@@ -63,7 +63,7 @@ def open3d_setup(mesh, pts):
     """(source cloud, target cloud of the model's vertices with vertex normals, the legacy mesh) for Open3D's ICP."""
     import open3d as o3d
 
-    from mreg.sim.anatomy import to_open3d
+    from mreg.io.mesh import to_open3d
 
     om = to_open3d(mesh)
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))

@@ -40,13 +40,12 @@ CONFIG = Path(__file__).parent / "configs" / "depth_correction.py"
 
 def sessions_by_unit(sim, n):
     """{unit_id: [session, ...]} of the first n sessions, in the order the units first appear."""
-    from mreg.sim import camera as d415cam
-    from mreg.sim import d415_device
-    from mreg.sim import scene
+    from mreg.sim import d415_device, d415_noise
+    from mreg.sim.scene_parts import MATERIALS
 
     units = {}
     for s in range(n):
-        unit = d415_device.draw_unit(sim.camera.device, int(sim.seed), s, d415cam.default_noise_config(), scene.MATERIALS)
+        unit = d415_device.draw_unit(sim.camera.device, int(sim.seed), s, d415_noise.default_noise_config(), MATERIALS)
         units.setdefault(int(unit.unit_id), []).append(s)
     return units
 

@@ -73,12 +73,13 @@ def empty_tallies():
 def session_setup(cfg, s):
     """(bench, camera poses, raycaster, noise-free bench, the perturbed calibrations of ERRORS) of session s."""
     from mreg.data.make import session_plan
-    from mreg.sim import capture, motion, scene, tracker
+    from mreg.sim import capture, motion, optical_tracker
+    from mreg.sim.leg import leg_axes
 
     seed = int(cfg.seed)
     flexion, exposure = session_plan(cfg, s)
     b = capture.make_bench(cfg, s, flexion_deg=flexion, exposure=exposure)
-    axes = scene.leg_axes(b.knee)
+    axes = leg_axes(b.knee)
     rng = np.random.default_rng([seed, s])
     poses = motion.static_protocol(int(cfg.poses_per_session), 1, b.knee.femur_frame.distal_centre, rng=rng,
                                    distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
@@ -88,7 +89,7 @@ def session_setup(cfg, s):
     clean_noise.enabled = False
     b_clean = dataclasses.replace(b, noise_cfg=clean_noise)
     # one error direction per session, scaled to each level
-    calibs = [tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([seed, s, 5])) for d, t in ERRORS]
+    calibs = [optical_tracker.perturb_calibration(b.T_camMarker_cam, d, t, np.random.default_rng([seed, s, 5])) for d, t in ERRORS]
     return b, poses, rc, b_clean, calibs
 
 

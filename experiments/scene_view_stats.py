@@ -21,7 +21,8 @@ from mreg.config import load_config
 from mreg.configs import CONFIGS_DIR
 from mreg.data.make import session_plan
 from mreg.io.frames import LABELS
-from mreg.sim import anatomy, capture, motion, props, scene
+from mreg.sim import anatomy, capture, d415, motion, props, scene
+from mreg.sim.leg import leg_axes
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.view import femur_crop_share, view_kwargs
 
@@ -57,9 +58,9 @@ def session_scene(cfg, s, tidy, stats):
 
 def session_poses(cfg, s, knee, n_poses):
     """The session's camera poses (static protocol, the dataset's view settings)."""
-    cam = capture.d415cam.d415(int(cfg.camera.width), int(cfg.camera.height))
+    cam = d415.d415(int(cfg.camera.width), int(cfg.camera.height))
     fake = type("B", (), {"cam": cam, "session": s})
-    fr, ax = knee.femur_frame, scene.leg_axes(knee)
+    fr, ax = knee.femur_frame, leg_axes(knee)
     poses = motion.static_protocol(n_poses, 1, fr.distal_centre, rng=np.random.default_rng([int(cfg.seed), s, 11]),
                                    distance_range_mm=tuple(cfg.distance_mm), cone_deg=float(cfg.cone_deg),
                                    up_world=ax.up, image_up_world=ax.thigh_up, **view_kwargs(cfg, fake))

@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from mreg.geometry import se3_np
 from mreg.sim import anatomy as A
-from mreg.sim.anatomy import (AnatomyError, MeshError, assemble_knee, femur_anatomical_frame, fit_sphere, load_bone,
-                              load_mesh, mesh_volume_mm3, mirror_mesh, parametric_femur)
+from mreg.io.mesh import Mesh, MeshError, load_mesh, raycasting_scene, to_open3d
+from mreg.sim.anatomy import assemble_knee, load_bone, mesh_volume_mm3, mirror_mesh
+from mreg.sim.femur_frame import FEMUR_LANDMARKS, AnatomyError, femur_anatomical_frame, femur_axes_guess
+from mreg.sim.parametric import marching_tetrahedra, parametric_femur
 
 HAVE_BONES = A._bones_present(None)
 needs_bones = pytest.mark.skipif(not HAVE_BONES, reason="shared anatomy meshes not found")
@@ -36,7 +39,7 @@ def _inside_count(knee, a, b):
     """Vertices of b inside a (Open3D occupancy)."""
     import open3d as o3d
 
-    scene = A._raycast_scene(knee.bone_in_femur(a))
+    scene = raycasting_scene([knee.bone_in_femur(a)])
     q = o3d.core.Tensor(knee.bone_in_femur(b).vertices.astype(np.float32))
     return int(scene.compute_occupancy(q, nsamples=3).numpy().sum())
 
@@ -51,16 +54,7 @@ def frame(femur):
     return femur_anatomical_frame(femur, "right")
 
 
-# --- sphere fit, loading, units ------------------------------------------------------------
-
-def test_fit_sphere_recovers_analytic_sphere():
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=(200, 3))
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    d = d[d[:, 2] > 0.2]  # a cap only, as on the femoral head
-    c, r = fit_sphere(np.array([10.0, -5.0, 80.0]) + 23.0 * d)
-    assert np.allclose(c, [10.0, -5.0, 80.0]) and r == pytest.approx(23.0)
-
+# --- loading, units ------------------------------------------------------------
 
 def test_missing_mesh_and_unknown_bone(tmp_path):
     with pytest.raises(MeshError, match="not found"):
@@ -76,7 +70,7 @@ def test_units_detected_or_refused(tmp_path, femur):
     import open3d as o3d
 
     def write(scale, name):
-        m = A.to_open3d(dataclasses.replace(femur, vertices=femur.vertices / 1000.0 * scale))
+        m = to_open3d(dataclasses.replace(femur, vertices=femur.vertices / 1000.0 * scale))
         path = tmp_path / name
         assert o3d.io.write_triangle_mesh(str(path), m)
         return path
@@ -113,11 +107,11 @@ def test_femur_frame_sizes_and_landmarks(femur, frame):
     assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
     assert np.allclose(T[:3, 3], frame.distal_centre)
     assert np.allclose(R[:, 2], frame.mechanical_axis)
-    assert np.allclose(frame.mechanical_axis, A._unit(frame.head_centre - frame.distal_centre))
+    assert np.allclose(frame.mechanical_axis, se3_np.unit(frame.head_centre - frame.distal_centre))
     assert R[1, 0] < -0.95  # x: subject's right = lateral = -y of a right femur file
     assert R[0, 1] > 0.95 and R[2, 2] > 0.95  # y anterior (+x file), z superior (+z file)
     lm = {k: (v - frame.distal_centre) @ R for k, v in frame.landmarks.items()}  # in anat coords
-    assert set(lm) == set(A.FEMUR_LANDMARKS)
+    assert set(lm) == set(FEMUR_LANDMARKS)
     assert np.allclose(lm["distal_centre"], 0.0)
     assert lm["lateral_epicondyle"][0] > 30 and lm["medial_epicondyle"][0] < -30
     assert np.allclose(frame.landmarks["distal_centre"],
@@ -145,7 +139,7 @@ def test_mirrored_femur_gives_left_frame(femur, frame):
     assert np.allclose(R_l, M3 @ R_r @ np.diag([-1.0, 1.0, 1.0]), atol=1e-9)
     assert R_l[1, 0] < -0.95  # x still towards -y (the subject's right) ...
     assert lf.transepicondylar_axis[1] > 0.95 and frame.transepicondylar_axis[1] < -0.95  # ... lateral flips
-    for k in A.FEMUR_LANDMARKS:
+    for k in FEMUR_LANDMARKS:
         assert np.allclose(lf.landmarks[k], M3 @ frame.landmarks[k], atol=1e-9), k
     assert lf.length_mm == pytest.approx(frame.length_mm)
     with pytest.raises(MeshError, match="right femur"):
@@ -172,8 +166,8 @@ def _angle_deg(Ra, Rb):
 def test_frame_moves_with_the_mesh(femur, frame, seed):
     T = _rigid(seed)
     moved = femur_anatomical_frame(femur.transformed(T), "right")
-    for k in A.FEMUR_LANDMARKS:
-        assert np.linalg.norm(A._apply(T, frame.landmarks[k]) - moved.landmarks[k]) < 0.01, k
+    for k in FEMUR_LANDMARKS:
+        assert np.linalg.norm(se3_np.transform_points(T, frame.landmarks[k]) - moved.landmarks[k]) < 0.01, k
     assert _angle_deg(T[:3, :3] @ frame.T_femur_anat[:3, :3], moved.T_femur_anat[:3, :3]) < 0.01
     assert moved.length_mm == pytest.approx(frame.length_mm) and moved.head_radius_mm == pytest.approx(frame.head_radius_mm)
     # the mirrored femur in another frame is still refused as a right one, accepted as a left one
@@ -184,7 +178,7 @@ def test_frame_moves_with_the_mesh(femur, frame, seed):
 
 
 def test_axes_guess_finds_the_long_axis_and_the_head(femur, frame):
-    up, medial = A.femur_axes_guess(femur.vertices)
+    up, medial = femur_axes_guess(femur.vertices)
     assert up @ frame.mechanical_axis > 0.98  # the shaft (anatomical) axis runs some 5-10 deg off the mechanical axis
     assert medial @ -frame.transepicondylar_axis > 0.9  # the head sits medially (and a little anterior)
 
@@ -231,7 +225,7 @@ def test_knee_at_extension_gap_and_alignment():
     up, ant, lat = ff.mechanical_axis, ff.anterior_axis, ff.T_femur_anat[:3, 0]
     d = ff.distal_centre
     assert (lm["tibia_plateau_centre"] - d) @ up < -gap
-    tib_axis = A._unit(lm["tibia_plateau_centre"] - lm["ankle_centre"])
+    tib_axis = se3_np.unit(lm["tibia_plateau_centre"] - lm["ankle_centre"])
     assert tib_axis @ up > np.cos(np.deg2rad(0.5))  # tibial long axis along the mechanical axis
     assert (lm["tibial_tuberosity"] - lm["tibia_plateau_centre"]) @ ant > 10.0  # tuberosity anterior
     assert 300.0 < (d - lm["ankle_centre"]) @ up < 420.0
@@ -250,7 +244,7 @@ def test_flexion_rotates_shank_posteriorly_about_flexion_axis(flexion):
     ff = k.femur_frame
     axis, d = ff.flexion_axis, ff.distal_centre
     R_rel = k.T_femur_bone["tibia"][:3, :3] @ k0.T_femur_bone["tibia"][:3, :3].T
-    assert np.allclose(R_rel, A._axis_angle(axis, np.deg2rad(flexion)), atol=1e-9)
+    assert np.allclose(R_rel, se3_np.axis_angle(axis, np.deg2rad(flexion)), atol=1e-9)
     T_tibia_fibula = lambda kn: np.linalg.inv(kn.T_femur_bone["tibia"]) @ kn.T_femur_bone["fibula"]
     assert np.allclose(T_tibia_fibula(k), T_tibia_fibula(k0), atol=1e-9)  # the fibula moves with the tibia
 
@@ -279,7 +273,7 @@ def test_patella_modes():
     assert gap <= _vertex_gap(native, "femur", "patella") <= gap + 2.5
     assert _inside_count(native, "femur", "patella") == 0
     assert abs((c_nat - troch) @ lat) < 10.0  # over the groove
-    pflex = A._axis_angle(ff.flexion_axis, np.deg2rad(A.PATELLA_FLEXION_RATIO * flexion))
+    pflex = se3_np.axis_angle(ff.flexion_axis, np.deg2rad(A.PATELLA_FLEXION_RATIO * flexion))
     assert art(native) @ (pflex @ -ant) > np.cos(np.deg2rad(1.0))  # facing the trochlea
     assert (c_nat - ff.distal_centre) @ (pflex @ ant) > 35.0  # in front of the femur
 
@@ -347,7 +341,7 @@ def test_parametric_femur_is_watertight_with_valid_frame(pfemur):
     assert pfemur.source == "parametric" and "parametric" in pfemur.name
     assert _closed_manifold(pfemur)
     assert mesh_volume_mm3(pfemur) > 3e5
-    m = A.to_open3d(pfemur)  # works on the cached, read-only arrays
+    m = to_open3d(pfemur)  # works on the cached, read-only arrays
     assert m.is_edge_manifold() and m.is_vertex_manifold() and m.is_orientable()
     ff = femur_anatomical_frame(pfemur, "right")
     assert ff.length_mm == pytest.approx(430.0, abs=10.0)
@@ -372,13 +366,13 @@ def test_parametric_bad_arguments():
 def test_marching_tetrahedra_sphere():
     g = np.arange(-12.0, 12.01, 1.0)
     P = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1)
-    v, f = A.marching_tetrahedra(np.linalg.norm(P, axis=-1) - 8.0, np.array([-12.0] * 3), 1.0)
-    mesh = A.Mesh(vertices=v, triangles=f)
+    v, f = marching_tetrahedra(np.linalg.norm(P, axis=-1) - 8.0, np.array([-12.0] * 3), 1.0)
+    mesh = Mesh(vertices=v, triangles=f)
     assert _closed_manifold(mesh)
     assert np.allclose(np.linalg.norm(v, axis=1), 8.0, atol=0.2)
     assert mesh_volume_mm3(mesh) == pytest.approx(4 / 3 * np.pi * 8.0**3, rel=0.03)
     with pytest.raises(MeshError, match="boundary"):
-        A.marching_tetrahedra(np.linalg.norm(P, axis=-1) - 20.0, np.array([-12.0] * 3), 1.0)
+        marching_tetrahedra(np.linalg.norm(P, axis=-1) - 20.0, np.array([-12.0] * 3), 1.0)
 
 
 @pytest.mark.slow
@@ -407,7 +401,7 @@ def _random_move(rng):
 def _write_stl(mesh, path, T=np.eye(4), scale=1.0):
     import open3d as o3d
 
-    m = A.to_open3d(mesh.transformed(T))
+    m = to_open3d(mesh.transformed(T))
     m.vertices = o3d.utility.Vector3dVector(np.asarray(m.vertices) * scale)
     assert o3d.io.write_triangle_mesh(str(path), m)
     return path
@@ -434,7 +428,7 @@ def test_femur_r_in_a_random_file_frame_assembles_the_same_knee(tmp_path):
     assert src.bone_scale == pytest.approx(1.0, abs=1e-4)
     # a CT-like file frame (+y superior, +z anterior) with the override gives the same knee
     R = np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]])  # FemurR (+z sup, +x ant) -> +y sup, +z ant
-    ct = _write_stl(load_bone("femur"), tmp_path / "ct.stl", A._rt(R, [10.0, 20.0, 30.0]))
+    ct = _write_stl(load_bone("femur"), tmp_path / "ct.stl", se3_np.from_rt(R, [10.0, 20.0, 30.0]))
     k_ct = assemble_knee(30.0, femur=str(ct), femur_axes="+y,+z")
     assert _landmark_spread(k_ct, k0) < 0.05
     assert _landmark_spread(assemble_knee(30.0, femur=str(ct)), k0) < 0.05  # found without the override too
@@ -478,7 +472,7 @@ def test_a_left_femur_is_refused_for_a_right_knee_and_used_for_a_left_one(tmp_pa
     src = k.femur_source
     assert src.file_side == "left" and not src.mirrored and np.linalg.det(src.T_femur_file[:3, :3]) == pytest.approx(1.0)
     file_v = load_mesh(path, bone="femur").vertices
-    np.testing.assert_allclose(A._apply(src.T_femur_file, file_v), k.meshes["femur"].vertices, atol=1e-6)
+    np.testing.assert_allclose(se3_np.transform_points(src.T_femur_file, file_v), k.meshes["femur"].vertices, atol=1e-6)
     k_left = assemble_knee(30.0, side="left")  # the mirrored FemurR.stl knee
     assert _landmark_spread(k, k_left) < 0.05
     # mirrored on request (a population femur of the other side)

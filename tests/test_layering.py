@@ -47,21 +47,15 @@ LAYERS = (
 
 # What registration takes from the simulator (layer 7 -> 8), pinned so that it only shrinks.
 REGISTRATION_FROM_SIM = {
-    # the femur's anatomical frame; mesh IO moves to mreg/io/mesh.py (branch geom)
-    ("mreg.registration.bone_model", "mreg.sim.anatomy"),
-    # mesh IO moves to mreg/io/mesh.py (branch geom)
-    ("mreg.registration.register_cli", "mreg.sim.anatomy"),
-    ("mreg.registration.decision", "mreg.sim.camera"),  # the D415 noise model (expected_depth_noise_mm)
+    ("mreg.registration.bone_model", "mreg.sim.femur_frame"),  # the femur's anatomical frame
+    ("mreg.registration.decision", "mreg.sim.d415"),  # the D415 noise model (expected_depth_noise_mm)
     ("mreg.registration.synthetic", "mreg.sim.motion"),  # directions uniform on a cap (sample_cap)
 }
 
 # Cycles (as sorted module tuples) inside mreg/sim, to be opened by splitting its modules.
 KNOWN_CYCLES = {
-    ("mreg.sim.camera", "mreg.sim.d415_device"),
     ("mreg.sim.anatomy", "mreg.sim.femur_shape"),
-    ("mreg.sim.props", "mreg.sim.scene"),
     ("mreg.sim.capture", "mreg.sim.motion_effects"),
-    ("mreg.sim.motion", "mreg.sim.view"),
 }
 
 

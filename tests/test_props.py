@@ -9,7 +9,8 @@ from mreg.io.frames import LABELS
 from mreg.sim import props
 from mreg.sim.anatomy import assemble_knee
 from mreg.sim.defaults import sim_config
-from mreg.sim.scene import MATERIALS, build_scene, scene_triangle_count
+from mreg.sim.scene import build_scene, scene_triangle_count
+from mreg.sim.scene_parts import MATERIALS
 
 
 def scene_cfg(**kw):
@@ -67,7 +68,7 @@ def test_scene_with_clutter_stays_lean_and_has_every_kind_of_prop(knee):
 
 def test_marker_spheres_sit_at_the_benchs_mounted_fiducials(knee):
     from mreg.sim.capture import make_bench
-    from mreg.sim.tracker import default_femur_marker
+    from mreg.sim.optical_tracker import default_femur_marker
 
     cfg = sim_config()
     cfg.tracker.probe_points = 50
@@ -92,7 +93,8 @@ def _render_cover(parts, wound, dist_mm=450.0):
     import cv2
 
     from mreg.geometry.camera import intrinsics_matrix, project
-    from mreg.sim.render import SceneRaycaster, look_at, render_view
+    from mreg.geometry.se3_np import look_at
+    from mreg.sim.render import SceneRaycaster, render_view
 
     K = intrinsics_matrix(300.0, 300.0, 160.0, 120.0)
     up = wound.rim[0] - wound.centre
@@ -148,8 +150,9 @@ def test_sessions_differ_and_a_session_repeats(knee):
 
 def test_the_room_leaves_no_void_around_the_table(knee):
     from mreg.geometry.camera import intrinsics_matrix
-    from mreg.sim.render import SceneRaycaster, look_at, render_view
-    from mreg.sim.scene import leg_axes
+    from mreg.geometry.se3_np import look_at
+    from mreg.sim.render import SceneRaycaster, render_view
+    from mreg.sim.leg import leg_axes
 
     ax = leg_axes(knee)
     K = intrinsics_matrix(200.0, 200.0, 160.0, 90.0)
@@ -169,10 +172,10 @@ def test_the_room_leaves_no_void_around_the_table(knee):
 
 
 def test_drapes_take_several_colours_and_every_material_is_shaded():
-    from mreg.sim import camera, shading
+    from mreg.sim import d415_noise, shading
 
     assert set(MATERIALS) <= set(shading._MAT)
-    assert tuple(camera.SPECULARITY_BY_MATERIAL) == tuple(MATERIALS)
+    assert tuple(d415_noise.SPECULARITY_BY_MATERIAL) == tuple(MATERIALS)
     knee = assemble_knee(flexion_deg=20.0, side="right")
     seen = set()
     for session in range(8):
@@ -183,7 +186,7 @@ def test_drapes_take_several_colours_and_every_material_is_shaded():
 
 
 def test_bad_clutter_settings_raise(knee):
-    from mreg.sim.scene import SceneError
+    from mreg.sim.scene_parts import SceneError
 
     with pytest.raises(SceneError, match="retractor shapes"):
         cluttered(knee, 0, retractor_shapes=("hook",), retractor_count_range=(2, 2))
@@ -197,8 +200,10 @@ def test_bad_clutter_settings_raise(knee):
 
 def test_the_everted_patellas_cartilage_and_the_plateau_show_in_the_wound():
     from mreg.geometry.camera import intrinsics_matrix
-    from mreg.sim.render import SceneRaycaster, look_at, render_view
-    from mreg.sim.scene import MATERIAL_IDS, leg_axes
+    from mreg.geometry.se3_np import look_at
+    from mreg.sim.render import SceneRaycaster, render_view
+    from mreg.sim.leg import leg_axes
+    from mreg.sim.scene_parts import MATERIAL_IDS
 
     knee = assemble_knee(flexion_deg=60.0, side="right")
     K = intrinsics_matrix(600.0, 600.0, 320.0, 180.0)

@@ -8,10 +8,12 @@ import pytest
 from mreg.config import load_config
 from mreg.geometry.camera import intrinsics_matrix
 from mreg.sim import capture, shading
-from mreg.sim.anatomy import Mesh
-from mreg.sim.render import SceneRaycaster, look_at, render_view
+from mreg.sim.leg import leg_axes
+from mreg.io.mesh import Mesh
+from mreg.geometry.se3_np import look_at
+from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames
-from mreg.sim.scene import MATERIALS, SceneMesh
+from mreg.sim.scene_parts import MATERIALS, SceneMesh
 from mreg.sim.shading import (ShadingError, SessionColour, SurgicalLight, colour_edge_ratio, draw_session_colour,
                               render_fields, shade_rgb, shade_session, yuyv_round_trip)
 
@@ -136,7 +138,7 @@ def test_session_draws_repeat_per_session_and_differ_between_sessions(benches):
     sat = np.array([(max(c.albedo[bone]) - min(c.albedo[bone])) / max(c.albedo[bone]) for c in many])
     assert sat[emb > 0.7].mean() < 0.8 * sat[emb < 0.3].mean()
     assert on.colour == draw_session_colour(cfg.colour, int(cfg.seed), 0, on.knee.femur_frame.distal_centre,
-                                            capture.scenelib.leg_axes(on.knee).up)
+                                            leg_axes(on.knee).up)
 
 
 def test_frames_of_a_session_vary_by_drift_and_noise_only(benches):

@@ -1,4 +1,4 @@
-"""`experiments/bench_camera.py`: timing of the D415 model (mreg/sim/camera.py) at 1280x720 and 640x360."""
+"""`experiments/bench_camera.py`: timing of the D415 model (mreg/sim/d415.py, d415_noise.py, d415_invalid.py) at 1280x720 and 640x360."""
 
 import ml_collections
 

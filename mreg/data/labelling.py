@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mreg.geometry.normals import point_cloud_normals_towards
 from mreg.geometry.se3 import inverse, transform_points
 from mreg.registration.correspondences import VertexModel, vertex_kdtree
 from mreg.registration.icp import ICPConfig, bucket_size, icp, pad_points
@@ -146,10 +147,10 @@ def refine_alignment(P_c, xyz, valid, *, max_dist_mm=(5.0, 3.0, 1.5), iterations
     tp = np.asarray(target.points)
     m = bucket_size(len(tp), TARGET_BUCKETS)
     model = VertexModel(vertices=jnp.asarray(_pad_rows(tp, m, np.inf)),
-                        normals=jnp.asarray(_pad_rows(surface_normals(tp), m, 0.0)))
+                        normals=jnp.asarray(_pad_rows(point_cloud_normals_towards(tp), m, 0.0)))
     P = np.asarray(P_c, np.float64)
     points, weights = pad_points(P.astype(np.float32))
-    normals = _pad_rows(surface_normals(P), len(points), 0.0)
+    normals = _pad_rows(point_cloud_normals_towards(P), len(points), 0.0)
     prior = None if prior_rot_deg is None else pose_prior(np.eye(4), max(prior_trans_mm, 1e-3),
                                                           max(prior_rot_deg, 1e-3), residual_sigma_mm=noise_mm)
     stages = tuple(ICPConfig(max_iterations=iterations, step_tol_mm=1e-4, step_tol_rad=1e-6, max_distance_mm=float(d),
@@ -331,7 +332,7 @@ def _gate_offsets(xyz, valid, cand, z, s_val, n_q, *, max_dist_mm, outside_mm=No
     also ``depth_vote`` of the offsets (detrended as the test's, not window-averaged)."""
     import cv2
 
-    from mreg.geometry.camera import point_map_normals
+    from mreg.geometry.normals import point_map_normals
 
     H, W = valid.shape
     mask = np.zeros(H * W, bool)
@@ -495,16 +496,6 @@ def refine_with_colour(rgb, valid, mask, *, band_px=3, prior_per_px=4.0, edge_we
     return out & valid
 
 
-def surface_normals(points, camera_origin=np.zeros(3), radius_mm=4.0):
-    """Unit normals (N, 3) of a digitised surface (local PCA, Open3D), oriented to the camera."""
-    import open3d as o3d
-
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_mm, max_nn=30))
-    pc.orient_normals_towards_camera_location(np.asarray(camera_origin, np.float64))
-    return np.asarray(pc.normals)
-
-
 def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distance_mm=3.0, outside_mm=0.5,
                inside_mm=3.0, min_normal_cos=0.7, max_dist_mm=(5.0, 3.0, 1.5), min_fitness=0.1, smooth_px=7,
                noise_mm_at_500=0.45, noise_k=1.0, detrend=True, detrend_degree=1, fill_outside_mm=2.5,
@@ -538,7 +529,7 @@ def auto_label(frame, P_femurMarker, T_camMarker_cam, *, icp=True, label_distanc
         if fitness < min_fitness:
             raise LabellingError(f"probe surface does not match the depth (ICP fitness {fitness:.2f} < {min_fitness})")
     P_aligned = P_c @ T[:3, :3].T + T[:3, 3]
-    mask, vote = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=surface_normals(P_aligned),
+    mask, vote = label_from_surface(xyz, valid, P_aligned, label_distance_mm, surface_normals=point_cloud_normals_towards(P_aligned),
                                     outside_mm=outside_mm, inside_mm=inside_mm, min_normal_cos=min_normal_cos,
                                     smooth_px=smooth_px, noise_mm_at_500=noise_mm_at_500, noise_k=noise_k, detrend=detrend,
                                     detrend_degree=detrend_degree,

@@ -3,7 +3,7 @@
 A unit (``D415Unit``, frozen) is drawn per capture session by ``draw_unit`` from its own random
 stream ``np.random.default_rng([seed, session, 183])`` (with ``units = N > 0``: that stream picks
 one of N units, each drawn from ``default_rng([seed, 183, index, 1])``, so sessions revisit
-units). ``camera.capture_depth(..., unit=unit)`` applies it; ``reported_cam`` gives the camera
+units). ``d415.capture_depth(..., unit=unit)`` applies it; ``reported_cam`` gives the camera
 with the unit's (wrong) depth-to-colour extrinsics that the alignment uses. Effects, in the
 depth imager's frame (pixels (u, v), principal point (cx, cy), normalised radius
 r = |((u - cx) / fx, (v - cy) / fy)|):
@@ -37,10 +37,11 @@ import functools
 import cv2
 import numpy as np
 
-from mreg.sim import camera as d415cam
+from mreg.geometry.se3_np import so3_exp, so3_log
+from mreg.sim.d415_noise import CameraError, smooth_unit_field
 
 
-class DeviceError(d415cam.CameraError):
+class DeviceError(CameraError):
     """Bad device-population config or unit."""
 
 
@@ -55,7 +56,7 @@ class D415Unit:
     ``bias_ref_depth_mm`` (t = 0); ``ring_fraction`` share of its variance in the rings,
     ``ring_wavelength`` / ``ring_phase_rad`` of Ring(r) (r in normalised image units);
     ``drift_*`` the slow drift; ``subsurface_mm`` under-surface bias by material id (order of
-    scene.MATERIALS); ``wetness`` in [0, 1] and the ``wet_*`` lobe; ``edge_fattening_px``;
+    scene_parts.MATERIALS); ``wetness`` in [0, 1] and the ``wet_*`` lobe; ``edge_fattening_px``;
     ``extrinsic_rotvec_err_rad`` / ``extrinsic_trans_err_mm`` the calibration error.
     """
 
@@ -118,7 +119,7 @@ def draw_unit(device_cfg, seed, session, noise_cfg, materials):
     """The D415 unit of capture session ``session`` (``D415Unit``), or None when the population is off.
 
     ``device_cfg``: ``cfg.camera.device``; ``noise_cfg``: the bench's noise config (its
-    ``bias_ref_depth_mm`` and ``bias_grid``); ``materials``: scene.MATERIALS (ids of
+    ``bias_ref_depth_mm`` and ``bias_grid``); ``materials``: scene_parts.MATERIALS (ids of
     ``subsurface_mm``). Draws only from its own streams (see the module docstring).
     """
     c = device_cfg
@@ -197,7 +198,7 @@ def ring_field(unit, intrinsics):
 def _static_bias_mm(unit, intrinsics):
     H, W = intrinsics.height, intrinsics.width
     rows, cols = unit.bias_grid
-    wavy = d415cam._unit_field(H, W, unit.bias_seed, rows, cols).astype(np.float64)
+    wavy = smooth_unit_field(H, W, unit.bias_seed, rows, cols).astype(np.float64)
     f = np.sqrt(1.0 - unit.ring_fraction) * wavy + np.sqrt(unit.ring_fraction) * ring_field(unit, intrinsics)
     f = (unit.bias_rms_mm * _normalised(f)).astype(np.float32)
     f.setflags(write=False)
@@ -219,8 +220,8 @@ def bias_field_mm(unit, intrinsics, time_s=0.0):
     p = unit.drift_phase_rad
     w1 = np.float32(unit.drift_rms_mm * (np.cos(a) - np.cos(p)))
     w2 = np.float32(unit.drift_rms_mm * (np.sin(a) - np.sin(p)))
-    out = d415cam._unit_field(H, W, unit.bias_seed + 1, rows, cols) * w1
-    out += d415cam._unit_field(H, W, unit.bias_seed + 2, rows, cols) * w2
+    out = smooth_unit_field(H, W, unit.bias_seed + 1, rows, cols) * w1
+    out += smooth_unit_field(H, W, unit.bias_seed + 2, rows, cols) * w2
     out += f
     return out
 
@@ -328,8 +329,8 @@ def wet_holes(depth_mm, normals_cam, specularity, unit, cam, rng, light_pos_cam=
 
 def reported_cam(cam, unit):
     """The D415 ``cam`` with the unit's reported depth-to-colour extrinsics (R_err R, t + dt)."""
-    R = d415cam.rotvec_to_matrix(unit.extrinsic_rotvec_err_rad) @ cam.T_colour_depth[:3, :3]
-    rotvec, _ = cv2.Rodrigues(R)
+    R = so3_exp(unit.extrinsic_rotvec_err_rad) @ cam.T_colour_depth[:3, :3]
+    rotvec = so3_log(R)
     t = np.asarray(cam.colour_translation_mm, np.float64) + np.asarray(unit.extrinsic_trans_err_mm)
     return dataclasses.replace(cam, colour_translation_mm=tuple(float(x) for x in t),
                                colour_rotvec_rad=tuple(float(x) for x in rotvec.ravel()))
@@ -363,7 +364,7 @@ def moved_view(view, K, T_view_moved, iterations=2, edge_tol_mm=2.0):
         return dict(depth_mm=np.zeros_like(z), hit=np.zeros_like(hit))
     # start from the nearest depth within the largest pixel shift, so that where the ray meets two
     # surfaces the iteration finds the nearer one (the one the moved camera sees)
-    angle = np.linalg.norm(cv2.Rodrigues(R)[0])
+    angle = np.linalg.norm(so3_log(R))
     shift_px = max(K[0, 0], K[1, 1]) * (angle + np.linalg.norm(t) / max(float(z[hit].min()), 1.0))
     r = int(np.ceil(shift_px)) + 1
     near = cv2.erode(np.where(hit, z, f32(np.inf)), np.ones((2 * r + 1, 2 * r + 1), np.uint8),

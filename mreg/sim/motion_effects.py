@@ -140,12 +140,12 @@ class LegRig:
     """A bench's scene as two posed groups: the world-fixed parts and the leg at a flexion (``raycaster``); one per bench (``leg_rig``)."""
 
     def __init__(self, bench):
-        from mreg.sim import scene as scenelib
+        from mreg.sim.leg import leg_axes
 
         self.bench = bench
         knee = bench.knee
         self.flexion0_deg = float(knee.flexion_deg)
-        ax = scenelib.leg_axes(knee)
+        ax = leg_axes(knee)
         normal = ax.thigh_up + ax.shin_up
         normal = normal / np.linalg.norm(normal)
         self._leg = []  # (SceneMesh, group name, tibia vertex weights or None), the leg's parts
@@ -201,7 +201,7 @@ class LegRig:
         if alpha == 0.0:
             return a
         b = self._assembly(th_b)
-        return {n: a[n] @ se3_np.exp(alpha * se3_np.log(se3_np.inverse(a[n]) @ b[n])) for n in a}
+        return {n: se3_np.interpolate(a[n], b[n], alpha) for n in a}
 
     def deltas(self, flexion_deg):
         """dict group -> femur-frame motion of that group from the session's flexion to this one (tibia, patella)."""
