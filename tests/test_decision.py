@@ -58,6 +58,7 @@ def test_expected_residual_is_the_depth_noise_along_the_normal(model, view):
     np.testing.assert_allclose(r2, r * d415.expected_depth_noise_mm(pts[:, 2]), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_true_pose_accepted_and_a_10_degree_perturbation_refused(model, view):
     pts, T_true = view
     noise = DEC.expected_residual_mm(model.field, pts, T_true)
@@ -69,6 +70,7 @@ def test_true_pose_accepted_and_a_10_degree_perturbation_refused(model, view):
     json.dumps(bad.summary())
 
 
+@pytest.mark.slow
 def test_blob_and_plane_refused(model):
     rng = np.random.default_rng(0)
     blob = (np.array([0.0, 0.0, 500.0]) + rng.uniform(-1.0, 1.0, (40, 3))).astype(np.float32)

@@ -69,6 +69,7 @@ def test_apply_jits_on_point_maps_as_eagerly():
     assert eager.shape == xyz.shape
 
 
+@pytest.mark.slow
 def test_fit_recovers_a_smooth_field_from_samples():
     rng = np.random.default_rng(2)
     n = 60000
@@ -182,6 +183,7 @@ def test_fit_extrinsics_recovers_a_rigid_error_of_the_point_cloud():
     assert np.linalg.norm(D[:3, 3]) < 0.1 and se3_np.rotation_angle_deg(D[:3, :3]) < 0.02
 
 
+@pytest.mark.slow
 def test_calibrate_finds_the_extrinsic_error_with_no_bias():
     T_error = se3_np.exp(np.array([0.6, 0.4, -0.5, -0.003, 0.002, 0.002]))
     captures, poses, mesh = _sphere_views(T_error)

@@ -122,6 +122,7 @@ def test_blob_refused_from_scratch(moved_model):
     assert not g.decision.accept and any("compact" in r for r in g.decision.reasons)
 
 
+@pytest.mark.slow
 def test_padding_leaves_the_result_unchanged_and_reuses_one_compilation(moved_model):
     pts, T_true = camera_view(moved_model, 11, n_points=1500)
     T0 = jnp.asarray(S.perturb(T_true, np.radians(4.0), 3.0, moved_model.distal_centre, np.random.default_rng(0)),

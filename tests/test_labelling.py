@@ -171,6 +171,7 @@ def _alignment_error(P_true, P_c, T):
     return float(np.linalg.norm(P_c @ T[:3, :3].T + T[:3, 3] - P_true, axis=1).mean())
 
 
+@pytest.mark.slow
 def test_refine_alignment_recovers_a_calibration_error_on_a_fully_visible_surface():
     from mreg.data.labelling import refine_alignment
 
@@ -181,6 +182,7 @@ def test_refine_alignment_recovers_a_calibration_error_on_a_fully_visible_surfac
     assert _alignment_error(P, P_c, T) < 0.2 and fitness > 0.9
 
 
+@pytest.mark.slow
 def test_refine_alignment_is_not_pulled_onto_the_wound_wall_of_a_small_incision():
     # Most of the probe scan lies under tissue; the wound wall and skin around the small window
     # attract plain ICP (no prior, no normal gate, symmetric kernel); the robust alignment recovers the offset.
@@ -194,6 +196,7 @@ def test_refine_alignment_is_not_pulled_onto_the_wound_wall_of_a_small_incision(
     assert _alignment_error(P, P_c, T_plain) > 0.8
 
 
+@pytest.mark.slow
 def test_refine_alignment_compiles_once_for_captures_of_similar_size():
     """Probe and depth points are padded to size buckets: a capture of another size in the same buckets
     reuses the compiled alignment."""

@@ -56,6 +56,7 @@ def _localiser_param_count(widths):
     return n + cin + 1  # 1x1 score conv with bias
 
 
+@pytest.mark.slow
 def test_localiser_shapes_heatmap_and_batch_stats():
     model = Mo.Localiser(widths=(8, 16, 16, 16, 8), dropout=0.3, pool_after=(0, 1))
     shape = (2, 99, 163, 3)

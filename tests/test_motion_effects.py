@@ -241,6 +241,7 @@ def test_grouped_shading_fields_are_each_members_own_in_the_scene_frame(bench):
         assert (np.einsum("ij,ij->i", n, two["normal_cam"][two["hit"]]) > 0).all()
 
 
+@pytest.mark.slow
 def test_hand_held_with_every_new_effect_off_is_todays_twin():
     import json
 

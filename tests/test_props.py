@@ -111,6 +111,7 @@ def _render_cover(parts, wound, dist_mm=450.0):
     return float(hand[mask > 0].mean())
 
 
+@pytest.mark.slow
 def test_hands_cover_the_wound_within_the_configured_range(knee):
     covers = []
     for session in range(6):

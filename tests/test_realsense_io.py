@@ -109,6 +109,7 @@ def test_export_refuses_bag_and_oversized_depth(tmp_path):
         export_recording([f], tmp_path / "x.db3", depth_unit_mm=0.001)
 
 
+@pytest.mark.slow
 def test_playback_at_640x360_keeps_every_frame(tmp_path, capsys):
     frames = synthetic_frames(30, H=360, W=640)
     out = tmp_path / "vga.db3"
@@ -164,6 +165,7 @@ print(next(frames).index, next(frames).index)
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("close", ["", "src.close()"])
 def test_exit_with_a_playback_open_or_closed_is_clean(tmp_path, close):
     """A playback device destroyed during interpreter finalisation aborted the process (its thread calls
@@ -234,6 +236,7 @@ export_recording(frames(), {out!r})
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig, delay", [("SIGINT", 0.0), ("SIGKILL", 0.0), ("SIGKILL", 0.5)])
 def test_recording_cut_by_a_crash_plays_back_to_its_last_frame(tmp_path, sig, delay):
     """KeyboardInterrupt: the recorder is closed and keeps all 6 frames handed to it. SIGKILL: librealsense

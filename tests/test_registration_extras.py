@@ -71,6 +71,7 @@ def test_hip_centre_from_tracked_poses(mesh):
         HIP.estimate_hip_centre(np.stack([T0] * 5))
 
 
+@pytest.mark.slow
 def test_hip_prior_reduces_rotation_error_of_a_weak_view(mesh, field):
     head, _ = HIP.femoral_head_centre(mesh.vertices)
     # a small, noisy patch: rotation weakly constrained

@@ -31,6 +31,7 @@ def test_brute_force_nn_matches_numpy():
     np.testing.assert_allclose(np.asarray(d2), dd.min(1), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_field_agrees_with_brute_force_within_half_a_voxel_diagonal(mesh, small_field):
     fld = small_field
     rng = np.random.default_rng(1)
@@ -74,6 +75,7 @@ def test_outside_points_are_reported(small_field):
     assert not np.any(np.asarray(inside))
 
 
+@pytest.mark.slow
 def test_soa_lookup_equals_row_lookup(small_field):
     x = small_field.origin + jnp.asarray(np.random.default_rng(3).uniform(0, 40, (100, 3)), jnp.float32)
     a = F.lookup_nearest(small_field, x)

@@ -111,6 +111,7 @@ def test_vmap_over_initial_poses_and_frames_equals_loop_and_jit_equals_eager(fie
     np.testing.assert_allclose(eager.pose, jitted.pose, atol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernel", ["huber", "tukey", "geman_mcclure"])
 def test_robust_kernels_resist_20_percent_outliers(field, view, kernel):
     pts, T_true, c = view
@@ -133,6 +134,7 @@ def test_robust_kernels_resist_20_percent_outliers(field, view, kernel):
         assert e_rob[0] < 0.25 * e_l2[0] and e_rob[0] < 0.3 and e_rob[1] < 0.3, (e_l2, e_rob)
 
 
+@pytest.mark.slow
 def test_trimmed_gate_keeps_the_requested_fraction(field, view):
     pts, T_true, c = view
     r = I.icp(field, jnp.asarray(pts[:500], jnp.float32), None, jnp.asarray(T_true, jnp.float32),
@@ -169,6 +171,7 @@ def test_bad_inputs_are_flagged(field, view):
     assert int(ok.status) == I.OK and I.summary(ok)["ok"]
 
 
+@pytest.mark.slow
 def test_covariance_is_the_scaled_inverse_hessian(field, mesh):
     pts, T_cf = S.partial_view(mesh, n_points=800, noise_mm=0.5, seed=4)
     r = I.icp(field, jnp.asarray(pts, jnp.float32), None, jnp.asarray(np.linalg.inv(T_cf), jnp.float32))
@@ -221,6 +224,7 @@ def test_closed_form_smallest_eigenvalue_matches_numpy():
         assert abs(got - np.linalg.eigvalsh(A)[0]) <= 1e-6 * np.trace(A) + 1e-6
 
 
+@pytest.mark.slow
 def test_statistics_belong_to_the_returned_pose(field, view):
     pts, T_true, c = view
     P = jnp.asarray(pts, jnp.float32)

@@ -54,6 +54,7 @@ def _cost(prior, A, centroid):
     return 0.5 * e @ np.asarray(prior.info, np.float64) @ e
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["pose", "hip"])
 def test_prior_normal_equations_match_a_numpy_reference(kind):
     """g is the gradient of 1/2 e^T L e for a right perturbation A exp(delta); H is J^T L J (the cost's Hessian
@@ -92,6 +93,7 @@ def test_prior_normal_equations_match_a_numpy_reference(kind):
     assert e0 is None or np.all(np.isfinite(e0))
 
 
+@pytest.mark.slow
 def test_a_tuple_of_priors_adds_their_terms():
     A = jnp.asarray(se3_np.exp(np.array([1.0, 2.0, 500.0, 0.1, -0.2, 0.05])), jnp.float32)
     c = jnp.asarray([0.0, 0.0, 490.0], jnp.float32)
@@ -109,6 +111,7 @@ def test_pose_prior_information_is_the_residual_scale_over_the_prior_scale():
     np.testing.assert_allclose(np.diag(np.asarray(p.info)), [4.0] * 3 + [(4.0 / np.radians(0.5)) ** 2] * 3, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_strong_pose_prior_holds_the_reference_and_a_zero_one_is_plain_icp():
     model, v, _ = _model()
     T_true = _offset()
@@ -128,6 +131,7 @@ def test_strong_pose_prior_holds_the_reference_and_a_zero_one_is_plain_icp():
     assert d_true > 0.05 and d_ref > 0.05
 
 
+@pytest.mark.slow
 def test_hip_prior_enters_as_a_prior_term():
     """A HipPrior passed as ``prior`` and inside a tuple give the same pose."""
     model, v, _ = _model()
@@ -168,6 +172,7 @@ def test_normal_compatible_accepts_either_sign_and_rejects_other_orientations():
                                   [True] * 4)
 
 
+@pytest.mark.slow
 def test_normal_gate_and_behind_kernel_drop_the_pairs_the_labeller_rejects():
     """At the true pose: points whose own normals are turned 60 degrees are not inliers; points 2 mm behind the
     surface get no weight with a 1.5 mm kernel behind it, while points 2 mm in front keep theirs."""

@@ -13,6 +13,7 @@ def _random_twists(n, rng, max_angle=3.0):
     return xi
 
 
+@pytest.mark.slow
 def test_exp_log_round_trip():
     # float32: away from pi the round trip is exact to ~1e-4 of the twist's size
     xi = _random_twists(500, np.random.default_rng(0), max_angle=2.8)
@@ -73,6 +74,7 @@ def test_adjoint_identity():
     np.testing.assert_allclose(lhs, rhs, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_jit_vmap_grad():
     xi = jnp.asarray(_random_twists(8, np.random.default_rng(5)), dtype=jnp.float32)
     np.testing.assert_allclose(jax.jit(jax.vmap(se3.exp))(xi), se3.exp(xi), rtol=1e-5, atol=1e-4)

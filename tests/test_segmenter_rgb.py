@@ -55,6 +55,7 @@ def test_seven_channel_task_needs_rgb_and_checks_its_shape():
     assert St.make_task(seg_cfg()).input_keys == ("xyz", "valid", "label")
 
 
+@pytest.mark.slow
 def test_colour_moves_with_the_pixels_under_augmentation():
     """With photometric jitter off, a colour crop that paints the label stays on the label after
     random crops, flips, rotations and scale (so the augmentation keeps colour and points aligned)."""
@@ -71,6 +72,7 @@ def test_colour_moves_with_the_pixels_under_augmentation():
     np.testing.assert_allclose(np.asarray(x[..., 4]) * 0.25 + 0.5, np.asarray(target), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_photometric_jitter_changes_only_the_colour():
     task_on = St.make_task(seg_cfg(**{"model.in_channels": 7}))
     task_off = St.make_task(seg_cfg(**{"model.in_channels": 7, "augment.photometric": False}))
@@ -83,6 +85,7 @@ def test_photometric_jitter_changes_only_the_colour():
     assert np.abs(np.asarray(x_on[..., 4:]) - np.asarray(x_off[..., 4:])).mean() > 1e-3
 
 
+@pytest.mark.slow
 def test_seven_channel_segmenter_trains_and_evaluates(tmp_path):
     cfg = seg_cfg(**{"model.in_channels": 7, "train.epochs": 2})
     data = S.split(S.segmenter_arrays(16, 40, 4), (0.5, 0.25, 0.25))
@@ -94,6 +97,7 @@ def test_seven_channel_segmenter_trains_and_evaluates(tmp_path):
         St.check_arrays(task, {k: v for k, v in data["test"].items() if k != "rgb"})
 
 
+@pytest.mark.slow
 def test_flip_average_prob_feeds_the_mirrored_crops_and_maps_back():
     from mreg.data import transforms as T
 
@@ -126,6 +130,7 @@ def test_flip_average_prob_feeds_the_mirrored_crops_and_maps_back():
         Mo.flip_average_prob(even, x, "rot90")
 
 
+@pytest.mark.slow
 def test_eval_step_with_flips_matches_the_mean_of_mirrored_batches(tmp_path):
     cfg = seg_cfg(**{"model.in_channels": 7})
     task = St.make_task(cfg)

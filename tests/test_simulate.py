@@ -226,6 +226,7 @@ def test_capture_frame_is_deterministic_with_its_colour_worker_thread():
     assert 0.2 < a["valid"].mean() < 0.95
 
 
+@pytest.mark.slow
 def test_colour_process_gives_the_same_frame_as_the_colour_thread():
     """camera.colour_worker='process' renders + shades the colour camera in a child: identical frames."""
     import dataclasses
@@ -255,6 +256,7 @@ def test_bad_camera_worker_and_cast_settings_are_refused():
             capture.make_bench(load_config(CFG, [key, "tracker.probe_points=100"]), 0)
 
 
+@pytest.mark.slow
 def test_capture_burst_first_frame_is_capture_frame_and_its_noise_is_fresh_per_frame():
     """A still burst: one render, each frame its own D415 noise (independent: the mean of k has 1/sqrt(k) of it)."""
     import cv2

@@ -182,6 +182,7 @@ def test_training_fits_synthetic_segmenter(seg_data, tmp_path):
 
 # ----------------------------------------------------------------------------- errors
 
+@pytest.mark.slow
 def test_checkpoint_of_another_width_names_the_field(tmp_path):
     cfg = seg_cfg()
     task = St.make_task(cfg)
@@ -218,6 +219,7 @@ def test_dataset_mismatch_errors(seg_data, tmp_path):
         St.make_task(seg_cfg(**{"augment.crop_size": 30}))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["sq_distance", "distance_js"])
 def test_localiser_steps_reduce_error(kind):
     _, task = _loc_task(kind, js_weight=1.0, js_sigma_px=16.0)
@@ -239,6 +241,7 @@ def _ema_loc(decay):
     return cfg, St.make_task(cfg, 8)
 
 
+@pytest.mark.slow
 def test_moving_average_follows_its_recurrence():
     from mreg.train.state import averaged
 
@@ -265,6 +268,7 @@ def test_moving_average_follows_its_recurrence():
         _ema_loc(1.0)
 
 
+@pytest.mark.slow
 def test_two_call_train_step_equals_one_program():
     _, task = _ema_loc(0.9)
     d = S.localiser_arrays(8, (48, 80), 1)
@@ -279,6 +283,7 @@ def test_two_call_train_step_equals_one_program():
     np.testing.assert_allclose(ma["loss"], mb["loss"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_training_with_averaging_evaluates_and_ships_the_average(tmp_path):
     cfg, _ = _ema_loc(0.8)
     cfg.train.update(epochs=2, eval_batch_size=8, ckpt_every_steps=0, log_every_steps=1)
@@ -297,6 +302,7 @@ def test_training_with_averaging_evaluates_and_ships_the_average(tmp_path):
                                                                     rel=1e-5)
 
 
+@pytest.mark.slow
 def test_init_from_starts_from_the_trained_weights(seg_data, tmp_path):
     cfg = seg_cfg(**{"train.epochs": 1, "train.ckpt_every_steps": 0})
     L.train(cfg, seg_data, tmp_path / "a", progress=False)

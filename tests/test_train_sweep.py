@@ -33,6 +33,7 @@ def test_members_are_the_cartesian_product():
     assert all(m["weight_decay"] == 1e-4 and m["dice_weight"] == 1.0 for m in ms)
 
 
+@pytest.mark.slow
 def test_each_member_equals_its_config_trained_alone():
     cfg = sweep_cfg()
     members = W.members_from_config(cfg)[::3]  # 3 members differing in lr, seed and loss weight
@@ -62,6 +63,7 @@ def test_each_member_equals_its_config_trained_alone():
     assert not np.allclose(p[0], p[1]) and not np.allclose(p[1], p[2])
 
 
+@pytest.mark.slow
 def test_localiser_js_weight_members_equal_their_configs_alone():
     from test_train_loop import LOC_TEST, configured
 

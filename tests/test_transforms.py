@@ -86,6 +86,7 @@ def test_crop_clamp_and_pad_at_border():
         T.crop(s, jnp.array([0.0, 0.0]), 500)
 
 
+@pytest.mark.slow
 def test_label_centre():
     s = _scene()
     c, ok = T.label_centre(s["label"], s["valid"])
@@ -101,6 +102,7 @@ def test_label_centre():
     np.testing.assert_allclose(np.asarray(c2), np.asarray(c), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_random_crop_is_a_window_with_origin():
     s = _scene()
     w = T.crop(s, jnp.array([60.0, 100.0]), 80)
@@ -222,6 +224,7 @@ def test_labels_and_centre_move_with_pixels():
         np.testing.assert_array_equal(np.asarray(out["origin"]), np.asarray(c["origin"]))
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_match_plain_calls():
     crops = [_crop(seed) for seed in range(3)]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *crops)
@@ -288,6 +291,7 @@ def test_rgb_flip_moves_target():
         np.testing.assert_allclose(np.asarray(c2), np.asarray(centre))
 
 
+@pytest.mark.slow
 def test_augment_localiser_target_follows_flips():
     rgb = np.zeros((30, 50, 3), np.uint8)
     rgb[7, 12] = 255
@@ -360,6 +364,7 @@ def _centroid(img, rr, cc):
 
 @pytest.mark.parametrize("scale, angle, shift", [(1.0, 0.0, (0.0, 0.0)), (1.1, 0.2, (3.0, -4.0)),
                                                  (0.9, -0.3, (-2.5, 1.5)), (1.0, np.pi / 2, (0.0, 0.0))])
+@pytest.mark.slow
 def test_warp_moves_target_with_the_pixels(scale, angle, shift):
     tgt = np.array([17.3, 31.7])
     img, rr, cc = _blob(40, 60, tgt)
@@ -372,6 +377,7 @@ def test_warp_moves_target_with_the_pixels(scale, angle, shift):
     np.testing.assert_allclose(np.asarray(c), scale * R @ (tgt - m) + m + np.asarray(shift), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_warp_identity_and_inverse():
     rng = np.random.default_rng(3)
     img = jnp.asarray(rng.uniform(size=(24, 36, 3)).astype(np.float32))
@@ -391,6 +397,7 @@ def test_warp_identity_and_inverse():
     np.testing.assert_allclose(np.asarray(c2), [9.0, 20.0], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_augment_localiser_geometry():
     tgt = np.array([14.2, 23.6])
     img, rr, cc = _blob(40, 60, tgt)

@@ -84,6 +84,7 @@ def test_femur_centre_and_crop_share():
     np.testing.assert_allclose(r, [179.5, 319.5])
 
 
+@pytest.mark.slow
 def test_offset_view_distance_density():
     kw = dict(rng=np.random.default_rng(3), distance_range_mm=(400.0, 1000.0), view="offset", K=K, image_size=(640, 360))
     d0 = np.array([f["distance_mm"] for f in motion.static_protocol(4000, 1, np.zeros(3), **kw)])
