@@ -204,6 +204,92 @@ class _LegMotion:
         return 0.5 * (lo + hi) + 0.5 * (hi - lo) * s
 
 
+def _check_hand_held_inputs(hip_centre_world, T_world_femur0, distal_centre_femur, duration_s, fps,
+                            frequency_range_hz, amplitude_deg, flexion_range_deg):
+    """(hip_mm (3,), T_world_femur0 (4, 4), distal_centre_femur_mm (3,)) as float64, or MotionError on a bad argument."""
+    hip = _vec3(hip_centre_world, "hip_centre_world")
+    T0 = np.asarray(T_world_femur0, dtype=np.float64)
+    if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
+        raise MotionError(f"T_world_femur0 must be a finite (4, 4) pose, got shape {T0.shape}")
+    distal_f = _vec3(distal_centre_femur, "distal_centre_femur")
+    if not (duration_s > 0 and fps > 0):
+        raise MotionError(f"duration_s and fps must be > 0, got {duration_s}, {fps}")
+    if not 0 < frequency_range_hz[0] <= frequency_range_hz[1] < fps / 2:
+        raise MotionError(f"frequency_range_hz must be 0 < lo <= hi < fps/2, got {frequency_range_hz}")
+    if len(amplitude_deg) != 3 or any(a < 0 for a in amplitude_deg):
+        raise MotionError(f"amplitude_deg must be three non-negative angles, got {amplitude_deg}")
+    if not flexion_range_deg[0] <= flexion_range_deg[1]:
+        raise MotionError(f"flexion_range_deg must be (low, high), got {flexion_range_deg}")
+    return hip, T0, distal_f
+
+
+def _swing_axes_world(leg_mm, axes_world):
+    """(3, 3) unit rotation axes as columns: ``axes_world`` normalised, or by default two swings and the twist of ``leg_mm`` (3,)."""
+    if axes_world is None:
+        m = _direction(leg_mm)
+        e1 = _perpendicular(m)
+        return np.stack([e1, np.cross(m, e1), m], 1)
+    axes = np.asarray(axes_world, dtype=np.float64)
+    if axes.shape != (3, 3):
+        raise MotionError(f"axes_world must be (3, 3) with unit axes as columns, got {axes.shape}")
+    return axes / np.linalg.norm(axes, axis=0, keepdims=True)
+
+
+def _peak_normalised_amplitudes_rad(params, amplitude_deg, t_fine_s):
+    """(3,) per-axis amplitudes (rad) that make each signal's peak excursion over ``t_fine_s`` exactly amplitude_deg."""
+    peaks = [np.max(np.abs(0.5 * (_eval_signal(p, t_fine_s) - _eval_signal(p, 0.0)))) for p in params]
+    return np.radians(np.asarray(amplitude_deg, dtype=np.float64)) / np.maximum(peaks, 1e-12)
+
+
+def _scaled_motion(base, amplitude_scale, time_scale):
+    """``base`` (_LegMotion) with its rotation amplitudes times amplitude_scale and the time scale ``time_scale``."""
+    return _LegMotion(base.hip, base.T0, base.axes, base.amps * amplitude_scale, base.params, base.flex_params,
+                      base.flex_range, time_scale)
+
+
+def _distal_centres_world_mm(motion, t_s, distal_centre_femur_mm):
+    """(..., 3) world positions (mm) of the distal femur centre under ``motion`` at times t_s."""
+    P = motion.poses(t_s)
+    return P[..., :3, :3] @ distal_centre_femur_mm + P[..., :3, 3]
+
+
+def _reach_mm(amplitude_scale, base, distal_centre_femur_mm, distal0_world_mm, t_fine_s):
+    """Largest distance (mm) over t_fine_s of the distal centre from its start, amplitudes times amplitude_scale."""
+    d = _distal_centres_world_mm(_scaled_motion(base, amplitude_scale, 1.0), t_fine_s, distal_centre_femur_mm)
+    return np.max(np.linalg.norm(d - distal0_world_mm, axis=1))
+
+
+def _workspace_amplitude_scale(base, distal_centre_femur_mm, distal0_world_mm, t_fine_s, workspace_radius_mm):
+    """Amplitude scale in [0, 1] (bisection, 40 steps) keeping the distal centre within workspace_radius_mm of its start."""
+    if workspace_radius_mm is None:
+        return 1.0
+    reach = (base, distal_centre_femur_mm, distal0_world_mm, t_fine_s)
+    if _reach_mm(1.0, *reach) <= workspace_radius_mm:
+        return 1.0
+    lo_s, hi_s = 0.0, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo_s + hi_s)
+        lo_s, hi_s = (mid, hi_s) if _reach_mm(mid, *reach) <= workspace_radius_mm else (lo_s, mid)
+    return lo_s
+
+
+def _speed_time_scale(motion, distal_centre_femur_mm, t_fine_s, max_speed_mm_s):
+    """Time scale (<= 1) that caps the distal centre's peak speed under ``motion`` at 0.98 max_speed_mm_s (1 when below it)."""
+    if max_speed_mm_s is None:
+        return 1.0
+    d = _distal_centres_world_mm(motion, t_fine_s, distal_centre_femur_mm)
+    peak_mm_s = np.max(np.linalg.norm(np.diff(d, axis=0), axis=1)) / (t_fine_s[1] - t_fine_s[0])
+    if peak_mm_s > max_speed_mm_s:
+        return 0.98 * max_speed_mm_s / peak_mm_s
+    return 1.0
+
+
+def _angular_accel_bound_rad_s2(amps_rad, params, time_scale):
+    """Upper bound (rad/s^2) of the rotation vector's acceleration: per axis 0.5 amp sum a (2 pi f)^2, time-scaled."""
+    return float(time_scale**2 * np.linalg.norm(
+        [0.5 * a * _eval_signal_accel_bound(p) for a, p in zip(amps_rad, params)]))
+
+
 def hand_held_motion(
     hip_centre_world,
     T_world_femur0,
@@ -244,69 +330,27 @@ def hand_held_motion(
     time_scale, angular_accel_bound_rad_s2, signal_params and leg_motion (the analytic motion:
     ``poses(t)`` and ``flexion_deg(t)`` at any time, e.g. a row's exposure time).
     """
-    hip = _vec3(hip_centre_world, "hip_centre_world")
-    T0 = np.asarray(T_world_femur0, dtype=np.float64)
-    if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
-        raise MotionError(f"T_world_femur0 must be a finite (4, 4) pose, got shape {T0.shape}")
-    distal_f = _vec3(distal_centre_femur, "distal_centre_femur")
-    if not (duration_s > 0 and fps > 0):
-        raise MotionError(f"duration_s and fps must be > 0, got {duration_s}, {fps}")
-    if not 0 < frequency_range_hz[0] <= frequency_range_hz[1] < fps / 2:
-        raise MotionError(f"frequency_range_hz must be 0 < lo <= hi < fps/2, got {frequency_range_hz}")
-    if len(amplitude_deg) != 3 or any(a < 0 for a in amplitude_deg):
-        raise MotionError(f"amplitude_deg must be three non-negative angles, got {amplitude_deg}")
-    if not flexion_range_deg[0] <= flexion_range_deg[1]:
-        raise MotionError(f"flexion_range_deg must be (low, high), got {flexion_range_deg}")
+    hip, T0, distal_f = _check_hand_held_inputs(hip_centre_world, T_world_femur0, distal_centre_femur, duration_s, fps,
+                                                frequency_range_hz, amplitude_deg, flexion_range_deg)
     distal0 = T0[:3, :3] @ distal_f + T0[:3, 3]
     leg = distal0 - hip
     if np.linalg.norm(leg) < 50.0:
         raise MotionError(f"distal centre is {np.linalg.norm(leg):.1f} mm from the hip centre: check the frames")
-    if axes_world is None:
-        m = _direction(leg)
-        e1 = _perpendicular(m)
-        axes = np.stack([e1, np.cross(m, e1), m], 1)
-    else:
-        axes = np.asarray(axes_world, dtype=np.float64)
-        if axes.shape != (3, 3):
-            raise MotionError(f"axes_world must be (3, 3) with unit axes as columns, got {axes.shape}")
-        axes = axes / np.linalg.norm(axes, axis=0, keepdims=True)
+    axes = _swing_axes_world(leg, axes_world)
     rng = np.random.default_rng(seed)
     params = [_random_signal(rng, n_components, frequency_range_hz, 0.5) for _ in range(3)]
     flex_params = _random_signal(rng, 3, flexion_frequency_range_hz, 0.5)
     n = int(round(duration_s * fps))
     t = np.arange(n) / fps
     t_fine = np.linspace(0.0, duration_s, 8 * n + 1)
-    # Normalise each axis so that its peak excursion over the run is exactly amplitude_deg.
-    peaks = [np.max(np.abs(0.5 * (_eval_signal(p, t_fine) - _eval_signal(p, 0.0)))) for p in params]
-    amps = np.radians(np.asarray(amplitude_deg, dtype=np.float64)) / np.maximum(peaks, 1e-12)
-
-    def distal(motion, tt):
-        P = motion.poses(tt)
-        return P[..., :3, :3] @ distal_f + P[..., :3, 3]
-
-    def make(scale_amp, time_scale):
-        return _LegMotion(hip, T0, axes, amps * scale_amp, params, flex_params, flexion_range_deg, time_scale)
-
-    scale = 1.0
-    if workspace_radius_mm is not None:
-        reach = lambda s: np.max(np.linalg.norm(distal(make(s, 1.0), t_fine) - distal0, axis=1))
-        if reach(1.0) > workspace_radius_mm:
-            lo_s, hi_s = 0.0, 1.0
-            for _ in range(40):
-                mid = 0.5 * (lo_s + hi_s)
-                lo_s, hi_s = (mid, hi_s) if reach(mid) <= workspace_radius_mm else (lo_s, mid)
-            scale = lo_s
-    time_scale = 1.0
-    if max_speed_mm_s is not None:
-        d = distal(make(scale, 1.0), t_fine)
-        peak = np.max(np.linalg.norm(np.diff(d, axis=0), axis=1)) / (t_fine[1] - t_fine[0])
-        if peak > max_speed_mm_s:
-            time_scale = 0.98 * max_speed_mm_s / peak
-    motion = make(scale, time_scale)
+    amps = _peak_normalised_amplitudes_rad(params, amplitude_deg, t_fine)
+    base = _LegMotion(hip, T0, axes, amps, params, flex_params, flexion_range_deg, 1.0)
+    scale = _workspace_amplitude_scale(base, distal_f, distal0, t_fine, workspace_radius_mm)
+    time_scale = _speed_time_scale(_scaled_motion(base, scale, 1.0), distal_f, t_fine, max_speed_mm_s)
+    motion = _scaled_motion(base, scale, time_scale)
     T = motion.poses(t)
     t_tr = t + tracker_time_offset_s
-    accel_bound = float(time_scale**2 * np.linalg.norm(
-        [0.5 * a * _eval_signal_accel_bound(p) for a, p in zip(amps * scale, params)]))
+    accel_bound = _angular_accel_bound_rad_s2(amps * scale, params, time_scale)
     return {
         "timestamps_s": t,
         "T_world_femur": T,
