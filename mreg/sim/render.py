@@ -675,6 +675,88 @@ def _view_outputs(raycaster, raw, R, xn, yn, K, T_world_cam, width, height, fiel
     return res
 
 
+def _lattice_unknown_pixels(row, r0, c0, spacing):
+    """(v, u) pixel rows and columns (intp) where ``row`` (H, W) is UNKNOWN_ROW on the lattice rows r0::spacing, columns c0::spacing."""
+    sub = row[r0::spacing, c0::spacing]
+    idx = np.flatnonzero(sub == UNKNOWN_ROW)
+    v, u = np.divmod(idx, sub.shape[1])
+    return v * spacing + r0, u * spacing + c0
+
+
+def _pixel_rays_scene(t_scene_cam, R_scene_cam, xn, yn, v, u):
+    """(N, 6) float32 scene-frame rays of pixels (v, u): origin t_scene_cam (3,), direction R_scene_cam (xn[u], yn[v], 1) (unit z).
+
+    ``t_scene_cam`` (3,) and ``R_scene_cam`` (3, 3) float32; xn (W,), yn (H,) the normalised image coordinates.
+    """
+    rays = np.empty((len(v), 6), np.float32)
+    rays[:, :3] = t_scene_cam
+    x, y = xn[u], yn[v]
+    for i in range(3):
+        col = rays[:, 3 + i]
+        np.multiply(x, R_scene_cam[i, 0], out=col)
+        col += y * R_scene_cam[i, 1]
+        col += R_scene_cam[i, 2]
+    return rays
+
+
+def _cast_unknown_pixels(raycaster, camera, iz, row, r0, c0, spacing, nthreads):
+    """Cast the still unknown pixels of the lattice (r0::spacing, c0::spacing); writes their 1 / z into ``iz`` and table row into ``row``.
+
+    ``camera``: (t_scene_cam, R_scene_cam, xn, yn) as for ``_pixel_rays_scene``; iz, row (H, W).
+    """
+    v, u = _lattice_unknown_pixels(row, r0, c0, spacing)
+    if not len(v):
+        return
+    raw = raycaster._cast_raw(_pixel_rays_scene(*camera, v, u), nthreads)
+    flat = v * row.shape[1] + u
+    iz.reshape(-1)[flat] = np.float32(1.0) / raw["t_hit"]
+    row.reshape(-1)[flat] = raycaster.triangle_rows(raw["geometry_ids"], raw["primitive_ids"])
+
+
+def _fill_halfway(iz, row, r0, c0, spacing, pairs, fresh):
+    """Fill unknown pixels of the lattice (r0::spacing, c0::spacing) halfway between known pairs on one triangle; writes iz, row.
+
+    A filled pixel takes the pair's table row and the mean of their 1 / z (``_cast_view_adaptive``).
+    ``pairs``: ((dr_a, dc_a), (dr_b, dc_b)) offsets of the two neighbours, tried in order; the
+    neighbours are always known (the lattices they lie on were cast or filled before), and
+    ``fresh``: no pixel of this lattice is known yet.
+    """
+    H, W = row.shape
+    S = spacing
+    for (dra, dca), (drb, dcb) in pairs:
+        nr = len(range(r0, H - max(dra, drb, 0), S))
+        nc = len(range(c0, W - max(dca, dcb, 0), S))
+        if nr <= 0 or nc <= 0:
+            continue
+        d = np.s_[r0:r0 + S * nr:S, c0:c0 + S * nc:S]
+        A = np.s_[r0 + dra:r0 + dra + S * nr:S, c0 + dca:c0 + dca + S * nc:S]
+        B = np.s_[r0 + drb:r0 + drb + S * nr:S, c0 + dcb:c0 + dcb + S * nc:S]
+        rA = row[A]
+        izm = iz[A] + iz[B]
+        izm *= np.float32(0.5)
+        if fresh:  # every pixel is still unknown: write the fills, mark the rest unknown
+            row[d] = np.where(rA == row[B], rA, UNKNOWN_ROW)
+            iz[d] = izm
+            fresh = False
+        else:
+            ok = rA == row[B]  # one triangle, or two misses (the miss row)
+            ok &= row[d] == UNKNOWN_ROW
+            np.copyto(iz[d], izm, where=ok)
+            np.copyto(row[d], rA, where=ok)
+
+
+def _refine_lattice(raycaster, camera, iz, row, spacing, nthreads):
+    """Make every pixel of the spacing/2 lattice known from the known spacing one (fills, then casts); writes iz, row."""
+    S, s = spacing, spacing // 2
+    _fill_halfway(iz, row, 0, s, S, [((0, -s), (0, s))], True)  # between row neighbours
+    _fill_halfway(iz, row, s, 0, S, [((-s, 0), (s, 0))], True)  # between column neighbours
+    _fill_halfway(iz, row, s, s, S, [((-s, -s), (s, s)), ((-s, s), (s, -s))], True)  # between diagonal ones
+    _cast_unknown_pixels(raycaster, camera, iz, row, 0, s, S, nthreads)
+    _cast_unknown_pixels(raycaster, camera, iz, row, s, 0, S, nthreads)
+    _fill_halfway(iz, row, s, s, S, [((-s, 0), (s, 0)), ((0, -s), (0, s))], False)  # from the row / column pixels just known
+    _cast_unknown_pixels(raycaster, camera, iz, row, s, s, S, nthreads)
+
+
 def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, levels=2):
     """t_hit (H*W,) float32 and per-triangle table ``row`` (H*W,) uint32 of every pixel of one view, from fewer rays.
 
@@ -693,73 +775,15 @@ def _cast_view_adaptive(raycaster, K, T_world_cam, width, height, nthreads=0, le
     """
     H, W = int(height), int(width)
     T_scene_cam = raycaster.T_scene_world @ T_world_cam
-    t = T_scene_cam[:3, 3].astype(np.float32)
-    Rf = T_scene_cam[:3, :3].astype(np.float32)
     xn, yn = raycaster._camera_grid(K, W, H)
+    camera = (T_scene_cam[:3, 3].astype(np.float32), T_scene_cam[:3, :3].astype(np.float32), xn, yn)
     iz = np.empty((H, W), np.float32)  # 1 / z (0 on a miss): the fills average it
     row = np.full((H, W), UNKNOWN_ROW, np.uint32)
-
-    def cast_unknown(r0, c0, S):
-        """Cast the still unknown pixels of the lattice rows r0::S, columns c0::S."""
-        sub = row[r0::S, c0::S]
-        idx = np.flatnonzero(sub == UNKNOWN_ROW)
-        if not len(idx):
-            return
-        v, u = np.divmod(idx, sub.shape[1])
-        v, u = v * S + r0, u * S + c0
-        rays = np.empty((len(v), 6), np.float32)
-        rays[:, :3] = t
-        x, y = xn[u], yn[v]
-        for i in range(3):
-            col = rays[:, 3 + i]
-            np.multiply(x, Rf[i, 0], out=col)
-            col += y * Rf[i, 1]
-            col += Rf[i, 2]
-        raw = raycaster._cast_raw(rays, nthreads)
-        flat = v * W + u
-        iz.reshape(-1)[flat] = np.float32(1.0) / raw["t_hit"]
-        row.reshape(-1)[flat] = raycaster.triangle_rows(raw["geometry_ids"], raw["primitive_ids"])
-
-    def fill(r0, c0, S, pairs, fresh):
-        """Fill unknown pixels of the lattice (r0::S, c0::S) halfway between known pairs (see above).
-
-        ``pairs``: ((dr_a, dc_a), (dr_b, dc_b)) offsets of the two neighbours, tried in order; the
-        neighbours are always known (the lattices they lie on were cast or filled before), and
-        ``fresh``: no pixel of this lattice is known yet.
-        """
-        for (dra, dca), (drb, dcb) in pairs:
-            nr = len(range(r0, H - max(dra, drb, 0), S))
-            nc = len(range(c0, W - max(dca, dcb, 0), S))
-            if nr <= 0 or nc <= 0:
-                continue
-            d = np.s_[r0:r0 + S * nr:S, c0:c0 + S * nc:S]
-            A = np.s_[r0 + dra:r0 + dra + S * nr:S, c0 + dca:c0 + dca + S * nc:S]
-            B = np.s_[r0 + drb:r0 + drb + S * nr:S, c0 + dcb:c0 + dcb + S * nc:S]
-            rA = row[A]
-            izm = iz[A] + iz[B]
-            izm *= np.float32(0.5)
-            if fresh:  # every pixel is still unknown: write the fills, mark the rest unknown
-                row[d] = np.where(rA == row[B], rA, UNKNOWN_ROW)
-                iz[d] = izm
-                fresh = False
-            else:
-                ok = rA == row[B]  # one triangle, or two misses (the miss row)
-                ok &= row[d] == UNKNOWN_ROW
-                np.copyto(iz[d], izm, where=ok)
-                np.copyto(row[d], rA, where=ok)
-
     S = 1 << int(levels)
-    cast_unknown(0, 0, S)
+    _cast_unknown_pixels(raycaster, camera, iz, row, 0, 0, S, nthreads)
     while S > 1:
-        s = S // 2  # fill the spacing-s lattice from the known spacing-S one
-        fill(0, s, S, [((0, -s), (0, s))], True)  # between row neighbours
-        fill(s, 0, S, [((-s, 0), (s, 0))], True)  # between column neighbours
-        fill(s, s, S, [((-s, -s), (s, s)), ((-s, s), (s, -s))], True)  # between diagonal ones
-        cast_unknown(0, s, S)
-        cast_unknown(s, 0, S)
-        fill(s, s, S, [((-s, 0), (s, 0)), ((0, -s), (0, s))], False)  # from the row / column pixels just known
-        cast_unknown(s, s, S)
-        S = s
+        _refine_lattice(raycaster, camera, iz, row, S, nthreads)
+        S //= 2
     with np.errstate(divide="ignore"):
         return {"t_hit": np.divide(np.float32(1.0), iz, out=iz).reshape(-1), "row": row.reshape(-1)}
 
