@@ -199,6 +199,261 @@ def _blinn_phong(Nx, Ny, Nz, Lx, Ly, Lz, V, m, spec_table):
     return _phong_lobe(ndh, m, spec_table)
 
 
+def _check_render_out(render_out, light):
+    """The SurgicalLight to shade with (default: by the camera), or ShadingError for a bad render_out or light."""
+    for k in ("depth_mm", "normal_cam", "material", "hit", "K", "T_world_scene"):
+        if k not in render_out:
+            raise ShadingError(f"render_out lacks {k!r}: pass the dict returned by render_view")
+    light = SurgicalLight() if light is None else light
+    if not isinstance(light, SurgicalLight):
+        raise ShadingError(f"light must be a SurgicalLight, got {type(light).__name__}")
+    H, W = render_out["depth_mm"].shape
+    K = np.asarray(render_out["K"], np.float64)
+    if K.shape != (3, 3) or render_out["normal_cam"].shape != (H, W, 3) or render_out["material"].shape != (H, W):
+        raise ShadingError(f"render_out arrays disagree: depth {render_out['depth_mm'].shape}, normal_cam "
+                           f"{render_out['normal_cam'].shape}, material {render_out['material'].shape}, K {K.shape}")
+    return light
+
+
+@dataclasses.dataclass(frozen=True)
+class _CaptureDraws:
+    """shade_rgb's per-capture random draws, in the order drawn from ``default_rng(seed)``."""
+
+    blood_offset_mm: np.ndarray  # (3,) float32: shift of the blood pattern in surface coordinates
+    blood_threshold: np.float32  # low-frequency tile level above which there is blood
+    gain: float  # global gain, 0.85-1.2
+    white_balance: np.ndarray  # (3,) per-channel factor, 1 +- 0.06
+    noise_offset: int  # start of the frame's noise in the fixed noise bank
+
+
+def _draw_capture(seed):
+    """The _CaptureDraws of ``seed``."""
+    rng = np.random.default_rng(seed)
+    off = rng.uniform(0, 1000, 3).astype(np.float32)
+    thr = np.float32(rng.uniform(0.58, 0.72))
+    gain = rng.uniform(0.85, 1.2)
+    wb = 1.0 + rng.uniform(-0.06, 0.06, 3)
+    return _CaptureDraws(off, thr, gain, wb, int(rng.integers(0, _NOISE_SLACK)))
+
+
+def _blood_tile(threshold):
+    """Flat (TILE * TILE,) float32 blood cover in [0, 1]: the low-frequency tile thresholded at ``threshold``, steep ramp."""
+    _, low = _tiles()
+    return np.clip((low - threshold) * np.float32(12.0), 0.0, 1.0).reshape(-1)
+
+
+def _bloody_pixels(material_row, width_px):
+    """(H, W) bool: where blood may be: wound tissue, and bone/cartilage/skin within ~1.2 % of the image width of it.
+
+    ``material_row`` (H, W): material id + 1 (0: miss).
+    """
+    import cv2
+
+    code = np.take(_BLOOD_CODE, material_row)
+    tissue = (code == 1).view(np.uint8)
+    rim_px = max(3, int(round(0.012 * width_px)))
+    near = cv2.dilate(tissue, np.ones((2 * rim_px + 1, 2 * rim_px + 1), np.uint8))
+    return tissue.view(bool) | ((code == 2) & near.view(bool))
+
+
+@dataclasses.dataclass(frozen=True)
+class _RgbView:
+    """Per-view inputs of shade_rgb's pixel shading: the rendered arrays, the camera, the light and the capture's draws."""
+
+    depth_mm: np.ndarray  # (H, W) float32
+    normal_cam: np.ndarray  # (H, W, 3) float32
+    normal_scene: np.ndarray | None  # (H, W, 3) float32, or None (then from normal_cam and R_scene_cam)
+    hit: np.ndarray  # (H, W) bool
+    material_row: np.ndarray  # (H, W) intp: material id + 1 (0: miss)
+    bloody: np.ndarray  # (H, W) bool: _bloody_pixels
+    xn: np.ndarray  # (1, W) float32 normalised image x
+    yn: np.ndarray  # (H, 1) float32 normalised image y
+    view_dir: tuple  # three (H, W) float32 planes of the unit direction towards the camera
+    background: np.ndarray  # (H, 1) float32 background level
+    R_scene_cam: np.ndarray  # (3, 3) float64
+    t_scene_cam_mm: np.ndarray  # (3,) float64
+    light: SurgicalLight
+    light_cam_mm: np.ndarray  # (3,) light position, camera frame
+    spot_axis_cam: np.ndarray  # (3,) unit spot axis, camera frame
+    blood_offset_mm: np.ndarray  # (3,) float32
+    blood_tile: np.ndarray  # _blood_tile
+    channel_scale: tuple  # three float32: gain x white balance x (_GAMMA_Q - 1)
+    tints: tuple  # three float32: the background's per-channel tint
+
+
+_RGB_TINTS = (np.float32(1.0), np.float32(1.05), np.float32(1.1))
+
+
+def _rgb_view(render_out, T_world_cam, light, draws):
+    """The _RgbView of ``render_out`` (render_view's dict) seen from T_world_cam under ``light`` with ``draws``."""
+    z_all = render_out["depth_mm"]
+    H, W = z_all.shape
+    K = np.asarray(render_out["K"], np.float64)
+    xn, yn, V, bg = _view_grid(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
+    m_all = render_out["material"].astype(np.intp)
+    m_all += 1  # table row; 0 = miss
+    T_scene_cam = inverse(np.asarray(render_out["T_world_scene"], np.float64)) @ T_world_cam
+    Lp, sd = _light_cam(light, T_world_cam)
+    chan_scale = tuple(np.float32(draws.gain * draws.white_balance[c] * (_GAMMA_Q - 1)) for c in range(3))
+    return _RgbView(z_all, render_out["normal_cam"], render_out.get("normal_scene"), render_out["hit"], m_all,
+                    _bloody_pixels(m_all, W), xn, yn, V, bg, T_scene_cam[:3, :3], T_scene_cam[:3, 3], light, Lp, sd,
+                    draws.blood_offset_mm, _blood_tile(draws.blood_threshold), chan_scale, _RGB_TINTS)
+
+
+def _scene_coord_mm(view, i, xn, yn, z):
+    """Scene-frame coordinate i (mm) of the surface points at depths z: z (R d)[i] + t[i], float32."""
+    R, t = view.R_scene_cam, view.t_scene_cam_mm
+    c = np.add(xn * np.float32(R[i, 0]), yn * np.float32(R[i, 1]) + np.float32(R[i, 2]))
+    c *= z
+    c += np.float32(t[i])
+    return c
+
+
+def _texture_coords_mm(view, px, xn, yn, z, N):
+    """(a, b) float32 surface coordinates (mm) of pixels ``px``: the scene plane the normal faces most carries the texture."""
+    if view.normal_scene is not None:
+        Ns = view.normal_scene[px]
+        ax, ay, az = np.abs(Ns[..., 0]), np.abs(Ns[..., 1]), np.abs(Ns[..., 2])
+    else:
+        R = view.R_scene_cam
+        ax, ay, az = (np.abs(N[0] * np.float32(R[i, 0]) + N[1] * np.float32(R[i, 1]) + N[2] * np.float32(R[i, 2]))
+                      for i in range(3))
+    px_mm, py_mm, pz_mm = (_scene_coord_mm(view, i, xn, yn, z) for i in range(3))
+    a = np.where(ax >= np.maximum(ay, az), py_mm, px_mm)
+    b = np.where(az >= np.maximum(ax, ay), py_mm, pz_mm)
+    return a, b
+
+
+def _albedo_and_ks(view, px, m, a_mm, b_mm):
+    """(albedo: three float32 channel arrays, ks) of pixels ``px``: textured material colour under the blood pattern.
+
+    Albedo is the material colour times (1 + amplitude * texture); blood (thresholded low-frequency
+    blobs where blood may be) blends it towards _BLOOD and makes the surface wetter (ks + 0.6).
+    a_mm, b_mm (texture coordinates) are overwritten.
+    """
+    idx = _tile_index(a_mm, b_mm, np.take(_TEX_FREQ, m))
+    idx += m << 16
+    texmod = np.take(_texture_table(), idx)
+    albedo = [np.take(_ALBEDO[:, c], m) * texmod for c in range(3)]
+    a_mm += view.blood_offset_mm[0]
+    b_mm += view.blood_offset_mm[1]
+    blood = np.take(view.blood_tile, _tile_index(a_mm, b_mm, np.float32(1.0 / 1.6)))
+    blood *= view.bloody[px]
+    for c in range(3):
+        albedo[c] += blood * (_BLOOD[c] - albedo[c])
+    ks = np.take(_KS, m)
+    ks += blood * np.float32(0.6)
+    return albedo, ks
+
+
+def _light_directions_cam(light_cam_mm, xn, yn, z):
+    """(Lx, Ly, Lz, d2_mm2): unit directions from the surface points at depths z to the light, and their squared distances (+1e-6)."""
+    f32 = np.float32
+    Lx = f32(light_cam_mm[0]) - xn * z
+    Ly = f32(light_cam_mm[1]) - yn * z
+    Lz = f32(light_cam_mm[2]) - z
+    d2 = Lx * Lx
+    d2 += Ly * Ly
+    d2 += Lz * Lz
+    d2 += f32(1e-6)
+    inv_d = 1.0 / np.sqrt(d2)
+    Lx *= inv_d
+    Ly *= inv_d
+    Lz *= inv_d
+    return Lx, Ly, Lz, d2
+
+
+def _spot_irradiance(light, spot_axis_cam, Lx, Ly, Lz, d2_mm2):
+    """Irradiance factor of the spot: smoothstep of the cosine to its axis between the outer and inner cone, times
+    the inverse-square falloff (1 at reference_mm, capped at 4) and the intensity. d2_mm2 is overwritten."""
+    f32 = np.float32
+    sd = spot_axis_cam
+    ci, co = np.cos(np.radians(light.inner_deg)), np.cos(np.radians(light.outer_deg))
+    s = Lx * f32(-sd[0] / (ci - co))
+    s += Ly * f32(-sd[1] / (ci - co))
+    s += Lz * f32(-sd[2] / (ci - co))
+    s -= f32(co / (ci - co))
+    np.clip(s, 0.0, 1.0, out=s)
+    E = s * s
+    s *= f32(-2.0)
+    s += f32(3.0)
+    E *= s
+    q = np.divide(f32(light.reference_mm ** 2), d2_mm2, out=d2_mm2)
+    np.minimum(q, f32(4.0), out=q)
+    E *= q
+    E *= f32(light.intensity)
+    return E
+
+
+def _shade_span_linear(view, r0, r1, c0, c1):
+    """Linear RGB (r1 - r0, c1 - c0, 3) float32, in gamma-table units, of the pixels in rows r0:r1, columns c0:c1."""
+    px = np.s_[r0:r1, c0:c1]
+    z = view.depth_mm[px]
+    xn, yn, V = view.xn[:, c0:c1], view.yn[r0:r1], [v[px] for v in view.view_dir]
+    m = view.material_row[px]
+    N = view.normal_cam[px]
+    Nx, Ny, Nz = N[..., 0], N[..., 1], N[..., 2]
+    a, b = _texture_coords_mm(view, px, xn, yn, z, (Nx, Ny, Nz))
+    albedo, ks = _albedo_and_ks(view, px, m, a, b)
+    Lx, Ly, Lz, d2 = _light_directions_cam(view.light_cam_mm, xn, yn, z)
+    E = _spot_irradiance(view.light, view.spot_axis_cam, Lx, Ly, Lz, d2)
+    ndl = Nx * Lx
+    ndl += Ny * Ly
+    ndl += Nz * Lz
+    np.maximum(ndl, 0.0, out=ndl)
+    spec = _blinn_phong(Nx, Ny, Nz, Lx, Ly, Lz, V, m, _spec_table())
+    spec *= ks
+    spec *= E
+    spec *= ndl > 0
+    E *= ndl
+    E += np.float32(view.light.ambient)  # diffuse + ambient factor
+    # Gain and white balance fold into the gamma table's index.
+    miss = ~view.hit[px]
+    lin = np.empty(z.shape + (3,), np.float32)
+    for c in range(3):
+        ch = lin[..., c]
+        np.multiply(albedo[c], E, out=ch)
+        ch += spec
+        np.copyto(ch, view.background[r0:r1] * view.tints[c], where=miss)  # background: dim theatre, slight vertical gradient
+        ch *= view.channel_scale[c]
+    return lin
+
+
+def _sensor_rows_uint8(view, noise, sigma_lut, r0, r1):
+    """(r1 - r0, W, 3) uint8 image rows r0:r1: gamma of the linear RGB plus read and shot noise (``noise`` (H, W, 3)).
+
+    Only the columns between the block's first and last hit are shaded; outside them every pixel
+    is background, one gamma-table entry per row and channel (the same arithmetic as a miss
+    inside the span), plus the sensor noise.
+    """
+    import cv2
+
+    lut = _gamma_table()
+    W = view.depth_mm.shape[1]
+    c0, c1 = hit_column_span(view.hit[r0:r1])
+    n = r1 - r0
+    noise_b = noise[r0:r1]
+    img = np.empty((n, W, 3), np.float32)
+    if c1 - c0 < W:
+        lin_bg = view.background[r0:r1, :, None] * np.array(view.tints, np.float32)
+        lin_bg *= np.array(view.channel_scale, np.float32)
+        lin_bg += np.float32(0.5)
+        gi = lin_bg.astype(np.intp)
+        lut_bg, sig_bg = np.take(lut, gi, mode="clip"), np.take(sigma_lut, gi, mode="clip")
+        for cs in (np.s_[:, :c0], np.s_[:, c1:]):
+            np.multiply(sig_bg, noise_b[cs], out=img[cs])
+            img[cs] += lut_bg
+    if c1 > c0:
+        lin = _shade_span_linear(view, r0, r1, c0, c1)
+        lin += np.float32(0.5)
+        gi = lin.astype(np.intp)
+        sig = np.take(sigma_lut, gi, mode="clip")
+        sig *= noise_b[:, c0:c1]
+        sig += np.take(lut, gi, mode="clip")
+        img[:, c0:c1] = sig
+    return cv2.add(img.reshape(n, W * 3), 0.0, dtype=cv2.CV_8U).reshape(n, W, 3)
+
+
 def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0):
     """RGB image (H, W, 3) uint8 of a rendered view under a surgical spot light.
 
@@ -209,180 +464,18 @@ def shade_rgb(render_out, T_world_cam=None, *, light=None, seed=0, noise_dn=2.0)
     balance (+-6 % per channel) and the sensor noise (``noise_dn`` std in 8-bit levels, plus
     shot noise 0.08 sqrt(level)).
     """
-    import cv2
-
-    for k in ("depth_mm", "normal_cam", "material", "hit", "K", "T_world_scene"):
-        if k not in render_out:
-            raise ShadingError(f"render_out lacks {k!r}: pass the dict returned by render_view")
-    light = SurgicalLight() if light is None else light
-    if not isinstance(light, SurgicalLight):
-        raise ShadingError(f"light must be a SurgicalLight, got {type(light).__name__}")
+    light = _check_render_out(render_out, light)
     T_world_cam = np.asarray(render_out["T_world_cam"] if T_world_cam is None else T_world_cam, np.float64)
-    f32 = np.float32
-    z_all = render_out["depth_mm"]
-    H, W = z_all.shape
-    K = np.asarray(render_out["K"], np.float64)
-    if K.shape != (3, 3) or render_out["normal_cam"].shape != (H, W, 3) or render_out["material"].shape != (H, W):
-        raise ShadingError(f"render_out arrays disagree: depth {z_all.shape}, normal_cam {render_out['normal_cam'].shape}, "
-                           f"material {render_out['material'].shape}, K {K.shape}")
-    # Per-capture random draws (in a fixed order): blood pattern, gain, white balance, noise offset.
-    rng = np.random.default_rng(seed)
-    off = rng.uniform(0, 1000, 3).astype(f32)
-    thr = f32(rng.uniform(0.58, 0.72))
-    gain = rng.uniform(0.85, 1.2)
-    wb = 1.0 + rng.uniform(-0.06, 0.06, 3)
-    noise_off = int(rng.integers(0, _NOISE_SLACK))
-    _, low = _tiles()
-    blood_tile = np.clip((low - thr) * f32(12.0), 0.0, 1.0).reshape(-1)
-    tex_table, spec_table, lut = _texture_table(), _spec_table(), _gamma_table()
-    sigma_lut = (f32(noise_dn) + f32(0.08) * np.sqrt(lut)).astype(np.float32)
-    noise = _noise_bank(H * W * 3)[noise_off:noise_off + H * W * 3].reshape(H, W, 3)
-    xn_all, yn_all, V_all, bg_all = _view_grid(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
-    m_all = render_out["material"].astype(np.intp)
-    m_all += 1  # table row; 0 = miss
-    # Where blood may be: wound tissue, and bone/cartilage/skin within ~1.2 % of the width of it.
-    code = np.take(_BLOOD_CODE, m_all)
-    tissue = (code == 1).view(np.uint8)
-    rim = max(3, int(round(0.012 * W)))
-    near = cv2.dilate(tissue, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))
-    bloody_all = tissue.view(bool) | ((code == 2) & near.view(bool))
-    del code, tissue, near
-    # Scene-frame position p_s = z * (R d) + t (texture coordinates).
-    T_scene_cam = inverse(np.asarray(render_out["T_world_scene"], np.float64)) @ T_world_cam
-    R, t = T_scene_cam[:3, :3], T_scene_cam[:3, 3]
-    # Light in the camera frame.
-    if light.position_world is not None:
-        T_cam_world = inverse(T_world_cam)
-        Lp = T_cam_world[:3, :3] @ np.asarray(light.position_world, float) + T_cam_world[:3, 3]
-        La = T_cam_world[:3, :3] @ np.asarray(light.aim_world if light.aim_world is not None else T_world_cam[:3, 3], float) + T_cam_world[:3, 3]
-    else:
-        Lp, La = np.asarray(light.position_cam, float), np.asarray(light.aim_cam, float)
-    sd = (La - Lp) / np.linalg.norm(La - Lp)
-    ci, co = np.cos(np.radians(light.inner_deg)), np.cos(np.radians(light.outer_deg))
-    chan_scale = [f32(gain * wb[c] * (_GAMMA_Q - 1)) for c in range(3)]
-    has_ns = "normal_scene" in render_out
-    tints = [f32(1.0), f32(1.05), f32(1.1)]
-    tints_row, scale_row = np.array(tints, np.float32), np.array(chan_scale, np.float32)  # (3,): channels
+    H, W = render_out["depth_mm"].shape
+    draws = _draw_capture(seed)
+    sigma_lut = (np.float32(noise_dn) + np.float32(0.08) * np.sqrt(_gamma_table())).astype(np.float32)
+    noise = _noise_bank(H * W * 3)[draws.noise_offset:draws.noise_offset + H * W * 3].reshape(H, W, 3)
+    view = _rgb_view(render_out, T_world_cam, light, draws)
     out = np.empty((H, W, 3), np.uint8)
-
-    def shade_span(r0, r1, c0, c1):
-        """Linear RGB (r1 - r0, c1 - c0, 3) float32, in gamma-table units, of the pixels in rows r0:r1, columns c0:c1."""
-        px_ = np.s_[r0:r1, c0:c1]
-        z = z_all[px_]
-        xn, yn, V = xn_all[:, c0:c1], yn_all[r0:r1], [v[px_] for v in V_all]
-        m = m_all[px_]
-        N = render_out["normal_cam"][px_]
-        Nx, Ny, Nz = N[..., 0], N[..., 1], N[..., 2]
-
-        def scene_coord(i):
-            c = np.add(xn * f32(R[i, 0]), yn * f32(R[i, 1]) + f32(R[i, 2]))
-            c *= z
-            c += f32(t[i])
-            return c
-
-        # The plane the normal faces most (scene frame) carries the texture.
-        if has_ns:
-            Ns = render_out["normal_scene"][px_]
-            ax, ay, az = np.abs(Ns[..., 0]), np.abs(Ns[..., 1]), np.abs(Ns[..., 2])
-        else:
-            ax, ay, az = (np.abs(Nx * f32(R[i, 0]) + Ny * f32(R[i, 1]) + Nz * f32(R[i, 2])) for i in range(3))
-        px, py, pz = scene_coord(0), scene_coord(1), scene_coord(2)
-        a = np.where(ax >= np.maximum(ay, az), py, px)
-        b = np.where(az >= np.maximum(ax, ay), py, pz)
-
-        # Albedo: per-material colour times (1 + amplitude * texture).
-        idx = _tile_index(a, b, np.take(_TEX_FREQ, m))
-        idx += m << 16
-        texmod = np.take(tex_table, idx)
-        albedo = [np.take(_ALBEDO[:, c], m) * texmod for c in range(3)]
-        # Blood: thresholded low-frequency blobs where blood may be; wetter (ks + 0.6).
-        a += off[0]
-        b += off[1]
-        blood = np.take(blood_tile, _tile_index(a, b, f32(1.0 / 1.6)))
-        blood *= bloody_all[px_]
-        for c in range(3):
-            albedo[c] += blood * (_BLOOD[c] - albedo[c])
-        ks = np.take(_KS, m)
-        ks += blood * f32(0.6)
-
-        Lx = f32(Lp[0]) - xn * z
-        Ly = f32(Lp[1]) - yn * z
-        Lz = f32(Lp[2]) - z
-        d2 = Lx * Lx
-        d2 += Ly * Ly
-        d2 += Lz * Lz
-        d2 += f32(1e-6)
-        inv_d = 1.0 / np.sqrt(d2)
-        Lx *= inv_d
-        Ly *= inv_d
-        Lz *= inv_d
-        # Spot: smoothstep of the cosine to the spot axis between the outer and inner cone.
-        s = Lx * f32(-sd[0] / (ci - co))
-        s += Ly * f32(-sd[1] / (ci - co))
-        s += Lz * f32(-sd[2] / (ci - co))
-        s -= f32(co / (ci - co))
-        np.clip(s, 0.0, 1.0, out=s)
-        E = s * s
-        s *= f32(-2.0)
-        s += f32(3.0)
-        E *= s
-        # Inverse-square falloff normalised at reference_mm, capped at 4x.
-        q = np.divide(f32(light.reference_mm ** 2), d2, out=d2)
-        np.minimum(q, f32(4.0), out=q)
-        E *= q
-        E *= f32(light.intensity)
-        ndl = Nx * Lx
-        ndl += Ny * Ly
-        ndl += Nz * Lz
-        np.maximum(ndl, 0.0, out=ndl)
-        spec = _blinn_phong(Nx, Ny, Nz, Lx, Ly, Lz, V, m, spec_table)
-        spec *= ks
-        spec *= E
-        spec *= ndl > 0
-        E *= ndl
-        E += f32(light.ambient)  # diffuse + ambient factor
-
-        # Gain and white balance fold into the gamma table's index; then read + shot noise.
-        miss = ~render_out["hit"][px_]
-        lin = np.empty(z.shape + (3,), np.float32)
-        for c in range(3):
-            ch = lin[..., c]
-            np.multiply(albedo[c], E, out=ch)
-            ch += spec
-            np.copyto(ch, bg_all[r0:r1] * tints[c], where=miss)  # background: dim theatre, slight vertical gradient
-            ch *= chan_scale[c]
-        return lin
-
-    def shade_rows(r0, r1):
-        # Only the columns between the block's first and last hit are shaded; outside them every
-        # pixel is background, one gamma-table entry per row and channel (the same arithmetic as a
-        # miss inside the span), plus the sensor noise.
-        c0, c1 = hit_column_span(render_out["hit"][r0:r1])
-        n = r1 - r0
-        noise_b = noise[r0:r1]
-        img = np.empty((n, W, 3), np.float32)
-        if c1 - c0 < W:
-            lin_bg = bg_all[r0:r1, :, None] * tints_row
-            lin_bg *= scale_row
-            lin_bg += f32(0.5)
-            gi = lin_bg.astype(np.intp)
-            lut_bg, sig_bg = np.take(lut, gi, mode="clip"), np.take(sigma_lut, gi, mode="clip")
-            for cs in (np.s_[:, :c0], np.s_[:, c1:]):
-                np.multiply(sig_bg, noise_b[cs], out=img[cs])
-                img[cs] += lut_bg
-        if c1 > c0:
-            lin = shade_span(r0, r1, c0, c1)
-            lin += f32(0.5)
-            gi = lin.astype(np.intp)
-            sig = np.take(sigma_lut, gi, mode="clip")
-            sig *= noise_b[:, c0:c1]
-            sig += np.take(lut, gi, mode="clip")
-            img[:, c0:c1] = sig
-        out[r0:r1] = cv2.add(img.reshape(n, W * 3), 0.0, dtype=cv2.CV_8U).reshape(n, W, 3)
-
     rows = max(8, _CHUNK_PIXELS // max(W, 1))  # row blocks small enough for the temporaries to stay in cache
     for r0 in range(0, H, rows):
-        shade_rows(r0, min(H, r0 + rows))
+        r1 = min(H, r0 + rows)
+        out[r0:r1] = _sensor_rows_uint8(view, noise, sigma_lut, r0, r1)
     return out
 
 
@@ -535,11 +628,15 @@ def _material_ids(names):
 
 
 def _light_cam(light, T_world_cam):
-    """(position (3,), unit spot axis (3,)) of a SurgicalLight in the camera frame."""
+    """(position (3,), unit spot axis (3,)) of a SurgicalLight in the camera frame.
+
+    A world-fixed light without ``aim_world`` is aimed at the camera centre.
+    """
     if light.position_world is not None:
         T_cam_world = inverse(T_world_cam)
         Lp = T_cam_world[:3, :3] @ np.asarray(light.position_world, float) + T_cam_world[:3, 3]
-        La = T_cam_world[:3, :3] @ np.asarray(light.aim_world, float) + T_cam_world[:3, 3]
+        aim_world = light.aim_world if light.aim_world is not None else T_world_cam[:3, 3]
+        La = T_cam_world[:3, :3] @ np.asarray(aim_world, float) + T_cam_world[:3, 3]
     else:
         Lp, La = np.asarray(light.position_cam, float), np.asarray(light.aim_cam, float)
     return Lp, (La - Lp) / np.linalg.norm(La - Lp)
