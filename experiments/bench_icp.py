@@ -46,12 +46,12 @@ def jax_timings(cfg, field, P, W, inits):
     import jax
     import jax.numpy as jnp
 
-    from mreg.registration import icp as I
+    from mreg.registration import icp
 
-    icp_cfg = I.ICPConfig(max_iterations=cfg.iterations, max_distance_mm=cfg.gate_mm)
+    icp_cfg = icp.ICPConfig(max_iterations=cfg.iterations, max_distance_mm=cfg.gate_mm)
     cfg_fixed = icp_cfg._replace(step_tol_mm=0.0, step_tol_rad=0.0)
     T0s = [jnp.asarray(T, jnp.float32) for T in inits]
-    run = lambda T0, cf=icp_cfg: jax.block_until_ready(I.icp(field, P, W, T0, cfg=cf))  # noqa: E731
+    run = lambda T0, cf=icp_cfg: jax.block_until_ready(icp.icp(field, P, W, T0, cfg=cf))  # noqa: E731
     jres = [run(T0) for T0 in T0s]  # warm-up + results
     run(T0s[0], cfg_fixed)
     jax_ms = float(np.median([median_ms(lambda: run(T0), cfg.repeats) for T0 in T0s]))
@@ -95,21 +95,21 @@ def exact_nn_mode_diffs(cfg, mesh, om, src, tgt, P, W, inits, c):
     import jax.numpy as jnp
     import open3d as o3d
 
-    from mreg.registration import correspondences as C
-    from mreg.registration import icp as I
-    from mreg.registration import synthetic as S
+    from mreg.registration import correspondences
+    from mreg.registration import icp
+    from mreg.registration import synthetic
 
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane()
     crit_all = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=cfg.iterations)
-    vm = C.VertexModel(jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(np.asarray(om.vertex_normals), jnp.float32))
-    cfg_nn = I.ICPConfig(correspondence="vertex_nn", max_iterations=cfg.iterations, step_tol_mm=0.0, step_tol_rad=0.0,
+    vm = correspondences.VertexModel(jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(np.asarray(om.vertex_normals), jnp.float32))
+    cfg_nn = icp.ICPConfig(correspondence="vertex_nn", max_iterations=cfg.iterations, step_tol_mm=0.0, step_tol_rad=0.0,
                          damping=0.0, max_distance_mm=cfg.gate_mm)
     nn_diffs = []
     for T0 in inits[:2]:
         o = reg.registration_icp(src, tgt, cfg.gate_mm, T0, est, crit_all)
-        j = I.icp(vm, P, W, jnp.asarray(T0, jnp.float32), cfg=cfg_nn)
-        nn_diffs.append(S.pose_error(np.asarray(j.pose), o.transformation, c))
+        j = icp.icp(vm, P, W, jnp.asarray(T0, jnp.float32), cfg=cfg_nn)
+        nn_diffs.append(synthetic.pose_error(np.asarray(j.pose), o.transformation, c))
     return np.array(nn_diffs)
 
 
@@ -117,10 +117,10 @@ def batch_timing(cfg, field, P, W, Tb):
     """(median ms of one vmapped ICP over the initial poses Tb, its results)."""
     import jax
 
-    from mreg.registration import icp as I
+    from mreg.registration import icp
 
-    icp_cfg = I.ICPConfig(max_iterations=cfg.iterations, max_distance_mm=cfg.gate_mm)
-    batch = jax.jit(lambda T: I.icp_batch(field, P, W, T, cfg=icp_cfg))
+    icp_cfg = icp.ICPConfig(max_iterations=cfg.iterations, max_distance_mm=cfg.gate_mm)
+    batch = jax.jit(lambda T: icp.icp_batch(field, P, W, T, cfg=icp_cfg))
     jax.block_until_ready(batch(Tb))
     batch_ms = median_ms(lambda: jax.block_until_ready(batch(Tb)), 3)
     return batch_ms, batch(Tb)
@@ -135,30 +135,30 @@ def measure(cfg, n_cpus):
     import jax.numpy as jnp
     import open3d as o3d
 
-    from mreg.registration import field as F
-    from mreg.registration import synthetic as S
+    from mreg.registration.field import cached_field
+    from mreg.registration import synthetic
     from mreg.sim.anatomy import load_bone
 
     mesh = load_bone("femur")
     t = time.perf_counter()
-    field, fpath = F.cached_field(mesh, voxel_mm=cfg.voxel_mm, cache_dir=cfg.cache_dir or None)
+    field, fpath = cached_field(mesh, voxel_mm=cfg.voxel_mm, cache_dir=cfg.cache_dir or None)
     field_s = time.perf_counter() - t
-    pts, T_cam_femur = S.partial_view(mesh, n_points=cfg.points, noise_mm=cfg.noise_mm, seed=0)
+    pts, T_cam_femur = synthetic.partial_view(mesh, n_points=cfg.points, noise_mm=cfg.noise_mm, seed=0)
     T_true = np.linalg.inv(T_cam_femur)
-    c = S.distal_centre(mesh.vertices)
+    c = synthetic.distal_centre(mesh.vertices)
     rng = np.random.default_rng(0)
-    inits = [S.perturb(T_true, np.radians(cfg.offset_deg), cfg.offset_mm, c, rng) for _ in range(cfg.starts)]
+    inits = [synthetic.perturb(T_true, np.radians(cfg.offset_deg), cfg.offset_mm, c, rng) for _ in range(cfg.starts)]
     P = jnp.asarray(pts, jnp.float32)
     W = jnp.ones(len(pts), jnp.float32)
 
     jres, jax_ms, jax_fixed_ms = jax_timings(cfg, field, P, W, inits)
     src, tgt, om = open3d_setup(mesh, pts)
     ores, open3d_ms, open3d_fixed_ms = open3d_timings(cfg, src, tgt, inits)
-    diffs = np.array([S.pose_error(np.asarray(j.pose), o.transformation, c) for j, o in zip(jres, ores)])
-    err_jax = np.array([S.pose_error(np.asarray(j.pose), T_true, c) for j in jres])
-    err_o3d = np.array([S.pose_error(o.transformation, T_true, c) for o in ores])
+    diffs = np.array([synthetic.pose_error(np.asarray(j.pose), o.transformation, c) for j, o in zip(jres, ores)])
+    err_jax = np.array([synthetic.pose_error(np.asarray(j.pose), T_true, c) for j in jres])
+    err_o3d = np.array([synthetic.pose_error(o.transformation, T_true, c) for o in ores])
     nn_diffs = exact_nn_mode_diffs(cfg, mesh, om, src, tgt, P, W, inits, c)
-    Tb = jnp.asarray(np.stack([S.perturb(T_true, np.radians(15), 15, c, rng) for _ in range(cfg.batch)]), jnp.float32)
+    Tb = jnp.asarray(np.stack([synthetic.perturb(T_true, np.radians(15), 15, c, rng) for _ in range(cfg.batch)]), jnp.float32)
     batch_ms, bres = batch_timing(cfg, field, P, W, Tb)
 
     return {

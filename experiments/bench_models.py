@@ -22,7 +22,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from mreg import models as Mo
+from mreg import models
 from mreg.cli import script_main
 from mreg.train.checkpoint import SHIPPED_MODELS_DIR
 
@@ -30,11 +30,11 @@ CHANNELS = {"unet": 4, "localiser": 3}  # the U-Net on the paper's depth-only in
 UNET_FIELDS = dict(in_channels=CHANNELS["unet"], use_batchnorm=True, dropout=0.0)
 LOCALISER_FIELDS = dict(dropout=0.0, pool_after=(0, 1))
 WIDTHS = {
-    "unet": {"default": dict(Mo.CPU_UNET, **UNET_FIELDS), "paper": dict(Mo.PAPER_UNET, **UNET_FIELDS)},
-    "localiser": {"default": dict(widths=Mo.CPU_WIDTHS, **LOCALISER_FIELDS),
-                  "paper": dict(widths=Mo.PAPER_WIDTHS, **LOCALISER_FIELDS)},
+    "unet": {"default": dict(models.CPU_UNET, **UNET_FIELDS), "paper": dict(models.PAPER_UNET, **UNET_FIELDS)},
+    "localiser": {"default": dict(widths=models.CPU_WIDTHS, **LOCALISER_FIELDS),
+                  "paper": dict(widths=models.PAPER_WIDTHS, **LOCALISER_FIELDS)},
 }
-INPUT_HW = {"unet": (128, 128), "localiser": Mo.LOCALISER_INPUT_HW}
+INPUT_HW = {"unet": (128, 128), "localiser": models.LOCALISER_INPUT_HW}
 CONFIG = Path(__file__).parent / "configs" / "bench_models.py"
 
 
@@ -42,12 +42,12 @@ def variants(arch, batch):
     """{name: (module, input shape)}: the default and paper widths, and the shipped model."""
     out = {}
     for name, kw in WIDTHS[arch].items():
-        out[name] = (Mo.build_model(dict(kw, architecture=arch)),
+        out[name] = (models.build_model(dict(kw, architecture=arch)),
                      (batch,) + tuple(INPUT_HW[arch]) + (CHANNELS[arch],))
     shipped = SHIPPED_MODELS_DIR / ("segmenter" if arch == "unet" else "localiser") / "config.json"
     if shipped.is_file():
         cfg = json.loads(shipped.read_text())
-        model = Mo.build_model(cfg["model"])
+        model = models.build_model(cfg["model"])
         if arch == "unet":
             hw, c = (int(cfg["augment"]["crop_size"]),) * 2, int(cfg["model"]["in_channels"])
         else:
@@ -58,7 +58,7 @@ def variants(arch, batch):
 
 def time_pass(model, shape, repeats, warmup=2):
     """(median ms, parameter count) of a jitted eval-mode forward pass on random input."""
-    variables = Mo.init_variables(model, 0, (1,) + shape[1:])
+    variables = models.init_variables(model, 0, (1,) + shape[1:])
     fwd = jax.jit(lambda v, x: model.apply(v, x, train=False))
     x = jnp.asarray(np.random.default_rng(0).normal(size=shape), jnp.float32)
     for _ in range(warmup):
@@ -68,7 +68,7 @@ def time_pass(model, shape, repeats, warmup=2):
         t0 = time.perf_counter()
         jax.block_until_ready(fwd(variables, x))
         times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), Mo.param_count(variables["params"])
+    return statistics.median(times), models.param_count(variables["params"])
 
 
 def main(cfg, out_dir):

@@ -49,17 +49,17 @@ def _speed(traj):
 def tracking(seconds, out):
     """bench_tracking's pipeline on a short hand-held sequence rendered before / now (see the module docstring)."""
     sys.path.insert(0, str(ROOT / "experiments"))
-    import bench_tracking as bt
+    import bench_tracking
 
     from mreg.config import load_config
     from mreg.sim.run import run as simulate
-    from mreg.tracking import pipeline as PL
+    from mreg.tracking.pipeline import Pipeline
     from mreg.tracking.setup import load_model_for
 
     bcfg = load_config(ROOT / "experiments" / "configs" / "bench_tracking.py")
     before = ["camera.motion.enabled=False", "hand_held.leg_only=False", "hand_held.lift_deg=0.0",
               "hand_held.flexion_amplitude_deg=0.0"]
-    pipeline = PL.Pipeline.build(bcfg.track, load_model_for(bcfg.track))
+    pipeline = Pipeline.build(bcfg.track, load_model_for(bcfg.track))
     res = {}
     for name, over in (("before", before), ("now", [])):
         s = load_config(CONFIGS_DIR / "simulate.py",
@@ -67,11 +67,11 @@ def tracking(seconds, out):
                          "previews=False", "workers=2"] + over)
         frames = out / f"frames_{name}"
         simulate(s, frames)
-        r = bt._run_with(bcfg.track.copy_and_resolve_references(), pipeline, frames / "frames", out / f"track_{name}",
+        r = bench_tracking._run_with(bcfg.track.copy_and_resolve_references(), pipeline, frames / "frames", out / f"track_{name}",
                          "real_time")
-        res[name] = {"translation_mm_mean": bt._mean(r, "translation_mm"), "rotation_deg_mean": bt._mean(r, "rotation_deg"),
+        res[name] = {"translation_mm_mean": bench_tracking._mean(r, "translation_mm"), "rotation_deg_mean": bench_tracking._mean(r, "rotation_deg"),
                      "accepted": int(r["accepted"]), "n_frames": int(r["n_frames"]),
-                     "speed_mm_s": dict(zip(("mean", "peak"), bt.motion_speed(frames / "frames", pipeline.model)))}
+                     "speed_mm_s": dict(zip(("mean", "peak"), bench_tracking.motion_speed(frames / "frames", pipeline.model)))}
     return res
 
 
@@ -95,10 +95,10 @@ def hand_held_speeds(cfg, b, specs):
 
 def leg_rig_on_grid(b, specs):
     """(the bench's leg rig, seconds to build it and assemble the knee on the flexion grid: once per bench)."""
-    from mreg.sim import motion_effects as mfx
+    from mreg.sim import motion_effects
 
     t0 = time.perf_counter()
-    rig = mfx.leg_rig(b)
+    rig = motion_effects.leg_rig(b)
     for s in specs[::10]:
         rig.T_femur_bone(s["motion"].pose_at(s["timestamp_s"])[2])
     return rig, time.perf_counter() - t0
@@ -123,16 +123,16 @@ def frame_seconds(b, b_off, rc, spec, seed):
 
 def colour_smear(b, rig, spec):
     """Median colour exposure smear (px) of the femur's pixels in a frame, or None without femur pixels."""
-    from mreg.sim import motion_effects as mfx
+    from mreg.sim import motion_effects
 
     me = b.motion_effects
     eye = np.eye(4)
     flex = spec["motion"].pose_at(spec["timestamp_s"])[2]
     grc = rig.raycaster(flex)
-    col_times = lambda rows: mfx.row_times(spec["timestamp_s"], me.colour_readout_s, b.cam.colour.height, rows)  # noqa: E731
-    cv = mfx.render_rolling(rig, grc, spec["motion"], col_times, b.cam.K_colour, eye, b.cam.colour.width,
+    col_times = lambda rows: motion_effects.row_times(spec["timestamp_s"], me.colour_readout_s, b.cam.colour.height, rows)  # noqa: E731
+    cv = motion_effects.render_rolling(rig, grc, spec["motion"], col_times, b.cam.K_colour, eye, b.cam.colour.width,
                             b.cam.colour.height, ("label", "geometry_id"), me.bands, True)
-    su, sv = mfx.smear_px(rig, grc, spec["motion"], cv, eye, me.colour_exposure_s)
+    su, sv = motion_effects.smear_px(rig, grc, spec["motion"], cv, eye, me.colour_exposure_s)
     fem = cv["label"] == 1
     return float(np.median(np.hypot(su, sv)[fem])) if fem.any() else None
 

@@ -102,14 +102,14 @@ def paper_size_segment_ms(pipeline, frames_dir, repeats=20):
     """Median time of the per-frame segment call with the paper-size U-Net (random weights)."""
     import jax
 
-    from mreg import inference as INF
-    from mreg import models as Mo
+    from mreg import inference
+    from mreg import models
     from mreg.io.sources import FrameDirSource
 
     net = pipeline.segment.net
-    module = Mo.build_model(dict(net.config.model.to_dict(), **Mo.PAPER_UNET))
-    variables = Mo.init_variables(module, 0, (1, pipeline.segment.crop, pipeline.segment.crop, net.in_channels))
-    seg = INF.Segment(INF.Network(kind="segmenter", module=module, variables=variables, config=net.config, path="paper"))
+    module = models.build_model(dict(net.config.model.to_dict(), **models.PAPER_UNET))
+    variables = models.init_variables(module, 0, (1, pipeline.segment.crop, pipeline.segment.crop, net.in_channels))
+    seg = inference.Segment(inference.Network(kind="segmenter", module=module, variables=variables, config=net.config, path="paper"))
     f = next(iter(FrameDirSource(frames_dir).frames()))
     centre = np.array(f.shape, np.float32) / 2
     jax.block_until_ready(seg(f.xyz, f.valid, f.rgb, centre)[0])
@@ -225,11 +225,11 @@ def sequence_model(cfg, name):
 
 
 def bench(cfg, out_dir):
-    from mreg.tracking import pipeline as PL
+    from mreg.tracking.pipeline import Pipeline
 
     t_start = time.perf_counter()
     frames = {name: rendered(cfg, name) for name in ("static", "dynamic", "fast")}
-    base = PL.Pipeline.build(cfg.track, sequence_model(cfg, "static"))
+    base = Pipeline.build(cfg.track, sequence_model(cfg, "static"))
     # each sequence registered to its own twin's femur (the sequences' seeds draw different femurs)
     pipes = {name: dataclasses.replace(base, model=sequence_model(cfg, name)) if name != "static" else base
              for name in ("static", "dynamic", "fast")}
@@ -243,7 +243,7 @@ def bench(cfg, out_dir):
     for name in cfg.compare_filters:
         fcfg = cfg.track.copy_and_resolve_references()
         fcfg.tracking.filter = name
-        filters[name] = {n: _run_with(fcfg, PL.Pipeline(cfg=fcfg, model=pipes[n].model, localise=base.localise,
+        filters[name] = {n: _run_with(fcfg, Pipeline(cfg=fcfg, model=pipes[n].model, localise=base.localise,
                                                         segment=base.segment),
                                       frames[n], out_dir / f"{n}_{name}", "real_time") for n in ("dynamic", "fast")}
     rate, init_false, init_s, n_init = init_success(pipes["static"], frames["static"], int(cfg.init_frames))

@@ -47,7 +47,7 @@ def twin_frames(cfg):
     session); ``knee`` is the session's knee (its femur mesh is the frames' true model).
     """
     from mreg.config import load_config
-    from mreg.sim import run as RUN
+    from mreg.sim import run
     from mreg.sim.capture import capture_frame, make_bench, raycaster_for
 
     sim = load_config(CONFIGS_DIR / "simulate.py")
@@ -62,7 +62,7 @@ def twin_frames(cfg):
         specs = []
         for protocol, stride in (("static", 1), ("hand_held", int(cfg.hand_held_stride))):
             sim.protocol = protocol
-            specs += [(protocol, s) for s in RUN.protocol_frames(bench, sim)[::stride]]
+            specs += [(protocol, s) for s in run.protocol_frames(bench, sim)[::stride]]
         for i, (protocol, spec) in enumerate(specs):
             T_wf = np.asarray(spec["T_world_femur"])
             rng = np.random.default_rng([int(cfg.seed), session, i])
@@ -76,12 +76,12 @@ def twin_frames(cfg):
 
 def synthetic_frames(cfg, model, rng, n):
     """n ray-cast views of the model placed as in the twin's set-up, with the D415's depth noise."""
-    from mreg.registration import synthetic as S
+    from mreg.registration import synthetic
     from mreg.sim.d415 import expected_depth_noise_mm
 
     for k in range(n):
-        T_fc = S.setup_camera(model.frame, rng)
-        pts, _ = S.partial_view(model.mesh, T_fc, n_points=4000, noise_mm=expected_depth_noise_mm, seed=int(rng.integers(1 << 30)),
+        T_fc = synthetic.setup_camera(model.frame, rng)
+        pts, _ = synthetic.partial_view(model.mesh, T_fc, n_points=4000, noise_mm=expected_depth_noise_mm, seed=int(rng.integers(1 << 30)),
                                 axis=model.frame.mechanical_axis)
         yield dict(points=pts.astype(np.float32), T_model_points=T_fc, protocol="synthetic", flexion=float("nan"))
 
@@ -109,29 +109,30 @@ def judge(model, points, T, icp_cfg, iterations=None):
     """ICPResult (NumPy) of the padded points from pose T: refined by icp_cfg, or with iterations=0 judged as is."""
     import jax.numpy as jnp
 
-    from mreg.registration import icp as I
+    from mreg.registration import icp
 
     cfg = icp_cfg if iterations is None else icp_cfg._replace(max_iterations=int(iterations))
-    pp, wp = I.pad_points(points)
-    return I.to_numpy(I.icp(model.field, jnp.asarray(pp), jnp.asarray(wp), jnp.asarray(T, jnp.float32), cfg=cfg))
+    pp, wp = icp.pad_points(points)
+    return icp.to_numpy(icp.icp(model.field, jnp.asarray(pp), jnp.asarray(wp), jnp.asarray(T, jnp.float32), cfg=cfg))
 
 
 def simulate(cfg, gcfg):
     """Rows (dicts of a registration's kind, truth and figures) of every registration the config asks for."""
-    from mreg.registration import bone_model as B
-    from mreg.registration import decision as DEC
-    from mreg.registration import global_init as G
-    from mreg.registration import synthetic as S
+    from mreg.registration import bone_model
+    from mreg.registration import decision
+    from mreg.registration import global_init
+    from mreg.registration import icp
+    from mreg.registration import synthetic
     from mreg.sim.anatomy import anatomy_dir
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(int(cfg.seed))
     adir = anatomy_dir(cfg.anatomy.dir or None)
     cache = cfg.field_cache_dir or None
-    model = B.load_bone_model(adir / cfg.model, cache_dir=cache)
-    wrong = B.load_bone_model(adir / cfg.wrong_model, cache_dir=cache)
+    model = bone_model.load_bone_model(adir / cfg.model, cache_dir=cache)
+    wrong = bone_model.load_bone_model(adir / cfg.wrong_model, cache_dir=cache)
     ok_pose = lambda T, T_true, m: (lambda e: (e[0] <= cfg.success_mm and e[1] <= cfg.success_deg, e))(  # noqa: E731
-        S.pose_error(T, T_true, m.distal_centre))
+        synthetic.pose_error(T, T_true, m.distal_centre))
     rows = []
 
     def add(kind, res, noise, good, err, protocol, runner_up=None, cost=None, **extra):
@@ -141,13 +142,13 @@ def simulate(cfg, gcfg):
                          noise_mm=float(np.sqrt(np.mean(np.square(noise)))), runner_up=runner_up, cost=cost, **extra))
 
     def from_scratch(kind, m, fr, truth=True):
-        g = G.global_register(m, fr["points"], None, gcfg)
-        noise = DEC.expected_residual_mm(m.field, fr["points"], g.T_femur_cam)
+        g = global_init.global_register(m, fr["points"], None, gcfg)
+        noise = decision.expected_residual_mm(m.field, fr["points"], g.T_femur_cam)
         good, err = ok_pose(g.T_femur_cam, fr["T_model_points"], m) if truth else (False, (np.inf, np.inf))
         extra = {}
         if kind == "wrong_bone":  # where the registration to another bone puts the anatomy against the true one
             extra = dict(zip(("anat_err_mm", "anat_err_deg"), anatomical_error(g.T_femur_cam, m, fr["T_model_points"], model)))
-        add(kind, G.I.to_numpy(g.icp), noise, good, err, fr["protocol"], g.runner_up_cost_mm, float(g.candidate_costs[0]),
+        add(kind, icp.to_numpy(g.icp), noise, good, err, fr["protocol"], g.runner_up_cost_mm, float(g.candidate_costs[0]),
             seconds=g.seconds, **extra)
         return g
 
@@ -156,33 +157,33 @@ def simulate(cfg, gcfg):
         # the twin's frames registered to the session's own (deformed) femur
         key = fr["knee"].femur_source.instance
         if key not in session_models:
-            session_models = {key: B.load_bone_model(fr["knee"].meshes["femur"], side=fr["knee"].side, cache_dir=cache)}
+            session_models = {key: bone_model.load_bone_model(fr["knee"].meshes["femur"], side=fr["knee"].side, cache_dir=cache)}
         model = session_models[key]
         g = from_scratch("global", model, fr)
-        T_p = S.perturb(fr["T_model_points"], np.radians(rng.uniform(*cfg.perturb_deg)), rng.uniform(*cfg.perturb_mm),
+        T_p = synthetic.perturb(fr["T_model_points"], np.radians(rng.uniform(*cfg.perturb_deg)), rng.uniform(*cfg.perturb_mm),
                         model.distal_centre, rng)
         for kind, T, iterations in ([("local_minimum", T, None) for T in g.candidates[1:]]
                                     + [("perturbed", T_p, 0), ("ground_truth", fr["T_model_points"], 0)]):
             res = judge(model, fr["points"], T, gcfg.icp, iterations)
-            noise = DEC.expected_residual_mm(model.field, fr["points"], res.pose)
+            noise = decision.expected_residual_mm(model.field, fr["points"], res.pose)
             add(kind, res, noise, *ok_pose(res.pose, fr["T_model_points"], model), fr["protocol"])
         if k % int(cfg.wrong_model_every) == 0:
             from_scratch("wrong_bone", wrong, fr, truth=False)
     for name in cfg.synthetic_models:
-        base = B.load_bone_model(adir / name, cache_dir=cache)
+        base = bone_model.load_bone_model(adir / name, cache_dir=cache)
         for f in range(int(cfg.file_frames)):
             m = base
             if f:
                 T_file = np.eye(4)
                 T_file[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
                 T_file[:3, 3] = rng.uniform(-300, 300, 3)
-                m = B.load_bone_model(base.mesh.transformed(T_file), cache_dir=cache)
+                m = bone_model.load_bone_model(base.mesh.transformed(T_file), cache_dir=cache)
             for fr in synthetic_frames(cfg, m, rng, int(cfg.synthetic_views)):
                 from_scratch("global", m, fr)
     for p in blobs(rng, int(cfg.blobs)):
         try:
             from_scratch("blob", model, dict(points=p, T_model_points=np.eye(4), protocol="blob"), truth=False)
-        except G.I.RegistrationError as e:
+        except icp.RegistrationError as e:
             rows.append(dict(kind="blob", protocol="blob", good=False, err_mm=np.inf, err_deg=np.inf, refused_before=str(e)))
 
     return rows
@@ -210,12 +211,12 @@ def analyse(rows, dcfg):
 
 
 def main(cfg, out_dir):
-    from mreg.registration import decision as DEC
-    from mreg.registration import global_init as G
+    from mreg.registration import decision
+    from mreg.registration import global_init
 
     out = Path(out_dir)
-    gcfg = G.GlobalConfig()._replace(**dict(cfg.global_init))
-    gcfg = gcfg._replace(decision=DEC.DecisionConfig()._replace(**dict(cfg.decision)))
+    gcfg = global_init.GlobalConfig()._replace(**dict(cfg.global_init))
+    gcfg = gcfg._replace(decision=decision.DecisionConfig()._replace(**dict(cfg.decision)))
     if cfg.rows_path:
         rows = json.loads(Path(cfg.rows_path).read_text())
     else:
@@ -248,9 +249,9 @@ def anatomical_error(T_model_cam, model, T_true_model_cam, true_model):
 
 def as_result(row):
     """An ICPResult (NumPy) carrying a row's figures, for decide()."""
-    from mreg.registration import icp as I
+    from mreg.registration import icp
 
-    return I.ICPResult(pose=np.eye(4), n_outside=0, hessian=np.zeros((6, 6)), covariance=np.asarray(row["covariance"]),
+    return icp.ICPResult(pose=np.eye(4), n_outside=0, hessian=np.zeros((6, 6)), covariance=np.asarray(row["covariance"]),
                        iterations=0, converged=True,
                        status=row["status"], **{k: row[k] for k in FIGURES})
 
@@ -261,14 +262,14 @@ def summary(x):
 
 
 def _accepts(rows, dcfg):
-    from mreg.registration import decision as DEC
+    from mreg.registration import decision
 
     out = []
     for r in rows:
         if "refused_before" in r:  # refused before any registration (too few points)
             out.append(False)
             continue
-        out.append(DEC.decide(as_result(r), r["noise_mm"], dcfg, runner_up_cost_mm=r["runner_up"], cost_mm=r["cost"]).accept)
+        out.append(decision.decide(as_result(r), r["noise_mm"], dcfg, runner_up_cost_mm=r["runner_up"], cost_mm=r["cost"]).accept)
     return np.array(out, bool)
 
 
@@ -303,13 +304,13 @@ def sweep(rows, dcfg, name, values):
 
 def figures(rows, pick):
     """Distributions of the tested figures over the picked rows."""
-    from mreg.registration import decision as DEC
+    from mreg.registration import decision
 
     sel = [r for r in rows if pick(r) and "refused_before" not in r]
     ratio = [r["rmse_mm"] / r["noise_mm"] for r in sel]
     fit = [r["fitness"] for r in sel]
     cond = [r["condition"] for r in sel]
-    rot = [DEC.rotation_std_deg(r["covariance"]) for r in sel]
+    rot = [decision.rotation_std_deg(r["covariance"]) for r in sel]
     margin = [r["runner_up"] / r["cost"] for r in sel if r.get("cost") is not None and np.isfinite(r["runner_up"])]
     pct = lambda x: dict(zip(("p0", "p1", "p5", "p50", "p95", "p99", "p100"), np.percentile(x, [0, 1, 5, 50, 95, 99, 100]).tolist())) if x else {}  # noqa: E731
     return dict(n=len(sel), rms_over_noise=pct(ratio), fitness=pct(fit), condition=pct(cond), rot_std_deg=pct(rot),

@@ -107,16 +107,16 @@ def pose_error(T_est, T_true, centre):
 
 def corrected(frame, correction):
     """The frame record with its point map corrected (a shallow copy)."""
-    from mreg.data import depth_correction as DC
+    from mreg.data import depth_correction
 
     out = dict(frame)
-    out["xyz"] = np.asarray(DC.apply(correction, frame["xyz"], frame["valid"]))
+    out["xyz"] = np.asarray(depth_correction.apply(correction, frame["xyz"], frame["valid"]))
     return out
 
 
 def evaluate(captures, correction, ctx):
     """Per capture: registration error before / after, depth-error RMS before / after (over the femur pixels)."""
-    from mreg.data import depth_correction as DC
+    from mreg.data import depth_correction
 
     rows = []
     for fr, T_dc in captures:
@@ -124,7 +124,7 @@ def evaluate(captures, correction, ctx):
         for name, f in (("before", fr), ("after", corrected(fr, correction) if correction is not None else fr)):
             T = register(ctx["model"], ctx["icp_cfg"], *femur_points(f, ctx["stride"], ctx["max_points"]), fr["T_cam_femur"])
             mm, deg = pose_error(T, fr["T_cam_femur"], ctx["centre"])
-            s = DC.depth_samples(f["xyz"], (f["label"] == 1) & f["valid"], fr["T_cam_femur"], ctx["mesh"], T_dc,
+            s = depth_correction.depth_samples(f["xyz"], (f["label"] == 1) & f["valid"], fr["T_cam_femur"], ctx["mesh"], T_dc,
                                  max_abs_mm=ctx["max_abs_mm"])
             rms = float(np.sqrt(np.mean(s[:, 3] ** 2))) if len(s) else float("nan")
             row[name] = dict(translation_mm=mm, rotation_deg=deg, depth_rms_mm=rms)
@@ -134,7 +134,7 @@ def evaluate(captures, correction, ctx):
 
 def fit_correction(captures, ctx, poses_from, cfg):
     """The correction calibrated with the training poses of ``poses_from`` ("truth" | "tracker" | "self")."""
-    from mreg.data import depth_correction as DC
+    from mreg.data import depth_correction
 
     cc = cfg.correction
     T_dc = captures[0][1]
@@ -145,7 +145,7 @@ def fit_correction(captures, ctx, poses_from, cfg):
     truth = [fr["T_cam_femur"] for fr, _ in captures]
     if poses_from in ("truth", "tracker"):
         poses = truth if poses_from == "truth" else [fr["T_cam_femur_tracker"] for fr, _ in captures]
-        return DC.calibrate(maps, poses, ctx["mesh"], T_dc, rounds=int(cfg.rounds), extrinsics=bool(cfg.extrinsics), **kw)
+        return depth_correction.calibrate(maps, poses, ctx["mesh"], T_dc, rounds=int(cfg.rounds), extrinsics=bool(cfg.extrinsics), **kw)
     if poses_from != "self":
         raise ValueError(f"poses_from must be 'truth', 'tracker' or 'self', got {poses_from!r}")
     correction = None  # each pose absorbs a rigid error of its capture: the extrinsics cannot be found
@@ -154,7 +154,7 @@ def fit_correction(captures, ctx, poses_from, cfg):
         for (fr, _), T0 in zip(captures, truth):
             f = fr if correction is None else corrected(fr, correction)
             poses.append(register(ctx["model"], ctx["icp_cfg"], *femur_points(f, ctx["stride"], ctx["max_points"]), T0))
-        correction = DC.calibrate(maps, poses, ctx["mesh"], T_dc, extrinsics=False, **kw)
+        correction = depth_correction.calibrate(maps, poses, ctx["mesh"], T_dc, extrinsics=False, **kw)
     return correction
 
 
@@ -216,7 +216,7 @@ def table(results):
 
 
 def main(cfg, out_dir):
-    from mreg.data import depth_correction as DC
+    from mreg.data import depth_correction
     from mreg.tracking.pipeline import icp_config
     from mreg.tracking.setup import load_model_for
 
@@ -243,7 +243,7 @@ def main(cfg, out_dir):
     results = {"unit": unit, "other_unit": other, "sessions": plan, "corrections": {}}
     for src in tqdm(tuple(cfg.poses_from), desc="fit"):
         corr = fit_correction(captures["train"], ctx, src, cfg)
-        DC.save(corr, Path(out_dir) / f"correction_{src}.npz")
+        depth_correction.save(corr, Path(out_dir) / f"correction_{src}.npz")
         results["corrections"][src] = {
             "train": summary(evaluate(captures["train"], corr, ctx)),
             "same_unit": summary(evaluate(captures["same_unit"], corr, ctx)),

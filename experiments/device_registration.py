@@ -53,16 +53,16 @@ def registration_errors(cfg, sim, model, population):
 
     from mreg.geometry.pose_error import pose_errors
     from mreg.io.frames import LABELS
-    from mreg.registration import bone_model as B, icp as I
+    from mreg.registration import bone_model, icp
     from mreg.sim import capture
     from mreg.sim.run import protocol_frames
 
-    cfg_icp = I.ICPConfig(kernel="huber")
+    cfg_icp = icp.ICPConfig(kernel="huber")
     errs = []
     for s in range(int(cfg.sessions)):
         b = capture.make_bench(sim, s)
         if model is None:
-            model = B.load_bone_model(b.knee.meshes["femur"])
+            model = bone_model.load_bone_model(b.knee.meshes["femur"])
         rc = capture.raycaster_for(b, np.eye(4))
         for i, spec in enumerate(protocol_frames(b, sim)):
             f = capture.capture_frame(b, spec["T_world_cam"], spec["T_world_femur"], rng=np.random.default_rng([s, i]),
@@ -75,7 +75,7 @@ def registration_errors(cfg, sim, model, population):
                 continue
             T_true = np.linalg.inv(f["T_cam_femur"])  # T_model_points
             T0 = _offset(np.random.default_rng([s, i, 5]), 3.0, 3.0) @ T_true
-            r = I.icp(model.field, jnp.asarray(pts), None, jnp.asarray(T0, jnp.float32), cfg=cfg_icp)
+            r = icp.icp(model.field, jnp.asarray(pts), None, jnp.asarray(T0, jnp.float32), cfg=cfg_icp)
             T_est_cam_femur = np.linalg.inv(np.asarray(r.pose, np.float64))
             e = pose_errors(T_est_cam_femur, f["T_cam_femur"], b.knee.femur_frame)
             errs.append((float(e["translation_mm"]), float(e["rotation_deg"])))

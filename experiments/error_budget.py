@@ -66,13 +66,13 @@ def measure_variant(demo_cfg, max_points, frames_dir):
     from mreg import demo
     from mreg.io.frames import load_frame, sensor_frame_from_record
     from mreg.sim.capture import make_bench
-    from mreg.tracking import pipeline as PL
+    from mreg.tracking import pipeline
     from mreg.tracking.setup import load_model_for
 
     sim = demo.sequence_config(demo_cfg, "static")
     frames_dir = demo.rendered(sim, demo_cfg.cache_dir, frames_dir)
     tcfg = demo_cfg.track.copy_and_resolve_references()
-    pipe = PL.Pipeline.build(tcfg, load_model_for(tcfg, make_bench(sim, 0).knee))
+    pipe = pipeline.Pipeline.build(tcfg, load_model_for(tcfg, make_bench(sim, 0).knee))
     errors, ious = {k: [] for k in POINT_SETS}, []
     for path in sorted(Path(frames_dir).glob("*.npz")):
         record = load_frame(path)

@@ -38,37 +38,37 @@ def about_hip(T_cf0, h_cam, w):
 def hip_from_leg_motion(cfg, T_cf0, h_cam, rng):
     """(pivot-calibration estimate, its error in mm) from ``hip_poses`` noisy tracked leg poses about the hip."""
     from mreg.geometry import se3
-    from mreg.registration import hip as HIP
+    from mreg.registration import hip
 
     poses = [about_hip(T_cf0, h_cam, np.radians(25.0) * rng.uniform(-1, 1, 3)) for _ in range(int(cfg.hip_poses))]
     noisy = [T @ np.asarray(se3.exp(np.concatenate([float(cfg.track_noise_mm) * rng.standard_normal(3),
                                                      np.radians(float(cfg.track_noise_deg)) * rng.standard_normal(3)])))
              for T in poses]
-    est = HIP.estimate_hip_centre(np.stack(noisy))
+    est = hip.estimate_hip_centre(np.stack(noisy))
     return est, float(np.linalg.norm(est.centre_cam - h_cam))
 
 
 def weak_views(cfg, mesh, field, prior, T_cf0, h_cam, rng):
     """Rows (errors in mm at the distal centre and deg) of each weak view registered without and with the prior."""
-    from mreg.registration import icp as I
-    from mreg.registration import synthetic as S
+    from mreg.registration import icp
+    from mreg.registration import synthetic
 
-    c = S.distal_centre(mesh.vertices)
-    icp_cfg = I.ICPConfig(max_iterations=60)
+    c = synthetic.distal_centre(mesh.vertices)
+    icp_cfg = icp.ICPConfig(max_iterations=60)
     rows = []
     for k in range(int(cfg.trials)):
         T_cam_femur = about_hip(T_cf0, h_cam, np.radians(10.0) * rng.uniform(-1, 1, 3))
-        pts, _ = S.partial_view(mesh, np.linalg.inv(T_cam_femur), n_points=int(cfg.points), noise_mm=float(cfg.noise_mm),
+        pts, _ = synthetic.partial_view(mesh, np.linalg.inv(T_cam_femur), n_points=int(cfg.points), noise_mm=float(cfg.noise_mm),
                                 distal_mm=float(cfg.patch_mm), seed=int(cfg.seed) + k)
         pts = pts.copy()
         pts[:, 2] += float(cfg.tilt) * (pts[:, 0] - pts[:, 0].mean())  # depth bias (a tilt across the image)
         T_true = np.linalg.inv(T_cam_femur)
-        T0 = jnp.asarray(S.perturb(T_true, np.radians(3.0), 3.0, c, rng), jnp.float32)
+        T0 = jnp.asarray(synthetic.perturb(T_true, np.radians(3.0), 3.0, c, rng), jnp.float32)
         P = jnp.asarray(pts, jnp.float32)
-        free = I.icp(field, P, None, T0, cfg=icp_cfg)
-        held = I.icp(field, P, None, T0, prior=prior, cfg=icp_cfg)
-        e_f = S.pose_error(np.asarray(free.pose), T_true, c)
-        e_h = S.pose_error(np.asarray(held.pose), T_true, c)
+        free = icp.icp(field, P, None, T0, cfg=icp_cfg)
+        held = icp.icp(field, P, None, T0, prior=prior, cfg=icp_cfg)
+        e_f = synthetic.pose_error(np.asarray(free.pose), T_true, c)
+        e_h = synthetic.pose_error(np.asarray(held.pose), T_true, c)
         rows.append(dict(free_mm=e_f[0], free_deg=e_f[1], hip_mm=e_h[0], hip_deg=e_h[1]))
     return rows
 
@@ -92,20 +92,20 @@ def plot(cfg, rows, hip_err, path):
 
 
 def main(cfg, out_dir):
-    from mreg.registration import field as F
-    from mreg.registration import hip as HIP
-    from mreg.registration import synthetic as S
+    from mreg.registration.field import cached_field
+    from mreg.registration import hip
+    from mreg.registration import synthetic
     from mreg.sim.anatomy import load_bone
 
     rng = np.random.default_rng(int(cfg.seed))
     mesh = load_bone("femur")
-    field, _ = F.cached_field(mesh, cache_dir=cfg.cache_dir or None)
-    head, head_r = HIP.femoral_head_centre(mesh.vertices)
-    c = S.distal_centre(mesh.vertices)
-    T_cf0 = np.linalg.inv(S.anterior_inferior_camera(mesh.vertices))
+    field, _ = cached_field(mesh, cache_dir=cfg.cache_dir or None)
+    head, head_r = hip.femoral_head_centre(mesh.vertices)
+    c = synthetic.distal_centre(mesh.vertices)
+    T_cf0 = np.linalg.inv(synthetic.anterior_inferior_camera(mesh.vertices))
     h_cam = T_cf0[:3, :3] @ head + T_cf0[:3, 3]
     est, hip_err = hip_from_leg_motion(cfg, T_cf0, h_cam, rng)
-    prior = HIP.hip_prior(est, head, sigma_mm=max(2.0, hip_err))  # generous sigma: the estimate is not exact
+    prior = hip.hip_prior(est, head, sigma_mm=max(2.0, hip_err))  # generous sigma: the estimate is not exact
     rows = weak_views(cfg, mesh, field, prior, T_cf0, h_cam, rng)
     arr = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     results = {

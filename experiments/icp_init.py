@@ -31,37 +31,37 @@ def _success(mm, deg):
 
 def _view(cfg, mesh, k):
     """(points, T_model_points) of trial k's noisy view."""
-    from mreg.registration import synthetic as S
+    from mreg.registration import synthetic
 
-    pts, T_cf = S.partial_view(mesh, n_points=int(cfg.points), noise_mm=float(cfg.noise_mm), seed=int(cfg.seed) + k)
+    pts, T_cf = synthetic.partial_view(mesh, n_points=int(cfg.points), noise_mm=float(cfg.noise_mm), seed=int(cfg.seed) + k)
     return pts, np.linalg.inv(T_cf)
 
 
 def single_and_multi_start(cfg, mesh, field, icp_cfg, rots):
     """Rows (initial offset, both methods' errors and seconds) of single ICP and multi-start ICP from random poses."""
-    from mreg.registration import icp as I
-    from mreg.registration import init as INIT
-    from mreg.registration import synthetic as S
+    from mreg.registration import icp
+    from mreg.registration import init
+    from mreg.registration import synthetic
 
-    c = S.distal_centre(mesh.vertices)
+    c = synthetic.distal_centre(mesh.vertices)
     rng = np.random.default_rng(int(cfg.seed))
     rows = []
-    ms_fn = jax.jit(lambda P, T0: I.icp_batch(field, P, None, T0, cfg=icp_cfg))
+    ms_fn = jax.jit(lambda P, T0: icp.icp_batch(field, P, None, T0, cfg=icp_cfg))
     for k in range(int(cfg.trials)):
         pts, T_true = _view(cfg, mesh, k)
         ang, tr = rng.uniform(0, float(cfg.max_deg)), rng.uniform(0, float(cfg.max_mm))
-        T0 = S.perturb(T_true, np.radians(ang), tr, c, rng)
+        T0 = synthetic.perturb(T_true, np.radians(ang), tr, c, rng)
         P = jnp.asarray(pts, jnp.float32)
         t = time.perf_counter()
-        single = jax.block_until_ready(I.icp(field, P, None, jnp.asarray(T0, jnp.float32), cfg=icp_cfg))
+        single = jax.block_until_ready(icp.icp(field, P, None, jnp.asarray(T0, jnp.float32), cfg=icp_cfg))
         t_single = time.perf_counter() - t
-        starts = jnp.asarray(INIT.initial_poses(pts, None, rots, T_guess=T0), jnp.float32)
+        starts = jnp.asarray(init.initial_poses(pts, None, rots, T_guess=T0), jnp.float32)
         t = time.perf_counter()
         allr = jax.block_until_ready(ms_fn(P, starts))
         t_multi = time.perf_counter() - t
-        best = int(jnp.argmin(INIT.selection_cost(allr, icp_cfg)))
-        e_s = S.pose_error(np.asarray(single.pose), T_true, c)
-        e_m = S.pose_error(np.asarray(allr.pose[best]), T_true, c)
+        best = int(jnp.argmin(init.selection_cost(allr, icp_cfg)))
+        e_s = synthetic.pose_error(np.asarray(single.pose), T_true, c)
+        e_m = synthetic.pose_error(np.asarray(allr.pose[best]), T_true, c)
         rows.append(dict(init_deg=ang, init_mm=tr, single_mm=e_s[0], single_deg=e_s[1], multi_mm=e_m[0],
                          multi_deg=e_m[1], single_s=t_single, multi_s=t_multi))
     return rows
@@ -69,18 +69,18 @@ def single_and_multi_start(cfg, mesh, field, icp_cfg, rots):
 
 def fpfh_ransac_trials(cfg, mesh, field, icp_cfg):
     """FPFH + RANSAC then ICP (independent of the initial pose): error (mm, deg) and seconds per trial."""
-    from mreg.registration import icp as I
-    from mreg.registration import init as INIT
-    from mreg.registration import synthetic as S
+    from mreg.registration import icp
+    from mreg.registration import init
+    from mreg.registration import synthetic
 
-    c = S.distal_centre(mesh.vertices)
+    c = synthetic.distal_centre(mesh.vertices)
     fp = []
     for k in range(int(cfg.fpfh_trials)):
         pts, T_true = _view(cfg, mesh, k)
         t = time.perf_counter()
-        T_g, _ = INIT.fpfh_ransac(pts, mesh.vertices[mesh.vertices[:, 2] < mesh.vertices[:, 2].min() + 120], seed=k)
-        r = I.icp(field, jnp.asarray(pts, jnp.float32), None, jnp.asarray(T_g, jnp.float32), cfg=icp_cfg)
-        e = S.pose_error(np.asarray(r.pose), T_true, c)
+        T_g, _ = init.fpfh_ransac(pts, mesh.vertices[mesh.vertices[:, 2] < mesh.vertices[:, 2].min() + 120], seed=k)
+        r = icp.icp(field, jnp.asarray(pts, jnp.float32), None, jnp.asarray(T_g, jnp.float32), cfg=icp_cfg)
+        e = synthetic.pose_error(np.asarray(r.pose), T_true, c)
         fp.append(dict(mm=e[0], deg=e[1], s=time.perf_counter() - t))
     return fp
 
@@ -129,15 +129,15 @@ def plot(results, path):
 
 
 def main(cfg, out_dir):
-    from mreg.registration import field as F
-    from mreg.registration import icp as I
-    from mreg.registration import init as INIT
+    from mreg.registration.field import cached_field
+    from mreg.registration import icp
+    from mreg.registration import init
     from mreg.sim.anatomy import load_bone
 
     mesh = load_bone("femur")
-    field, _ = F.cached_field(mesh, cache_dir=cfg.cache_dir or None)
-    icp_cfg = I.ICPConfig(max_iterations=30)
-    rots = INIT.rotation_set()
+    field, _ = cached_field(mesh, cache_dir=cfg.cache_dir or None)
+    icp_cfg = icp.ICPConfig(max_iterations=30)
+    rots = init.rotation_set()
     rows = single_and_multi_start(cfg, mesh, field, icp_cfg, rots)
     fp = fpfh_ransac_trials(cfg, mesh, field, icp_cfg)
     results = summarise(cfg, rows, fp, int(len(rots)))

@@ -63,7 +63,7 @@ def run(cfg, out_dir, args=None):
 
     from mreg.io.sources import FrameDirSource
     from mreg.sim.capture import make_bench
-    from mreg.tracking import pipeline as PL
+    from mreg.tracking.pipeline import Pipeline
     from mreg.tracking.run import track
     from mreg.tracking.setup import load_model_for
 
@@ -73,7 +73,7 @@ def run(cfg, out_dir, args=None):
     frames = {name: rendered(s, cfg.cache_dir, out_dir / f"frames_{name}") for name, s in sims.items()}
     knee = make_bench(sims["static"], 0).knee  # the patient: both sequences are of this bench
     tcfg = cfg.track.copy_and_resolve_references()
-    pipeline = PL.Pipeline.build(tcfg, load_model_for(tcfg, knee))
+    pipeline = Pipeline.build(tcfg, load_model_for(tcfg, knee))
     runs = {}
     for name in ("static", "dynamic"):
         tcfg.pace = "fast" if name == "static" else "real_time"  # every static frame; the motion as a live camera

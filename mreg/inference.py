@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mreg import models as Mo
-from mreg.data import transforms as T
+from mreg import models
+from mreg.data import transforms
 
 class InferenceError(ValueError):
     """A checkpoint or an input that inference cannot use."""
@@ -62,7 +62,7 @@ def load_network(path_or_name, which="best"):
         raise InferenceError(str(e)) from e
     try:
         task, state, cfg = load_trained(ckpt, which)
-    except (CheckpointError, Mo.ModelMismatchError) as e:
+    except (CheckpointError, models.ModelMismatchError) as e:
         raise InferenceError(f"cannot load {ckpt}: {e}") from e
     variables = {"params": state.params}
     if state.batch_stats:
@@ -107,7 +107,7 @@ class Localise:
             raise InferenceError(f"colour image {H}x{W} is smaller than the localiser's crop {ch}x{cw}")
         r0, c0 = (H - ch) // 2, (W - cw) // 2
         x = _area_downscale(rgb[r0:r0 + ch, c0:c0 + cw], self.downscale) / 255.0
-        c = predict(Mo.normalise_rgb(x)[None])[0]
+        c = predict(models.normalise_rgb(x)[None])[0]
         f = self.downscale
         return c * f + (f - 1) / 2.0 + jnp.array([r0, c0], jnp.float32)
 
@@ -130,10 +130,10 @@ class Segment:
             raise InferenceError(f"segmenter crop {self.crop} must be divisible by 2**depth = {f}")
         module, variables, channels = net.module, net.variables, net.in_channels
         prob_of = lambda x: jax.nn.sigmoid(module.apply(variables, x, train=False))  # noqa: E731
-        predict = prob_of if tta == "none" else (lambda x: Mo.flip_average_prob(prob_of, x, tta))
+        predict = prob_of if tta == "none" else (lambda x: models.flip_average_prob(prob_of, x, tta))
 
         def segment(xyz, valid, rgb, median_mm):
-            x = Mo.unet_input(xyz, valid, channels, T.to_float_rgb(rgb) if channels == 7 else None,
+            x = models.unet_input(xyz, valid, channels, transforms.to_float_rgb(rgb) if channels == 7 else None,
                               median_mm=median_mm)
             return jnp.where(valid, predict(x[None])[0], 0.0)
 
@@ -156,7 +156,7 @@ class Segment:
         # the window is cut on the host (only the crop travels to the device) and its point median
         # taken there: a selection in NumPy costs a tenth of XLA's sort
         xyz_c, valid_c = np.ascontiguousarray(np.asarray(xyz)[win]), np.ascontiguousarray(valid[win])
-        med = Mo.point_map_median(xyz_c, valid_c)
+        med = models.point_map_median(xyz_c, valid_c)
         return self._fn(xyz_c, valid_c, np.ascontiguousarray(np.asarray(rgb)[win]), med), o
 
 

@@ -8,13 +8,13 @@ import pytest
 from scipy.spatial import cKDTree
 
 from mreg.geometry import se3_np
-from mreg.sim import anatomy as A
+from mreg.sim import anatomy
 from mreg.io.mesh import Mesh, MeshError, load_mesh, raycasting_scene, to_open3d
 from mreg.sim.anatomy import assemble_knee, load_bone, mesh_volume_mm3, mirror_mesh
 from mreg.sim.femur_frame import FEMUR_LANDMARKS, AnatomyError, femur_anatomical_frame, femur_axes_guess
 from mreg.sim.parametric import marching_tetrahedra, parametric_femur
 
-HAVE_BONES = A._bones_present(None)
+HAVE_BONES = anatomy._bones_present(None)
 needs_bones = pytest.mark.skipif(not HAVE_BONES, reason="shared anatomy meshes not found")
 M3 = np.diag([1.0, -1.0, 1.0])
 
@@ -183,7 +183,7 @@ def test_axes_guess_finds_the_long_axis_and_the_head(femur, frame):
     assert medial @ -frame.transepicondylar_axis > 0.9  # the head sits medially (and a little anterior)
 
 
-BP3D = A.anatomy_dir() / "femurs" / "bp3d_taro_femur_r.stl"
+BP3D = anatomy.anatomy_dir() / "femurs" / "bp3d_taro_femur_r.stl"
 
 
 @pytest.mark.skipif(not BP3D.is_file(), reason="BodyParts3D femur not found")
@@ -214,7 +214,7 @@ def test_knee_at_extension_gap_and_alignment():
     gap = 5.0
     k = assemble_knee(0.0, patella="native", joint_gap_mm=gap)
     ff = k.femur_frame
-    assert not k.parametric and k.side == "right" and set(k.meshes) == set(A.KNEE_BONES)
+    assert not k.parametric and k.side == "right" and set(k.meshes) == set(anatomy.KNEE_BONES)
     assert np.allclose(k.T_femur_bone["femur"], np.eye(4))
     for b, T in k.T_femur_bone.items():
         assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0), b
@@ -273,15 +273,15 @@ def test_patella_modes():
     assert gap <= _vertex_gap(native, "femur", "patella") <= gap + 2.5
     assert _inside_count(native, "femur", "patella") == 0
     assert abs((c_nat - troch) @ lat) < 10.0  # over the groove
-    pflex = se3_np.axis_angle(ff.flexion_axis, np.deg2rad(A.PATELLA_FLEXION_RATIO * flexion))
+    pflex = se3_np.axis_angle(ff.flexion_axis, np.deg2rad(anatomy.PATELLA_FLEXION_RATIO * flexion))
     assert art(native) @ (pflex @ -ant) > np.cos(np.deg2rad(1.0))  # facing the trochlea
     assert (c_nat - ff.distal_centre) @ (pflex @ ant) > 35.0  # in front of the femur
 
     retracted = assemble_knee(flexion, patella="retracted", joint_gap_mm=gap)
     c_ret = retracted.landmarks["patella_centre"]
-    assert (c_ret - c_nat) @ lat >= A.PATELLA_RETRACTION_MM - 1e-6
+    assert (c_ret - c_nat) @ lat >= anatomy.PATELLA_RETRACTION_MM - 1e-6
     assert art(retracted) @ art(native) > 0.999
-    assert _vertex_gap(retracted, "femur", "patella") >= A.PATELLA_CLEARANCE_MM
+    assert _vertex_gap(retracted, "femur", "patella") >= anatomy.PATELLA_CLEARANCE_MM
 
     everted = assemble_knee(flexion, patella="everted", joint_gap_mm=gap)
     c_ev = everted.landmarks["patella_centre"]
@@ -289,7 +289,7 @@ def test_patella_modes():
     assert art(everted) @ -lat > np.cos(np.deg2rad(10.0))  # articular surface faces medially
     assert (c_ev - ff.landmarks["lateral_epicondyle"]) @ lat > 5.0  # beside the lateral condyle
     for b in ("femur", "tibia"):
-        assert _vertex_gap(everted, b, "patella") >= A.PATELLA_CLEARANCE_MM
+        assert _vertex_gap(everted, b, "patella") >= anatomy.PATELLA_CLEARANCE_MM
     # the tibia does not depend on the patella mode
     for k in (retracted, everted):
         assert np.allclose(k.T_femur_bone["tibia"], native.T_femur_bone["tibia"])
@@ -300,14 +300,14 @@ def test_patella_modes():
 def test_left_knee_is_the_mirror_image():
     r = assemble_knee(45.0, side="right", patella="everted")
     l = assemble_knee(45.0, side="left", patella="everted")
-    M = A.MIRROR_Y
+    M = anatomy.MIRROR_Y
     assert l.side == "left" and l.femur_frame.side == "left"
-    for b in A.KNEE_BONES:
+    for b in anatomy.KNEE_BONES:
         assert np.allclose(l.T_femur_bone[b], M @ r.T_femur_bone[b] @ M)
         assert np.linalg.det(l.T_femur_bone[b][:3, :3]) == pytest.approx(1.0)
         assert np.allclose(l.bone_in_femur(b).vertices, r.bone_in_femur(b).vertices * [1, -1, 1])
         assert mesh_volume_mm3(l.meshes[b]) > 0
-    for n in A.KNEE_LANDMARKS:
+    for n in anatomy.KNEE_LANDMARKS:
         assert np.allclose(l.landmarks[n], M3 @ r.landmarks[n], atol=1e-9), n
     # the lateral side is +y in a left knee's femur coords: the everted patella lies there
     assert l.landmarks["patella_centre"][1] > l.femur_frame.distal_centre[1] + 30
@@ -408,7 +408,7 @@ def _write_stl(mesh, path, T=np.eye(4), scale=1.0):
 
 
 def _landmark_spread(k1, k2):
-    return max(np.linalg.norm(k1.landmarks[n] - k2.landmarks[n]) for n in A.KNEE_LANDMARKS)
+    return max(np.linalg.norm(k1.landmarks[n] - k2.landmarks[n]) for n in anatomy.KNEE_LANDMARKS)
 
 
 @needs_bones
@@ -445,7 +445,7 @@ def test_bodyparts3d_femur_assembles_in_the_twin_frame_from_any_file_frame(tmp_p
     if not BP3D.is_file():
         pytest.skip("BodyParts3D femur not found")
     k = assemble_knee(30.0, femur=str(BP3D))
-    ref = A._reference_frame(A._dir_key(None))
+    ref = anatomy._reference_frame(anatomy._dir_key(None))
     # its anatomical frame is FemurR.stl's: the twin's femur coords
     np.testing.assert_allclose(k.femur_frame.T_femur_anat, ref.T_femur_anat, atol=1e-6)
     assert k.femur_source.name == "bp3d_taro_femur_r" and k.femur_source.bone_scale == pytest.approx(
@@ -488,11 +488,11 @@ def test_resolved_anatomy_config_names_the_folder(monkeypatch, tmp_path):
     (tmp_path / "mine.stl").write_text("solid x\nendsolid x\n")
     a = sim_config().anatomy
     a.femur = "mine.stl"
-    A.resolve_anatomy_config(a)
+    anatomy.resolve_anatomy_config(a)
     assert a.dir == str(tmp_path.resolve()) and a.femur == str((tmp_path / "mine.stl").resolve())
     a.femur = "missing.stl"
     with pytest.raises(MeshError, match="not found"):
-        A.resolve_anatomy_config(a)
+        anatomy.resolve_anatomy_config(a)
 
 
 def test_parametric_with_a_femur_is_refused():

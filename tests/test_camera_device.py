@@ -9,7 +9,7 @@ import pytest
 from mreg.config import load_config
 from mreg.io.frames import LABELS
 from mreg.io.mesh import Mesh
-from mreg.sim import capture, d415, d415_device as D, d415_noise, scene_parts
+from mreg.sim import capture, d415, d415_device, d415_noise, scene_parts
 from mreg.sim.defaults import sim_config
 from mreg.sim.render import SceneRaycaster, render_view
 from mreg.sim.scene_parts import SceneMesh
@@ -20,7 +20,7 @@ CFG = "mreg/configs/simulate.py"
 
 
 def _unit(**kw):
-    u = D.draw_unit(sim_config().camera.device, 0, 0, d415_noise.default_noise_config(), scene_parts.MATERIALS)
+    u = d415_device.draw_unit(sim_config().camera.device, 0, 0, d415_noise.default_noise_config(), scene_parts.MATERIALS)
     return dataclasses.replace(u, **kw)
 
 
@@ -43,7 +43,7 @@ def _plane_depth(z_mm):
 
 
 def _units(cfg_device, seed, sessions):
-    return [D.draw_unit(cfg_device, seed, s, d415_noise.default_noise_config(), scene_parts.MATERIALS) for s in sessions]
+    return [d415_device.draw_unit(cfg_device, seed, s, d415_noise.default_noise_config(), scene_parts.MATERIALS) for s in sessions]
 
 
 # --------------------------------------------------------------------------- the draw
@@ -54,7 +54,7 @@ def test_sessions_draw_different_units_and_a_session_repeats():
     a = _units(dev, 0, range(20))
     assert _units(dev, 0, range(20)) == a  # same seed and session: the same unit
     assert len({u.unit_id for u in a}) == 20
-    rms = np.array([D.bias_rms_mm_at(u) for u in a])
+    rms = np.array([d415_device.bias_rms_mm_at(u) for u in a])
     assert rms.min() >= 0.5 and rms.max() <= 2.0 and np.ptp(rms) > 0.7
     assert all(1 <= u.edge_fattening_px <= 3 for u in a)
     assert {u.edge_fattening_px for u in a} == {1, 2, 3}
@@ -81,14 +81,14 @@ def test_a_pool_of_units_is_revisited_and_off_gives_no_unit():
 def test_bad_device_config_raises_clear_errors():
     dev = sim_config().camera.device
     dev.units = -1
-    with pytest.raises(D.DeviceError, match="units"):
+    with pytest.raises(d415_device.DeviceError, match="units"):
         _units(dev, 0, [0])
     dev = sim_config().camera.device
     dev.bias_rms_mm = (2.0, 0.5)
-    with pytest.raises(D.DeviceError, match="bias_rms_mm"):
+    with pytest.raises(d415_device.DeviceError, match="bias_rms_mm"):
         _units(dev, 0, [0])
-    with pytest.raises(D.DeviceError, match="unknown materials"):
-        D.subsurface_table({"skni": 1.0}, scene_parts.MATERIALS)
+    with pytest.raises(d415_device.DeviceError, match="unknown materials"):
+        d415_device.subsurface_table({"skni": 1.0}, scene_parts.MATERIALS)
 
 
 # --------------------------------------------------------------------------- bias field
@@ -97,7 +97,7 @@ def test_bad_device_config_raises_clear_errors():
 def test_bias_field_rms_at_500_mm_matches_the_drawn_value_and_grows_as_z_squared():
     for s in range(4):
         u = _units(sim_config().camera.device, 0, [s])[0]
-        f = D.bias_field_mm(u, CAM.depth)
+        f = d415_device.bias_field_mm(u, CAM.depth)
         assert abs(np.sqrt(np.mean(f.astype(np.float64) ** 2)) - u.bias_rms_mm) < 1e-4 * u.bias_rms_mm
         assert abs(f.mean()) < 1e-4
         # measured through the capture (flat plane, no random part); the disparity offset is linear in
@@ -108,35 +108,35 @@ def test_bias_field_rms_at_500_mm_matches_the_drawn_value_and_grows_as_z_squared
                                           unit=u)
             err = (meas - z)[valid].astype(np.float64)
             assert valid.mean() > 0.85
-            np.testing.assert_allclose(np.sqrt(np.mean(err ** 2)), D.bias_rms_mm_at(u, z), rtol=rtol)
+            np.testing.assert_allclose(np.sqrt(np.mean(err ** 2)), d415_device.bias_rms_mm_at(u, z), rtol=rtol)
 
 
 def test_drift_is_zero_at_start_and_slow():
     u = _unit(drift_rms_mm=0.2, drift_period_s=600.0)
-    f0 = D.bias_field_mm(u, CAM.depth, 0.0)
-    np.testing.assert_array_equal(f0, D.bias_field_mm(u, CAM.depth))
+    f0 = d415_device.bias_field_mm(u, CAM.depth, 0.0)
+    np.testing.assert_array_equal(f0, d415_device.bias_field_mm(u, CAM.depth))
 
     def rms(a):
         return float(np.sqrt(np.mean(np.square(a, dtype=np.float64))))
 
-    assert rms(D.bias_field_mm(u, CAM.depth, 1.0) - f0) < 0.005  # mm after one second
-    assert 0.15 < rms(D.bias_field_mm(u, CAM.depth, 300.0) - f0) < 0.6  # half a period: up to 2 x 0.2 mm
+    assert rms(d415_device.bias_field_mm(u, CAM.depth, 1.0) - f0) < 0.005  # mm after one second
+    assert 0.15 < rms(d415_device.bias_field_mm(u, CAM.depth, 300.0) - f0) < 0.6  # half a period: up to 2 x 0.2 mm
 
 
 def test_ring_component_is_radially_symmetric_about_the_principal_point():
     u = _unit(ring_wavelength=0.1, ring_phase_rad=0.7)
     rad = np.linspace(0, 250, 40)[:, None]
     ang = np.linspace(0, 2 * np.pi, 13)[None, :]
-    ring = D.ring_pattern(u, CAM.depth, CAM.depth.cx + rad * np.cos(ang), CAM.depth.cy + rad * np.sin(ang))
+    ring = d415_device.ring_pattern(u, CAM.depth, CAM.depth.cx + rad * np.cos(ang), CAM.depth.cy + rad * np.sin(ang))
     np.testing.assert_allclose(ring, np.broadcast_to(ring[:, :1], ring.shape), atol=1e-12)
     assert np.ptp(ring[:, 0]) > 1.9  # it does oscillate with the radius
-    f = D.ring_field(u, CAM.depth)  # on the pixel grid: the pattern, zero mean and unit RMS
+    f = d415_device.ring_field(u, CAM.depth)  # on the pixel grid: the pattern, zero mean and unit RMS
     v, uu = np.mgrid[0:H, 0:W]
-    p = D.ring_pattern(u, CAM.depth, uu, v)
+    p = d415_device.ring_pattern(u, CAM.depth, uu, v)
     np.testing.assert_allclose(f, (p - p.mean()) / p.std(), atol=1e-9)
     # the full field holds the rings: it correlates with Ring(r) as sqrt(ring_fraction)
-    g = D.bias_field_mm(_unit(ring_fraction=0.5), CAM.depth)
-    ring_u = D.ring_field(_unit(ring_fraction=0.5), CAM.depth)
+    g = d415_device.bias_field_mm(_unit(ring_fraction=0.5), CAM.depth)
+    ring_u = d415_device.ring_field(_unit(ring_fraction=0.5), CAM.depth)
     corr = np.mean(g * ring_u) / np.sqrt(np.mean(g.astype(np.float64) ** 2))
     assert 0.55 < corr < 0.85
 
@@ -165,7 +165,7 @@ def test_edge_fattening_moves_the_discontinuity_outward_by_the_configured_px():
     depth[:, :300] = 400.0  # near surface left of column 300
     depth[:50] = 0.0  # no depth: never spilled over
     for r in (1, 2, 3):
-        out, spill = D.fatten_edges(depth, r, 10.0, 0.02)
+        out, spill = d415_device.fatten_edges(depth, r, 10.0, 0.02)
         row = out[100]
         assert np.all(row[:300 + r] == 400.0) and np.all(row[300 + r:] == 600.0)
         assert spill.sum() == r * (H - 50) and np.all(out[:50] == 0)
@@ -173,7 +173,7 @@ def test_edge_fattening_moves_the_discontinuity_outward_by_the_configured_px():
         meas, valid = d415.capture_depth(depth, normals, None, CAM, None, np.random.default_rng(0), _exact_noise(),
                                       unit=_null_unit(edge_fattening_px=r))
         assert np.all(meas[100, 300:300 + r] == 400.0) and meas[100, 300 + r] == 600.0
-    out, spill = D.fatten_edges(depth, 0, 10.0, 0.02)
+    out, spill = d415_device.fatten_edges(depth, 0, 10.0, 0.02)
     np.testing.assert_array_equal(out, depth)
 
 
@@ -193,12 +193,12 @@ def test_wet_holes_are_coherent_blobs_on_wet_tissue_only():
     n = (p - [0, 0, 450.0]) / 60.0
     n[~hit] = 0
     spec = np.where(hit, np.float32(0.9), np.float32(0.0))
-    holes = D.wet_holes(z, n, spec, _null_unit(wetness=1.0), CAM, np.random.default_rng(0))
+    holes = d415_device.wet_holes(z, n, spec, _null_unit(wetness=1.0), CAM, np.random.default_rng(0))
     assert holes.any() and not holes[~hit].any()
     count, lab, stats, _ = cv2.connectedComponentsWithStats(holes.astype(np.uint8))
     assert count - 1 <= 3 and stats[1:, cv2.CC_STAT_AREA].max() > 200  # one (or a few) large blob(s), not speckle
-    assert not D.wet_holes(z, n, spec * 0, _null_unit(wetness=1.0), CAM, np.random.default_rng(0)).any()
-    assert not D.wet_holes(z, n, spec, _null_unit(wetness=0.0), CAM, np.random.default_rng(0)).any()
+    assert not d415_device.wet_holes(z, n, spec * 0, _null_unit(wetness=1.0), CAM, np.random.default_rng(0)).any()
+    assert not d415_device.wet_holes(z, n, spec, _null_unit(wetness=0.0), CAM, np.random.default_rng(0)).any()
 
 
 # --------------------------------------------------------------------------- extrinsics
@@ -239,7 +239,7 @@ def test_extrinsic_error_shifts_the_aligned_depth_edge_by_fx_dt_over_z(align):
     expected = CAM.colour.fx * dt / 400.0
     assert abs(shifts["true"]) <= 1.0
     assert abs(shifts["error"] - shifts["true"] - expected) < 1.0, (shifts, expected)
-    assert D.edge_offset_px(CAM, unit, 400.0) == pytest.approx(expected, rel=1e-3)
+    assert d415_device.edge_offset_px(CAM, unit, 400.0) == pytest.approx(expected, rel=1e-3)
 
 
 # --------------------------------------------------------------------------- in the capture
@@ -296,14 +296,14 @@ def test_moved_view_matches_a_render_of_the_moved_camera():
     femur = parametric_femur()
     rc = SceneRaycaster([SceneMesh(femur, LABELS["femur"], "bone")])
     unit = _null_unit(extrinsic_rotvec_err_rad=tuple(np.radians([0.2, -0.15, 0.1])), extrinsic_trans_err_mm=(0.6, -0.5, 0.3))
-    rep = D.reported_cam(CAM, unit)
+    rep = d415_device.reported_cam(CAM, unit)
     T_view_moved = CAM.T_colour_depth @ rep.T_depth_colour
     lo, hi = femur.vertices.min(0), femur.vertices.max(0)
     target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.15 * (hi[2] - lo[2])])  # distal femur
     T_world_cam = look_at(target + [0.0, -400.0, 60.0], target, [0.0, 0.0, 1.0])
     view = render_view(rc, CAM.K_colour, T_world_cam, CAM.colour.width, CAM.colour.height, fields=())
     exact = render_view(rc, CAM.K_colour, T_world_cam @ T_view_moved, CAM.colour.width, CAM.colour.height, fields=())
-    moved = D.moved_view(view, CAM.K_colour, T_view_moved)
+    moved = d415_device.moved_view(view, CAM.K_colour, T_view_moved)
     assert exact["hit"].sum() > 5000
     inner = cv2.erode(exact["hit"].astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
     assert np.all(moved["hit"][inner])
@@ -316,5 +316,5 @@ def test_moved_view_matches_a_render_of_the_moved_camera():
 def test_bad_wet_lobe_is_refused():
     dev = sim_config().camera.device
     dev.wet_threshold = 0.0
-    with pytest.raises(D.DeviceError, match="wet_threshold"):
+    with pytest.raises(d415_device.DeviceError, match="wet_threshold"):
         _units(dev, 0, [0])

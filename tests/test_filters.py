@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from mreg.geometry import se3, se3_np
-from mreg.tracking import filters as FL
+from mreg.tracking import filters
 
-KCFG = FL.KalmanConfig(accel_mm_s2=20.0, accel_deg_s2=4.0, init_speed_mm_s=200.0, init_speed_deg_s=60.0,
+KCFG = filters.KalmanConfig(accel_mm_s2=20.0, accel_deg_s2=4.0, init_speed_mm_s=200.0, init_speed_deg_s=60.0,
                        meas_cov_scale=1.0, meas_floor_mm=0.3, meas_floor_deg=0.3)
 
 
@@ -61,44 +61,44 @@ def test_kalman_follows_a_constant_screw_motion():
         T_true = _screw_truth(t, xi, T0)
         noise = np.r_[rng.normal(0, 0.3, 3), np.radians(rng.normal(0, 0.3, 3))]
         T_meas = se3_np.translation(T_true[:3, 3]) @ se3_np.exp(noise) @ se3_np.translation(-T_true[:3, 3]) @ T_true
-        R = FL.measurement_cov(T_meas, np.zeros((6, 6)), centre, KCFG)  # the floor, about the moving femur
+        R = filters.measurement_cov(T_meas, np.zeros((6, 6)), centre, KCFG)  # the floor, about the moving femur
         if state is None:
-            state = FL.kalman_init(T_meas, R, t, centre, KCFG)
+            state = filters.kalman_init(T_meas, R, t, centre, KCFG)
         else:
-            state = FL.kalman_predict(state, t, KCFG)
-            state, nis = FL.kalman_update(state, T_meas, R)
+            state = filters.kalman_predict(state, t, KCFG)
+            state, nis = filters.kalman_update(state, T_meas, R)
         if k > 50:
             errs_f.append(np.linalg.norm(state.T[:3, 3] - T_true[:3, 3]))
             errs_m.append(np.linalg.norm(T_meas[:3, 3] - T_true[:3, 3]))
     assert np.mean(errs_f) < 0.75 * np.mean(errs_m)
     np.testing.assert_allclose(state.xi[3:], w, atol=np.radians(3.0))
     # the prediction one frame ahead lands near the truth there
-    T_next = FL.predicted_pose(state, 150 * dt)
+    T_next = filters.predicted_pose(state, 150 * dt)
     assert np.linalg.norm(T_next[:3, 3] - _screw_truth(150 * dt, xi, T0)[:3, 3]) < 1.0
 
 
 def test_kalman_nis_flags_a_jump():
     T0 = se3_np.translation([0.0, 0.0, 500.0])
-    R = FL.measurement_cov(T0, np.zeros((6, 6)), np.zeros(3), KCFG)
-    state = FL.kalman_init(T0, R, 0.0, np.zeros(3), KCFG)
+    R = filters.measurement_cov(T0, np.zeros((6, 6)), np.zeros(3), KCFG)
+    state = filters.kalman_init(T0, R, 0.0, np.zeros(3), KCFG)
     for k in range(1, 10):
-        state = FL.kalman_predict(state, k / 30, KCFG)
-        state, nis_still = FL.kalman_update(state, T0, R)
-    state = FL.kalman_predict(state, 10 / 30, KCFG)
-    _, _, nis_jump = FL.innovation(state, se3_np.translation([50.0, 0, 0]) @ T0, R)
+        state = filters.kalman_predict(state, k / 30, KCFG)
+        state, nis_still = filters.kalman_update(state, T0, R)
+    state = filters.kalman_predict(state, 10 / 30, KCFG)
+    _, _, nis_jump = filters.innovation(state, se3_np.translation([50.0, 0, 0]) @ T0, R)
     assert nis_still < 1.0 and nis_jump > 100.0
 
 
 def test_moving_average():
-    st = FL.moving_average_init()
+    st = filters.moving_average_init()
     poses = [se3_np.exp([k, 0, 0, 0, 0, 0.1 * k]) for k in range(5)]
     for T in poses:
-        st, mean = FL.moving_average_update(st, T, 3)
+        st, mean = filters.moving_average_update(st, T, 3)
     assert len(st.poses) == 3
     np.testing.assert_allclose(mean[:3, 3], np.mean([P[:3, 3] for P in poses[2:]], 0))
     np.testing.assert_allclose(se3_np.so3_log(mean[:3, :3]), [0, 0, 0.3], atol=1e-3)
 
 
 def test_unknown_filter():
-    with pytest.raises(FL.FilterError, match="known: none, moving_average, kalman"):
-        FL.check_filter("median")
+    with pytest.raises(filters.FilterError, match="known: none, moving_average, kalman"):
+        filters.check_filter("median")

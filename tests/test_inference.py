@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mreg import inference as INF
-from mreg.train import loop as L, steps as St
+from mreg import inference
+from mreg.train import loop, steps
 from mreg.train.commands import prepare_localiser_arrays
 
 
@@ -12,7 +12,7 @@ def _predict(task):
     """The training evaluation's network output: (B, c, c) femur probability or (B, 2) centre."""
     import jax
 
-    return jax.jit(lambda state, batch: St.eval_step(task, state, batch)[1])
+    return jax.jit(lambda state, batch: steps.eval_step(task, state, batch)[1])
 
 
 @pytest.fixture(scope="module")
@@ -30,15 +30,15 @@ def frame():
 
 @pytest.mark.slow
 def test_segment_equals_the_training_evaluation(frame):
-    net = INF.load_network("segmenter")
-    seg = INF.Segment(net)
+    net = inference.load_network("segmenter")
+    seg = inference.Segment(net)
     m = (frame["label"] == 1) & frame["valid"]
     centre = np.argwhere(m).mean(0) + [7.3, -11.6]  # off the femur's centre, as a localiser would be
     prob, origin = seg(frame["xyz"], frame["valid"], frame["rgb"], centre)
     r0, c0 = origin
     assert (r0, c0) == tuple(np.clip(np.round(centre).astype(int) - 64, 0, [360 - 128, 640 - 128]))
     win = np.s_[r0:r0 + 128, c0:c0 + 128]
-    task, state, _ = L.load_trained("segmenter")
+    task, state, _ = loop.load_trained("segmenter")
     batch = {k: frame[k][win][None] for k in ("xyz", "valid", "label", "rgb")}
     ref = np.asarray(_predict(task)(state, batch))[0] * frame["valid"][win]
     np.testing.assert_allclose(np.asarray(prob), ref, atol=2e-4)
@@ -49,9 +49,9 @@ def test_segment_equals_the_training_evaluation(frame):
 
 @pytest.mark.slow
 def test_localise_equals_the_training_evaluation_in_full_resolution_pixels(frame):
-    net = INF.load_network("localiser")
-    centre = np.asarray(INF.Localise(net)(frame["rgb"]))
-    task, state, cfg = L.load_trained("localiser")
+    net = inference.load_network("localiser")
+    centre = np.asarray(inference.Localise(net)(frame["rgb"]))
+    task, state, cfg = loop.load_trained("localiser")
     arrays = prepare_localiser_arrays(frame["rgb"][None], np.zeros((1, 2)), tuple(cfg.data.crop_hw),
                                       int(cfg.data.downscale))
     c_net = np.asarray(_predict(task)(state, {"rgb": arrays["rgb"], "centre_rc": arrays["centre_rc"]}))[0]
@@ -65,7 +65,7 @@ def test_localise_equals_the_training_evaluation_in_full_resolution_pixels(frame
 def test_crop_points_has_a_fixed_size_and_zero_weight_below_the_threshold():
     xyz = np.random.default_rng(0).normal(size=(40, 50, 3)).astype(np.float32)
     prob = np.linspace(0, 1, 16 * 16, dtype=np.float32).reshape(16, 16)
-    pts, w = INF.crop_points(xyz, prob, (3, 5), 16, stride=2, min_prob=0.5)
+    pts, w = inference.crop_points(xyz, prob, (3, 5), 16, stride=2, min_prob=0.5)
     assert pts.shape == (64, 3) and w.shape == (64,)
     np.testing.assert_array_equal(pts.reshape(8, 8, 3), xyz[3:19:2, 5:21:2])
     assert np.all((w == 0) == (prob[::2, ::2].reshape(-1) < 0.5))
@@ -86,10 +86,10 @@ def test_point_map_median_matches_the_in_graph_median():
 
 
 def test_missing_checkpoint_and_wrong_network_are_clear(tmp_path):
-    with pytest.raises(INF.InferenceError, match="no trained network"):
-        INF.load_network(tmp_path / "nothing")
-    net = INF.load_network("localiser")
-    with pytest.raises(INF.InferenceError, match="not a segmenter"):
-        INF.Segment(net)
-    with pytest.raises(INF.InferenceError, match="uint8 colour image"):
-        INF.Localise(net)(np.zeros((360, 640), np.uint8))
+    with pytest.raises(inference.InferenceError, match="no trained network"):
+        inference.load_network(tmp_path / "nothing")
+    net = inference.load_network("localiser")
+    with pytest.raises(inference.InferenceError, match="not a segmenter"):
+        inference.Segment(net)
+    with pytest.raises(inference.InferenceError, match="uint8 colour image"):
+        inference.Localise(net)(np.zeros((360, 640), np.uint8))

@@ -6,13 +6,13 @@ import jax.numpy as jnp
 from jax import lax
 import pytest
 
-from mreg import models as Mo
+from mreg import models
 from mreg.models.localiser import KERNELS, STRIDES, layer_geometry, position_map
-from mreg.data import transforms as T
+from mreg.data import transforms
 
 
 def _init(model, shape, seed=0):
-    return Mo.init_variables(model, seed, shape)  # an 'rbg' key: fast to compile on CPU
+    return models.init_variables(model, seed, shape)  # an 'rbg' key: fast to compile on CPU
 
 
 # ----------------------------------------------------------------------------- localiser
@@ -58,10 +58,10 @@ def _localiser_param_count(widths):
 
 @pytest.mark.slow
 def test_localiser_shapes_heatmap_and_batch_stats():
-    model = Mo.Localiser(widths=(8, 16, 16, 16, 8), dropout=0.3, pool_after=(0, 1))
+    model = models.Localiser(widths=(8, 16, 16, 16, 8), dropout=0.3, pool_after=(0, 1))
     shape = (2, 99, 163, 3)
     v = _init(model, shape)
-    assert Mo.param_count(v["params"]) == _localiser_param_count((8, 16, 16, 16, 8))
+    assert models.param_count(v["params"]) == _localiser_param_count((8, 16, 16, 16, 8))
     x = jnp.asarray(np.random.default_rng(1).normal(size=shape), jnp.float32)
     centre, heat = jax.jit(model.apply)(v, x)
     h, w = position_map(99, 163, (0, 1)).shape[:2]
@@ -80,20 +80,20 @@ def test_localiser_shapes_heatmap_and_batch_stats():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("widths", [Mo.CPU_WIDTHS, Mo.PAPER_WIDTHS])
+@pytest.mark.parametrize("widths", [models.CPU_WIDTHS, models.PAPER_WIDTHS])
 def test_localiser_builds_at_input_size(widths):
-    model = Mo.Localiser(widths=widths, dropout=0.0, pool_after=(0, 1))
-    v = _init(model, (1,) + Mo.LOCALISER_INPUT_HW + (3,))
-    assert Mo.param_count(v["params"]) == _localiser_param_count(widths)
-    centre, heat = jax.jit(model.apply)(v, jnp.zeros((1,) + Mo.LOCALISER_INPUT_HW + (3,)))
+    model = models.Localiser(widths=widths, dropout=0.0, pool_after=(0, 1))
+    v = _init(model, (1,) + models.LOCALISER_INPUT_HW + (3,))
+    assert models.param_count(v["params"]) == _localiser_param_count(widths)
+    centre, heat = jax.jit(model.apply)(v, jnp.zeros((1,) + models.LOCALISER_INPUT_HW + (3,)))
     assert centre.shape == (1, 2) and heat.shape == (1, 23, 40)
 
 
 def test_normalise_rgb():
     u8 = jnp.array([[[0, 128, 255]]], jnp.uint8)
-    np.testing.assert_allclose(np.asarray(Mo.normalise_rgb(u8)), [[[-2.0, (128 / 255 - 0.5) / 0.25, 2.0]]], rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(Mo.normalise_rgb(u8.astype(jnp.float32) / 255)),
-                               np.asarray(Mo.normalise_rgb(u8)), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(models.normalise_rgb(u8)), [[[-2.0, (128 / 255 - 0.5) / 0.25, 2.0]]], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(models.normalise_rgb(u8.astype(jnp.float32) / 255)),
+                               np.asarray(models.normalise_rgb(u8)), rtol=1e-6)
 
 
 # ----------------------------------------------------------------------------- U-Net
@@ -118,16 +118,16 @@ def _unet_param_count(base, depth, cin=4, bn=True):
 
 @pytest.mark.slow
 def test_unet_default_shapes_heads_and_batch_stats():
-    model = Mo.UNet(**Mo.CPU_UNET, in_channels=4, use_batchnorm=True, dropout=0.2)
+    model = models.UNet(**models.CPU_UNET, in_channels=4, use_batchnorm=True, dropout=0.2)
     v = _init(model, (1, 32, 32, 4))  # parameters do not depend on the crop size
-    assert Mo.param_count(v["params"]) == _unet_param_count(16, 3)
+    assert models.param_count(v["params"]) == _unet_param_count(16, 3)
     x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 128, 128, 4)), jnp.float32)
     apply = jax.jit(model.apply, static_argnames=("train", "activate"))
     logits = apply(v, x)
     assert logits.shape == (2, 128, 128)
     p = apply(v, x, activate=True)
     np.testing.assert_allclose(np.asarray(p), 1 / (1 + np.exp(-np.asarray(logits))), rtol=1e-5, atol=1e-6)
-    relu = Mo.UNet(**Mo.CPU_UNET, in_channels=4, use_batchnorm=True, dropout=0.2, head_activation="relu")
+    relu = models.UNet(**models.CPU_UNET, in_channels=4, use_batchnorm=True, dropout=0.2, head_activation="relu")
     np.testing.assert_allclose(np.asarray(relu.apply(v, x, activate=True)), np.maximum(np.asarray(logits), 0),
                                atol=1e-6)
     out, upd = model.apply(v, x, train=True, rngs={"dropout": jax.random.key(0, impl="rbg")}, mutable=["batch_stats"])
@@ -144,17 +144,17 @@ def test_unet_default_shapes_heads_and_batch_stats():
 def test_unet_variants_param_counts():
     for kw in (dict(base_width=8, depth=2, in_channels=3, use_batchnorm=True),
                dict(base_width=4, depth=3, in_channels=4, use_batchnorm=False)):
-        model = Mo.UNet(**kw, dropout=0.0)
+        model = models.UNet(**kw, dropout=0.0)
         v = _init(model, (1, 16, 16, kw["in_channels"]))
-        assert Mo.param_count(v["params"]) == _unet_param_count(kw["base_width"], kw["depth"], kw["in_channels"],
+        assert models.param_count(v["params"]) == _unet_param_count(kw["base_width"], kw["depth"], kw["in_channels"],
                                                                 kw["use_batchnorm"])
 
 
 @pytest.mark.slow
 def test_unet_paper_size_builds_at_128():
-    model = Mo.UNet(**Mo.PAPER_UNET, in_channels=4, use_batchnorm=True, dropout=0.0)
+    model = models.UNet(**models.PAPER_UNET, in_channels=4, use_batchnorm=True, dropout=0.0)
     v = _init(model, (1, 128, 128, 4))
-    n = Mo.param_count(v["params"])
+    n = models.param_count(v["params"])
     assert n == _unet_param_count(64, 4)
     assert 30e6 < n < 32e6  # the classic U-Net's ~31 M
     out = jax.jit(model.apply)(v, jnp.zeros((1, 128, 128, 4)))
@@ -167,21 +167,21 @@ def test_normalise_point_map():
     xyz = rng.normal([10, -20, 500], [30, 30, 20], size=(2, 16, 16, 3)).astype(np.float32)
     valid = rng.uniform(size=(2, 16, 16)) > 0.3
     xyz[~valid] = 0
-    out = np.asarray(Mo.normalise_point_map(jnp.asarray(xyz), jnp.asarray(valid)))
+    out = np.asarray(models.normalise_point_map(jnp.asarray(xyz), jnp.asarray(valid)))
     for b in range(2):
         med = np.median(xyz[b][valid[b]], axis=0)
-        np.testing.assert_allclose(out[b][valid[b]], (xyz[b][valid[b]] - med) / Mo.POINT_SCALE_MM, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(out[b][valid[b]], (xyz[b][valid[b]] - med) / models.POINT_SCALE_MM, rtol=1e-5, atol=1e-6)
         assert np.all(out[b][~valid[b]] == 0)
     # all invalid -> zeros, no NaN
-    z = np.asarray(Mo.normalise_point_map(jnp.ones((8, 8, 3)), jnp.zeros((8, 8), bool)))
+    z = np.asarray(models.normalise_point_map(jnp.ones((8, 8, 3)), jnp.zeros((8, 8), bool)))
     assert np.all(z == 0)
     # commutes with the flips/rotations of the augmentation (values transform the same way)
     s = {"xyz": jnp.asarray(xyz[0]), "valid": jnp.asarray(valid[0])}
-    for fn in (T.hflip, T.vflip, lambda q: T.rot90(q, 1)):
-        a = Mo.normalise_point_map(fn(s)["xyz"], fn(s)["valid"])
-        b = fn({"xyz": Mo.normalise_point_map(s["xyz"], s["valid"]), "valid": s["valid"]})["xyz"]
+    for fn in (transforms.hflip, transforms.vflip, lambda q: transforms.rot90(q, 1)):
+        a = models.normalise_point_map(fn(s)["xyz"], fn(s)["valid"])
+        b = fn({"xyz": models.normalise_point_map(s["xyz"], s["valid"]), "valid": s["valid"]})["xyz"]
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
-    x4 = Mo.unet_input(jnp.asarray(xyz), jnp.asarray(valid))
+    x4 = models.unet_input(jnp.asarray(xyz), jnp.asarray(valid))
     assert x4.shape == (2, 16, 16, 4)
     np.testing.assert_array_equal(np.asarray(x4[..., 3]), valid.astype(np.float32))
 
@@ -193,34 +193,34 @@ UNET_CFG = {"architecture": "unet", "base_width": 8, "depth": 2, "in_channels": 
 
 
 def test_signatures_and_build():
-    u = Mo.build_model(UNET_CFG)
-    assert isinstance(u, Mo.UNet) and u.base_width == 8 and u.depth == 2 and u.dropout == 0.1
-    sig = Mo.model_signature(u)
+    u = models.build_model(UNET_CFG)
+    assert isinstance(u, models.UNet) and u.base_width == 8 and u.depth == 2 and u.dropout == 0.1
+    sig = models.model_signature(u)
     assert sig == {"architecture": "unet", "base_width": 8, "depth": 2, "in_channels": 4, "use_batchnorm": True}
-    assert Mo.model_signature(UNET_CFG) == sig
-    Mo.check_signature(sig, dict(sig))
-    with pytest.raises(Mo.ModelMismatchError, match="base_width: expected 8, checkpoint has 16"):
-        Mo.check_signature(sig, Mo.model_signature(dict(UNET_CFG, **Mo.CPU_UNET)))
-    loc = Mo.model_signature(Mo.build_model({"architecture": "localiser", "widths": [8, 8, 8, 8, 8], "dropout": 0.0,
+    assert models.model_signature(UNET_CFG) == sig
+    models.check_signature(sig, dict(sig))
+    with pytest.raises(models.ModelMismatchError, match="base_width: expected 8, checkpoint has 16"):
+        models.check_signature(sig, models.model_signature(dict(UNET_CFG, **models.CPU_UNET)))
+    loc = models.model_signature(models.build_model({"architecture": "localiser", "widths": [8, 8, 8, 8, 8], "dropout": 0.0,
                                              "pool_after": [0, 1]}))
     assert loc == {"architecture": "localiser", "widths": [8, 8, 8, 8, 8], "pool_after": [0, 1]}
-    with pytest.raises(Mo.ModelMismatchError, match="architecture"):
-        Mo.check_signature(sig, loc)
-    with pytest.raises(Mo.ModelMismatchError, match="unknown architecture"):
-        Mo.build_model({"architecture": "resnet"})
+    with pytest.raises(models.ModelMismatchError, match="architecture"):
+        models.check_signature(sig, loc)
+    with pytest.raises(models.ModelMismatchError, match="unknown architecture"):
+        models.build_model({"architecture": "resnet"})
 
 
 def test_build_model_needs_every_field_of_the_config_and_no_other():
     """The model block of a config is the one home of the network's size: no module default fills a gap."""
     no_channels = {k: v for k, v in UNET_CFG.items() if k != "in_channels"}
-    with pytest.raises(Mo.ModelMismatchError, match=r"missing fields \['in_channels'\]"):
-        Mo.build_model(no_channels)
-    with pytest.raises(Mo.ModelMismatchError, match=r"unknown fields \['widths'\]"):
-        Mo.build_model(dict(UNET_CFG, widths=(8, 8, 8, 8, 8)))
-    with pytest.raises(Mo.ModelMismatchError, match=r"missing fields \['dropout', 'pool_after'\]"):
-        Mo.build_model({"architecture": "localiser", "widths": [8, 8, 8, 8, 8]})
+    with pytest.raises(models.ModelMismatchError, match=r"missing fields \['in_channels'\]"):
+        models.build_model(no_channels)
+    with pytest.raises(models.ModelMismatchError, match=r"unknown fields \['widths'\]"):
+        models.build_model(dict(UNET_CFG, widths=(8, 8, 8, 8, 8)))
+    with pytest.raises(models.ModelMismatchError, match=r"missing fields \['dropout', 'pool_after'\]"):
+        models.build_model({"architecture": "localiser", "widths": [8, 8, 8, 8, 8]})
     # module constants outside the configs keep their values: the sigmoid head, BN momentum 0.9
-    assert Mo.build_model(UNET_CFG).head_activation == "sigmoid"
+    assert models.build_model(UNET_CFG).head_activation == "sigmoid"
 
 
 def test_flip_average_maps_mirrored_predictions_back_and_cancels_a_flipping_bias():

@@ -7,7 +7,7 @@ import pytest
 
 from mreg.config import load_config
 from mreg.io.frames import LABELS
-from mreg.sim import capture, motion_effects as mfx
+from mreg.sim import capture, motion_effects
 from mreg.io.mesh import Mesh
 from mreg.sim.render import GroupedRaycaster, SceneRaycaster, render_view
 from mreg.sim.run import protocol_frames
@@ -40,14 +40,14 @@ def test_still_or_effects_off_give_todays_frame(bench):
     spec = protocol_frames(b, cfg)[3]
     T_wc = spec["T_world_cam"]
     flex0 = b.knee.flexion_deg
-    still = mfx.FrameMotion(lambda t: (T_wc, np.eye(4), flex0))
+    still = motion_effects.FrameMotion(lambda t: (T_wc, np.eye(4), flex0))
     today = capture.capture_frame(b, T_wc, np.eye(4), timestamp_s=0.1, rng=np.random.default_rng(4),
                                   raycaster=capture.raycaster_for(b, np.eye(4)), shade_seed=4)
     moving = capture.capture_frame(b, None, None, timestamp_s=0.1, rng=np.random.default_rng(4), motion=still, shade_seed=4)
     _equal_records(today, moving)
     # effects off, the whole scene moving with the femur at the session's flexion: today's frame at that instant
     T_wf = lambda t: _translation([40.0 * t, 0.0, 0.0])
-    whole = mfx.FrameMotion(lambda t: (T_wc, T_wf(t), flex0), leg_only=False)
+    whole = motion_effects.FrameMotion(lambda t: (T_wc, T_wf(t), flex0), leg_only=False)
     b_off = dataclasses.replace(b, motion_effects=dataclasses.replace(b.motion_effects, enabled=False))
     today = capture.capture_frame(b, T_wc, T_wf(0.2), timestamp_s=0.2, rng=np.random.default_rng(5),
                                   raycaster=capture.raycaster_for(b, T_wf(0.2)), shade_seed=5)
@@ -82,9 +82,9 @@ def test_rolling_shutter_shifts_rows_as_the_analytic_readout():
     rig, grc = _plane_rig()
     f, W, H, v_mm_s, readout_s = 100.0, 160, 120, 1000.0, 0.03
     K = np.array([[f, 0, 79.5], [0, f, 59.5], [0, 0, 1]])
-    motion = mfx.FrameMotion(lambda t: (np.eye(4), _translation([v_mm_s * t, 0.0, 0.0]), 30.0))
-    times = lambda rows: mfx.row_times(0.0, readout_s, H, rows)
-    view = mfx.render_rolling(rig, grc, motion, times, K, np.eye(4), W, H, ("label", "geometry_id"), H // 4, True)
+    motion = motion_effects.FrameMotion(lambda t: (np.eye(4), _translation([v_mm_s * t, 0.0, 0.0]), 30.0))
+    times = lambda rows: motion_effects.row_times(0.0, readout_s, H, rows)
+    view = motion_effects.render_rolling(rig, grc, motion, times, K, np.eye(4), W, H, ("label", "geometry_id"), H // 4, True)
     edge = np.argmax(view["label"] == LABELS["tibia"], axis=1)  # first column right of the edge, per row
     for r0, t in zip(view["band_edges"][:-1], view["band_times_s"]):
         u_edge = K[0, 2] + f * v_mm_s * t / 500.0
@@ -100,20 +100,20 @@ def test_rolling_shutter_shifts_rows_as_the_analytic_readout():
 def test_blur_of_a_still_scene_changes_nothing_and_a_smear_spreads_an_edge():
     rig, grc = _plane_rig()
     K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
-    still = mfx.FrameMotion(lambda t: (np.eye(4), np.eye(4), 30.0))
-    view = mfx.render_rolling(rig, grc, still, lambda r: mfx.row_times(0.0, 0.03, 120, r), K, np.eye(4), 160, 120,
+    still = motion_effects.FrameMotion(lambda t: (np.eye(4), np.eye(4), 30.0))
+    view = motion_effects.render_rolling(rig, grc, still, lambda r: motion_effects.row_times(0.0, 0.03, 120, r), K, np.eye(4), 160, 120,
                               ("label", "geometry_id", "normal_cam"), 8, True)
-    su, sv = mfx.smear_px(rig, grc, still, view, np.eye(4), 0.01)
+    su, sv = motion_effects.smear_px(rig, grc, still, view, np.eye(4), 0.01)
     assert not su.any() and not sv.any()
     img = np.where(view["label"] == LABELS["tibia"], 200, 40).astype(np.uint8)[..., None].repeat(3, -1)
-    assert mfx.blur_along(img, su, sv, 9) is img
-    moving = mfx.FrameMotion(lambda t: (np.eye(4), _translation([1000.0 * t, 0.0, 0.0]), 30.0))
-    view = mfx.render_rolling(rig, grc, moving, lambda r: np.zeros(len(r)), K, np.eye(4), 160, 120,
+    assert motion_effects.blur_along(img, su, sv, 9) is img
+    moving = motion_effects.FrameMotion(lambda t: (np.eye(4), _translation([1000.0 * t, 0.0, 0.0]), 30.0))
+    view = motion_effects.render_rolling(rig, grc, moving, lambda r: np.zeros(len(r)), K, np.eye(4), 160, 120,
                               ("label", "geometry_id", "normal_cam"), 1, True)
-    su, sv = mfx.smear_px(rig, grc, moving, view, np.eye(4), 0.01)
+    su, sv = motion_effects.smear_px(rig, grc, moving, view, np.eye(4), 0.01)
     np.testing.assert_allclose(su[view["hit"]], 100.0 * 1000.0 * 0.01 / 500.0, rtol=1e-6)  # f v e / z = 2 px
     np.testing.assert_allclose(sv, 0.0, atol=1e-9)
-    out = mfx.blur_along(img, su, sv, 9)
+    out = motion_effects.blur_along(img, su, sv, 9)
     row = out[60, :, 0].astype(int)
     ramp = np.flatnonzero((row > 40) & (row < 200))
     assert 1 <= len(ramp) <= 3  # a 2 px smear: the step becomes a ramp about 2 px wide
@@ -127,8 +127,8 @@ def test_depth_offset_moves_depth_by_speed_times_offset(bench):
     T_wc = spec["T_world_cam"]
     v_mm_s, offset_s = 47.0, 0.008
     away = T_wc[:3, 2] * v_mm_s  # along the optical axis, away from the camera
-    motion = mfx.FrameMotion(lambda t: (T_wc, _translation(away * t), b.knee.flexion_deg), leg_only=False)
-    me = mfx.MotionEffects(enabled=True, depth_colour_offset_s=offset_s, bands=1)
+    motion = motion_effects.FrameMotion(lambda t: (T_wc, _translation(away * t), b.knee.flexion_deg), leg_only=False)
+    me = motion_effects.MotionEffects(enabled=True, depth_colour_offset_s=offset_s, bands=1)
     b_off = dataclasses.replace(b, motion_effects=me)
     moved = capture.capture_frame(b_off, None, None, timestamp_s=0.5, rng=np.random.default_rng(0), motion=motion)
     still = capture.capture_frame(b, T_wc, _translation(away * 0.5), timestamp_s=0.5, rng=np.random.default_rng(0),
@@ -149,7 +149,7 @@ def test_world_fixed_table_stays_while_the_leg_moves_and_flexes(bench):
     views, flex = [], []
     for t in (0.0, 0.9):
         T_wc, T_wf, fl = motion.pose_at(t)
-        rc = mfx.raycaster_at(b, motion, t)
+        rc = motion_effects.raycaster_at(b, motion, t)
         assert isinstance(rc, GroupedRaycaster)
         views.append((rc, render_view(rc, cam.K_colour, T_wc, cam.colour.width, cam.colour.height,
                                       fields=("geometry_id", "label"), adaptive=True)))
@@ -185,19 +185,19 @@ def test_motion_config_is_checked():
     from mreg.sim.defaults import sim_config
 
     block = sim_config().camera.motion
-    me = mfx.motion_effects_config(block, 0, 0)
+    me = motion_effects.motion_effects_config(block, 0, 0)
     lo, hi = block.depth_colour_offset_ms
     assert lo / 1e3 <= me.depth_colour_offset_s <= hi / 1e3
-    assert me == mfx.motion_effects_config(block, 0, 0) and me != mfx.motion_effects_config(block, 0, 1)
+    assert me == motion_effects.motion_effects_config(block, 0, 0) and me != motion_effects.motion_effects_config(block, 0, 1)
     block.colour_readout_ms = -1.0
-    with pytest.raises(mfx.MotionEffectsError, match="readout"):
-        mfx.motion_effects_config(block, 0, 0)
+    with pytest.raises(motion_effects.MotionEffectsError, match="readout"):
+        motion_effects.motion_effects_config(block, 0, 0)
 
 
 def test_groups_at_one_pose_render_as_the_whole_scene(bench):
     cfg, b = bench
     spec = protocol_frames(b, cfg)[0]
-    rig = mfx.leg_rig(b)
+    rig = motion_effects.leg_rig(b)
     grc = rig.raycaster(b.knee.flexion_deg)
     assert grc.group_names == ("leg", "world")
     assert sorted(p.name for p in grc.parts) == sorted(p.name for p in b.parts)
@@ -212,7 +212,7 @@ def test_groups_at_one_pose_render_as_the_whole_scene(bench):
         assert same.mean() > 0.9999
         np.testing.assert_allclose(two["depth_mm"][same], one["depth_mm"][same], atol=1e-3)
         np.testing.assert_allclose(two["normal_cam"][same], one["normal_cam"][same], atol=1e-5)
-    with pytest.raises(mfx.MotionEffectsError, match="outside"):
+    with pytest.raises(motion_effects.MotionEffectsError, match="outside"):
         rig.T_femur_bone(-5.0)
 
 
@@ -221,7 +221,7 @@ def test_grouped_shading_fields_are_each_members_own_in_the_scene_frame(bench):
 
     cfg, b = bench
     spec = protocol_frames(b, cfg)[0]
-    grc = mfx.leg_rig(b).raycaster(b.knee.flexion_deg)
+    grc = motion_effects.leg_rig(b).raycaster(b.knee.flexion_deg)
     T_leg = _translation([30.0, -20.0, 10.0])  # the leg moved away from the world-fixed parts' rest pose
     posed = grc.posed_groups([T_leg, np.eye(4)])
     world_only = grc.members[1].posed(np.eye(4))
@@ -271,10 +271,10 @@ def test_world_fixed_parts_keep_their_texture_while_the_leg_moves(bench):
     motion = protocol_frames(b, cfg)[0]["motion"]
     frames = [capture.capture_frame(b, None, None, timestamp_s=t, rng=np.random.default_rng(1), motion=motion,
                                     shade_seed=3) for t in (0.3, 0.9)]
-    rig = mfx.leg_rig(b)
+    rig = motion_effects.leg_rig(b)
     names = []
     for t in (0.3, 0.9):
-        rc = mfx.raycaster_at(b, motion, t)
+        rc = motion_effects.raycaster_at(b, motion, t)
         v = render_view(rc, b.cam.K_colour, motion.pose_at(t)[0], b.cam.colour.width, b.cam.colour.height,
                         fields=("geometry_id",), adaptive=True)
         names.append(np.array(rc.geometry_name + ("",))[v["geometry_id"]])
@@ -282,6 +282,6 @@ def test_world_fixed_parts_keep_their_texture_while_the_leg_moves(bench):
     import cv2
 
     sheet = cv2.erode(sheet.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # away from the leg's edges
-    assert sheet.sum() > 1000 and rig is mfx.leg_rig(b)
+    assert sheet.sum() > 1000 and rig is motion_effects.leg_rig(b)
     same = np.all(frames[0]["rgb"] == frames[1]["rgb"], -1)[sheet]
     assert same.mean() > 0.99  # same shading draws (shade_seed), the sheet's texture in the world frame

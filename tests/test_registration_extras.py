@@ -8,12 +8,12 @@ import pytest
 
 from mreg.configs import CONFIGS_DIR
 from mreg.geometry import se3
-from mreg.registration import field as F
-from mreg.registration import hip as HIP
-from mreg.registration import icp as I
-from mreg.registration import init as INIT
+from mreg.registration.field import cached_field
+from mreg.registration import hip
+from mreg.registration import icp
+from mreg.registration import init
 from mreg.registration import register_cli
-from mreg.registration import synthetic as S
+from mreg.registration import synthetic
 from mreg.sim.anatomy import load_bone
 
 
@@ -24,7 +24,7 @@ def mesh():
 
 @pytest.fixture(scope="module")
 def field(mesh, request):
-    return F.cached_field(mesh, voxel_mm=1.0, cache_dir=request.config.cache.mkdir("mreg_fields"))[0]
+    return cached_field(mesh, voxel_mm=1.0, cache_dir=request.config.cache.mkdir("mreg_fields"))[0]
 
 
 def leg_motion(T_cam_femur0, head_femur, n=12, max_deg=25.0, seed=0):
@@ -42,7 +42,7 @@ def leg_motion(T_cam_femur0, head_femur, n=12, max_deg=25.0, seed=0):
 
 
 def test_femoral_head_centre_is_a_sphere_fit(mesh):
-    c, r = HIP.femoral_head_centre(mesh.vertices)
+    c, r = hip.femoral_head_centre(mesh.vertices)
     assert 18.0 < r < 30.0
     on = np.abs(np.linalg.norm(mesh.vertices - c, axis=1) - r) < 1.0
     assert on.sum() > 200  # hundreds of head vertices lie within 1 mm of the sphere
@@ -50,71 +50,71 @@ def test_femoral_head_centre_is_a_sphere_fit(mesh):
 
 
 def test_hip_centre_from_tracked_poses(mesh):
-    head, _ = HIP.femoral_head_centre(mesh.vertices)
-    T0 = np.linalg.inv(S.anterior_inferior_camera(mesh.vertices))
+    head, _ = hip.femoral_head_centre(mesh.vertices)
+    T0 = np.linalg.inv(synthetic.anterior_inferior_camera(mesh.vertices))
     Ts, h_cam = leg_motion(T0, head)
-    est = HIP.estimate_hip_centre(Ts)
+    est = hip.estimate_hip_centre(Ts)
     np.testing.assert_allclose(est.centre_cam, h_cam, atol=1e-6)
     np.testing.assert_allclose(est.centre_femur, head, atol=1e-6)
-    distal = S.distal_centre(mesh.vertices)
-    est2 = HIP.estimate_hip_centre(Ts, distal, method="sphere")
+    distal = synthetic.distal_centre(mesh.vertices)
+    est2 = hip.estimate_hip_centre(Ts, distal, method="sphere")
     np.testing.assert_allclose(est2.centre_cam, h_cam, atol=1e-5)
     # tracking noise: 0.3 mm, 0.2 deg per pose -> a few mm
     rng = np.random.default_rng(1)
     noisy = np.stack([T @ np.asarray(se3.exp(np.concatenate([0.3 * rng.standard_normal(3),
                                                              np.radians(0.2) * rng.standard_normal(3)])))
                       for T in Ts])
-    est3 = HIP.estimate_hip_centre(noisy)
+    est3 = hip.estimate_hip_centre(noisy)
     assert np.linalg.norm(est3.centre_cam - h_cam) < 5.0
     assert np.all(np.linalg.eigvalsh(est3.covariance_cam) > 0)
-    with pytest.raises(HIP.HipError, match="barely rotate"):
-        HIP.estimate_hip_centre(np.stack([T0] * 5))
+    with pytest.raises(hip.HipError, match="barely rotate"):
+        hip.estimate_hip_centre(np.stack([T0] * 5))
 
 
 @pytest.mark.slow
 def test_hip_prior_reduces_rotation_error_of_a_weak_view(mesh, field):
-    head, _ = HIP.femoral_head_centre(mesh.vertices)
+    head, _ = hip.femoral_head_centre(mesh.vertices)
     # a small, noisy patch: rotation weakly constrained
-    pts, T_cf = S.partial_view(mesh, n_points=400, noise_mm=1.0, distal_mm=35.0, seed=3)
+    pts, T_cf = synthetic.partial_view(mesh, n_points=400, noise_mm=1.0, distal_mm=35.0, seed=3)
     T_true = np.linalg.inv(T_cf)
     h_cam = T_cf[:3, :3] @ head + T_cf[:3, 3]
-    est = HIP.HipCentreEstimate(h_cam + np.array([0.5, -0.5, 0.5]), head, np.eye(3) * 4.0, 0.0, 10)
-    prior = HIP.hip_prior(est, head, sigma_mm=2.0, weight=50.0)
+    est = hip.HipCentreEstimate(h_cam + np.array([0.5, -0.5, 0.5]), head, np.eye(3) * 4.0, 0.0, 10)
+    prior = hip.hip_prior(est, head, sigma_mm=2.0, weight=50.0)
     P = jnp.asarray(pts, jnp.float32)
     T0 = jnp.asarray(T_true, jnp.float32)
-    cfg = I.ICPConfig(max_iterations=60)
-    free = I.icp(field, P, None, T0, cfg=cfg)
-    held = I.icp(field, P, None, T0, prior=prior, cfg=cfg)
-    c = S.distal_centre(mesh.vertices)
-    e_free = S.pose_error(np.asarray(free.pose), T_true, c)[1]
-    e_held = S.pose_error(np.asarray(held.pose), T_true, c)[1]
+    cfg = icp.ICPConfig(max_iterations=60)
+    free = icp.icp(field, P, None, T0, cfg=cfg)
+    held = icp.icp(field, P, None, T0, prior=prior, cfg=cfg)
+    c = synthetic.distal_centre(mesh.vertices)
+    e_free = synthetic.pose_error(np.asarray(free.pose), T_true, c)[1]
+    e_held = synthetic.pose_error(np.asarray(held.pose), T_true, c)[1]
     assert e_free > 0.3 and e_held < 0.5 * e_free, (e_free, e_held)
 
 
 @pytest.mark.slow
 def test_multi_start_recovers_where_a_single_run_fails(mesh, field):
-    pts, T_cf = S.partial_view(mesh, n_points=800, noise_mm=0.5, seed=2)
+    pts, T_cf = synthetic.partial_view(mesh, n_points=800, noise_mm=0.5, seed=2)
     T_true = np.linalg.inv(T_cf)
-    c = S.distal_centre(mesh.vertices)
+    c = synthetic.distal_centre(mesh.vertices)
     P = jnp.asarray(pts, jnp.float32)
-    cfg = I.ICPConfig(max_iterations=30)
+    cfg = icp.ICPConfig(max_iterations=30)
     rng = np.random.default_rng(5)
     fails = 0
     for _ in range(6):
-        T0 = S.perturb(T_true, np.radians(40), 25.0, c, rng)
-        single = I.icp(field, P, None, jnp.asarray(T0, jnp.float32), cfg=cfg)
-        fails += S.pose_error(np.asarray(single.pose), T_true, c)[1] > 1.0
-        ms = INIT.multi_start(field, P, None, T_guess=T0, cfg=cfg)
-        e = S.pose_error(np.asarray(ms.best.pose), T_true, c)
+        T0 = synthetic.perturb(T_true, np.radians(40), 25.0, c, rng)
+        single = icp.icp(field, P, None, jnp.asarray(T0, jnp.float32), cfg=cfg)
+        fails += synthetic.pose_error(np.asarray(single.pose), T_true, c)[1] > 1.0
+        ms = init.multi_start(field, P, None, T_guess=T0, cfg=cfg)
+        e = synthetic.pose_error(np.asarray(ms.best.pose), T_true, c)
         assert e[0] < 1.0 and e[1] < 1.0, e
     assert fails >= 1  # the test is not trivial: a single run from such offsets does fail
 
 
 def test_register_command(mesh, field, tmp_path, request):
-    pts, T_cf = S.partial_view(mesh, n_points=600, noise_mm=0.3, seed=4)
+    pts, T_cf = synthetic.partial_view(mesh, n_points=600, noise_mm=0.3, seed=4)
     T_true = np.linalg.inv(T_cf)
     np.savez(tmp_path / "p.npz", points=pts)
-    T0 = S.perturb(T_true, np.radians(5), 5, S.distal_centre(mesh.vertices), np.random.default_rng(0))
+    T0 = synthetic.perturb(T_true, np.radians(5), 5, synthetic.distal_centre(mesh.vertices), np.random.default_rng(0))
     np.savetxt(tmp_path / "init.txt", T0)
     import importlib.util
     from mreg.config import load_config
@@ -125,7 +125,7 @@ def test_register_command(mesh, field, tmp_path, request):
     register_cli.add_args(ap)
     args = ap.parse_args(["--model", mesh.source, "--points", str(tmp_path / "p.npz"), "--init", str(tmp_path / "init.txt")])
     out = register_cli.run(cfg, tmp_path, args)
-    assert out["ok"] and S.pose_error(np.asarray(out["T_model_points"]), T_true)[1] < 0.1
+    assert out["ok"] and synthetic.pose_error(np.asarray(out["T_model_points"]), T_true)[1] < 0.1
     assert (tmp_path / "T_model_points.txt").is_file()
     from mreg.config import UserError
 
@@ -140,9 +140,9 @@ def test_register_through_the_cli_with_automatic_init(mesh, field, tmp_path, req
 
     # points in a frame roughly aligned with the model (the view mapped to the model, rotated 30 deg): the
     # multi-start about the identity (the default, "global", expects camera-frame points)
-    pts, T_cf = S.partial_view(mesh, n_points=800, noise_mm=0.3, seed=6)
-    c = S.distal_centre(mesh.vertices)
-    T_off = S.perturb(np.eye(4), np.radians(30), 10.0, c, np.random.default_rng(3))
+    pts, T_cf = synthetic.partial_view(mesh, n_points=800, noise_mm=0.3, seed=6)
+    c = synthetic.distal_centre(mesh.vertices)
+    T_off = synthetic.perturb(np.eye(4), np.radians(30), 10.0, c, np.random.default_rng(3))
     T_pts_cam = T_off @ np.linalg.inv(T_cf)
     p = pts @ T_pts_cam[:3, :3].T + T_pts_cam[:3, 3]
     import open3d as o3d
@@ -158,5 +158,5 @@ def test_register_through_the_cli_with_automatic_init(mesh, field, tmp_path, req
     out = json.loads((tmp_path / "o" / "results.json").read_text())
     assert out["ok"] and out["initialisation"].startswith("multi-start")
     T_true = np.linalg.inv(T_off)  # T_model_points
-    e = S.pose_error(np.asarray(out["T_model_points"]), T_true, c)
+    e = synthetic.pose_error(np.asarray(out["T_model_points"]), T_true, c)
     assert e[0] < 0.5 and e[1] < 0.5, e

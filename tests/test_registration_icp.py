@@ -5,11 +5,11 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from mreg.registration import correspondences as C
-from mreg.registration import diff as D
-from mreg.registration import field as F
-from mreg.registration import icp as I
-from mreg.registration import synthetic as S
+from mreg.registration import correspondences
+from mreg.registration import diff
+from mreg.registration.field import cached_field
+from mreg.registration import icp
+from mreg.registration import synthetic
 from mreg.io.mesh import to_open3d
 from mreg.sim.anatomy import load_bone
 
@@ -22,66 +22,66 @@ def mesh():
 @pytest.fixture(scope="module")
 def field(mesh, request):
     cache = request.config.cache.mkdir("mreg_fields")  # persists between runs, inside .pytest_cache
-    return F.cached_field(mesh, voxel_mm=1.0, cache_dir=cache)[0]
+    return cached_field(mesh, voxel_mm=1.0, cache_dir=cache)[0]
 
 
 @pytest.fixture(scope="module")
 def view(mesh):
-    pts, T_cam_femur = S.partial_view(mesh, n_points=1500, noise_mm=0.0, seed=1)
-    return pts, np.linalg.inv(T_cam_femur), S.distal_centre(mesh.vertices)
+    pts, T_cam_femur = synthetic.partial_view(mesh, n_points=1500, noise_mm=0.0, seed=1)
+    return pts, np.linalg.inv(T_cam_femur), synthetic.distal_centre(mesh.vertices)
 
 
 def vertex_model(mesh, dtype=jnp.float32):
     vn = np.asarray(to_open3d(mesh).vertex_normals)
-    return C.VertexModel(jnp.asarray(mesh.vertices, dtype), jnp.asarray(vn, dtype)), vn
+    return correspondences.VertexModel(jnp.asarray(mesh.vertices, dtype), jnp.asarray(vn, dtype)), vn
 
 
 @pytest.mark.slow
 def test_matches_open3d_point_to_plane_with_exact_nn(mesh):
     import open3d as o3d
 
-    pts, T_cf = S.partial_view(mesh, n_points=800, noise_mm=0.3, seed=3)
+    pts, T_cf = synthetic.partial_view(mesh, n_points=800, noise_mm=0.3, seed=3)
     T_true = np.linalg.inv(T_cf)
-    c = S.distal_centre(mesh.vertices)
+    c = synthetic.distal_centre(mesh.vertices)
     model, vn = vertex_model(mesh)
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))
     tgt.normals = o3d.utility.Vector3dVector(vn)
     reg = o3d.pipelines.registration
     crit = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=30)
-    cfg = I.ICPConfig(correspondence="vertex_nn", max_iterations=30, step_tol_mm=0.0, step_tol_rad=0.0,
+    cfg = icp.ICPConfig(correspondence="vertex_nn", max_iterations=30, step_tol_mm=0.0, step_tol_rad=0.0,
                       damping=0.0, max_distance_mm=10.0)
     for seed in range(2):
-        T0 = S.perturb(T_true, np.radians(6), 6, c, np.random.default_rng(seed))
+        T0 = synthetic.perturb(T_true, np.radians(6), 6, c, np.random.default_rng(seed))
         ref = reg.registration_icp(src, tgt, 10.0, T0, reg.TransformationEstimationPointToPlane(), crit)
-        r = I.icp(model, jnp.asarray(pts, jnp.float32), None, jnp.asarray(T0, jnp.float32), cfg=cfg)
-        dmm, ddeg = S.pose_error(np.asarray(r.pose), ref.transformation, c)
+        r = icp.icp(model, jnp.asarray(pts, jnp.float32), None, jnp.asarray(T0, jnp.float32), cfg=cfg)
+        dmm, ddeg = synthetic.pose_error(np.asarray(r.pose), ref.transformation, c)
         assert dmm < 0.01 and ddeg < 0.01, (dmm, ddeg)
         assert abs(float(r.fitness) - ref.fitness) < 1e-9
         # and it moved a long way from the start: the comparison is not trivial
-        assert S.pose_error(T0, ref.transformation, c)[1] > 3.0
+        assert synthetic.pose_error(T0, ref.transformation, c)[1] > 3.0
 
 
 @pytest.mark.slow
 def test_recovers_known_pose_from_noiseless_view_with_field(field, view, mesh):
     pts, T_true, c = view
-    cfg = I.ICPConfig(max_iterations=60)
+    cfg = icp.ICPConfig(max_iterations=60)
     rng = np.random.default_rng(0)
     P = jnp.asarray(pts, jnp.float32)
     for _ in range(4):
-        T0 = S.perturb(T_true, np.radians(15), 15.0, c, rng)
-        r = I.icp(field, P, None, jnp.asarray(T0, jnp.float32), cfg=cfg)
-        dmm, ddeg = S.pose_error(np.asarray(r.pose), T_true, c)
+        T0 = synthetic.perturb(T_true, np.radians(15), 15.0, c, rng)
+        r = icp.icp(field, P, None, jnp.asarray(T0, jnp.float32), cfg=cfg)
+        dmm, ddeg = synthetic.pose_error(np.asarray(r.pose), T_true, c)
         assert dmm < 0.01 and ddeg < 0.01, (dmm, ddeg)
-        assert bool(r.converged) and int(r.status) == I.OK and float(r.fitness) == 1.0
+        assert bool(r.converged) and int(r.status) == icp.OK and float(r.fitness) == 1.0
         assert float(r.rmse_mm) < 0.05
     # a final refinement with exact closest points on the triangles (host callback) removes the
     # remaining nearest-voxel error almost entirely (exact correspondences have no limit cycles, so the
     # tolerances can be far below the defaults, which are set for the nearest-voxel field)
-    corr = C.mesh_exact_correspond(mesh.vertices, mesh.triangles)
-    ref = I.icp(None, P, None, r.pose, cfg=I.ICPConfig(max_iterations=5, step_tol_mm=1e-4, step_tol_rad=1e-6),
+    corr = correspondences.mesh_exact_correspond(mesh.vertices, mesh.triangles)
+    ref = icp.icp(None, P, None, r.pose, cfg=icp.ICPConfig(max_iterations=5, step_tol_mm=1e-4, step_tol_rad=1e-6),
                 correspond=corr)
-    dmm, ddeg = S.pose_error(np.asarray(ref.pose), T_true, c)
+    dmm, ddeg = synthetic.pose_error(np.asarray(ref.pose), T_true, c)
     assert dmm < 1e-3 and ddeg < 1e-3, (dmm, ddeg)
 
 
@@ -89,25 +89,25 @@ def test_recovers_known_pose_from_noiseless_view_with_field(field, view, mesh):
 def test_vmap_over_initial_poses_and_frames_equals_loop_and_jit_equals_eager(field, view):
     pts, T_true, c = view
     rng = np.random.default_rng(1)
-    cfg = I.ICPConfig(max_iterations=20)
-    T0 = jnp.asarray(np.stack([S.perturb(T_true, np.radians(5), 5, c, rng) for _ in range(3)]), jnp.float32)
+    cfg = icp.ICPConfig(max_iterations=20)
+    T0 = jnp.asarray(np.stack([synthetic.perturb(T_true, np.radians(5), 5, c, rng) for _ in range(3)]), jnp.float32)
     P = jnp.asarray(pts[:600], jnp.float32)
-    batch = I.icp_batch(field, P, None, T0, cfg=cfg)
+    batch = icp.icp_batch(field, P, None, T0, cfg=cfg)
     for k in range(3):
-        single = I.icp(field, P, None, T0[k], cfg=cfg)
+        single = icp.icp(field, P, None, T0[k], cfg=cfg)
         np.testing.assert_allclose(batch.pose[k], single.pose, atol=2e-4)
         assert int(batch.iterations[k]) == int(single.iterations)
     # over frames (different point sets, each with its own weights)
     frames = jnp.stack([P, P[::-1] + 0.0])
     wts = jnp.stack([jnp.ones(600), jnp.linspace(0.5, 1.0, 600)]).astype(jnp.float32)
-    fb = I.icp_batch(field, frames, wts, T0[0], cfg=cfg)
+    fb = icp.icp_batch(field, frames, wts, T0[0], cfg=cfg)
     for k in range(2):
-        single = I.icp(field, frames[k], wts[k], T0[0], cfg=cfg)
+        single = icp.icp(field, frames[k], wts[k], T0[0], cfg=cfg)
         np.testing.assert_allclose(fb.pose[k], single.pose, atol=2e-4)
     # eager (no jit) gives the same answer
     with jax.disable_jit():
-        eager = I._icp(C.field_nearest, field, P, None, T0[0], None, cfg._replace(max_iterations=5))
-    jitted = I.icp(field, P, None, T0[0], cfg=cfg._replace(max_iterations=5))
+        eager = icp._icp(correspondences.field_nearest, field, P, None, T0[0], None, cfg._replace(max_iterations=5))
+    jitted = icp.icp(field, P, None, T0[0], cfg=cfg._replace(max_iterations=5))
     np.testing.assert_allclose(eager.pose, jitted.pose, atol=1e-4)
 
 
@@ -121,12 +121,12 @@ def test_robust_kernels_resist_20_percent_outliers(field, view, kernel):
     # outliers: points pushed 3-8 mm off the surface along the viewing ray (tissue, instruments)
     idx = rng.choice(len(P), n_out, replace=False)
     P[idx] *= (1.0 - rng.uniform(3.0, 8.0, n_out) / np.linalg.norm(P[idx], axis=1))[:, None]
-    T0 = jnp.asarray(S.perturb(T_true, np.radians(3), 3, c, rng), jnp.float32)
-    base = I.ICPConfig(max_iterations=60, max_distance_mm=10.0)
-    l2 = I.icp(field, jnp.asarray(P, jnp.float32), None, T0, cfg=base)
-    rob = I.icp(field, jnp.asarray(P, jnp.float32), None, T0, cfg=base._replace(kernel=kernel, kernel_scale_mm=1.0))
-    e_l2 = S.pose_error(np.asarray(l2.pose), T_true, c)
-    e_rob = S.pose_error(np.asarray(rob.pose), T_true, c)
+    T0 = jnp.asarray(synthetic.perturb(T_true, np.radians(3), 3, c, rng), jnp.float32)
+    base = icp.ICPConfig(max_iterations=60, max_distance_mm=10.0)
+    l2 = icp.icp(field, jnp.asarray(P, jnp.float32), None, T0, cfg=base)
+    rob = icp.icp(field, jnp.asarray(P, jnp.float32), None, T0, cfg=base._replace(kernel=kernel, kernel_scale_mm=1.0))
+    e_l2 = synthetic.pose_error(np.asarray(l2.pose), T_true, c)
+    e_rob = synthetic.pose_error(np.asarray(rob.pose), T_true, c)
     assert e_l2[0] > 1.0  # the outliers do hurt plain L2
     if kernel == "huber":  # bounded influence, not redescending: a partial cure
         assert e_rob[0] < 0.5 * e_l2[0] and e_rob[1] < e_l2[1], (e_l2, e_rob)
@@ -137,8 +137,8 @@ def test_robust_kernels_resist_20_percent_outliers(field, view, kernel):
 @pytest.mark.slow
 def test_trimmed_gate_keeps_the_requested_fraction(field, view):
     pts, T_true, c = view
-    r = I.icp(field, jnp.asarray(pts[:500], jnp.float32), None, jnp.asarray(T_true, jnp.float32),
-              cfg=I.ICPConfig(trim_keep=0.8, max_iterations=3))
+    r = icp.icp(field, jnp.asarray(pts[:500], jnp.float32), None, jnp.asarray(T_true, jnp.float32),
+              cfg=icp.ICPConfig(trim_keep=0.8, max_iterations=3))
     assert abs(int(r.n_inliers) - 400) <= 1
 
 
@@ -148,33 +148,33 @@ def test_bad_inputs_are_flagged(field, view):
     T = jnp.asarray(T_true, jnp.float32)
     P = jnp.asarray(pts[:400], jnp.float32)
     w = jnp.zeros(400).at[:4].set(1.0)
-    r = I.icp(field, P, w, T)
-    assert int(r.status) & I.TOO_FEW_POINTS
-    with pytest.raises(I.RegistrationError, match="fewer than 6"):
-        I.check_result(r)
-    r = I.icp(field, P.at[5].set(jnp.nan), None, T)
-    assert int(r.status) & I.NAN_INPUT and int(r.n_valid) == 399
+    r = icp.icp(field, P, w, T)
+    assert int(r.status) & icp.TOO_FEW_POINTS
+    with pytest.raises(icp.RegistrationError, match="fewer than 6"):
+        icp.check_result(r)
+    r = icp.icp(field, P.at[5].set(jnp.nan), None, T)
+    assert int(r.status) & icp.NAN_INPUT and int(r.n_valid) == 399
     # a planar patch of points (a flat plane through the distal femur's surface points)
     g = np.stack(np.meshgrid(np.linspace(-15, 15, 20), np.linspace(-15, 15, 20)), -1).reshape(-1, 2)
     plane = pts[:400].mean(0) + np.concatenate([g, np.zeros((400, 1))], 1)
-    r = I.icp(field, jnp.asarray(plane, jnp.float32), None, T)
-    assert int(r.status) & I.DEGENERATE
+    r = icp.icp(field, jnp.asarray(plane, jnp.float32), None, T)
+    assert int(r.status) & icp.DEGENERATE
     # far outside the field: the pose is 500 mm off
     Tfar = T.at[0, 3].add(500.0)
-    r = I.icp(field, P, None, Tfar)
-    assert int(r.status) & I.OUTSIDE_FIELD and int(r.n_outside) == 400
-    with pytest.raises(I.RegistrationError, match="outside the closest-point field"):
-        I.check_result(r)
-    assert "outside" in " ".join(I.status_messages(r.status))
+    r = icp.icp(field, P, None, Tfar)
+    assert int(r.status) & icp.OUTSIDE_FIELD and int(r.n_outside) == 400
+    with pytest.raises(icp.RegistrationError, match="outside the closest-point field"):
+        icp.check_result(r)
+    assert "outside" in " ".join(icp.status_messages(r.status))
     # a good input has none of these
-    ok = I.icp(field, P, None, T)
-    assert int(ok.status) == I.OK and I.summary(ok)["ok"]
+    ok = icp.icp(field, P, None, T)
+    assert int(ok.status) == icp.OK and icp.summary(ok)["ok"]
 
 
 @pytest.mark.slow
 def test_covariance_is_the_scaled_inverse_hessian(field, mesh):
-    pts, T_cf = S.partial_view(mesh, n_points=800, noise_mm=0.5, seed=4)
-    r = I.icp(field, jnp.asarray(pts, jnp.float32), None, jnp.asarray(np.linalg.inv(T_cf), jnp.float32))
+    pts, T_cf = synthetic.partial_view(mesh, n_points=800, noise_mm=0.5, seed=4)
+    r = icp.icp(field, jnp.asarray(pts, jnp.float32), None, jnp.asarray(np.linalg.inv(T_cf), jnp.float32))
     H, cov = np.asarray(r.hessian, np.float64), np.asarray(r.covariance, np.float64)
     np.testing.assert_allclose(H, H.T, rtol=1e-4, atol=1e-3)
     assert np.all(np.linalg.eigvalsh(H) > 0)
@@ -186,32 +186,32 @@ def test_covariance_is_the_scaled_inverse_hessian(field, mesh):
 @pytest.mark.slow
 def test_gradients_match_finite_differences(mesh):
     with jax.enable_x64(True):
-        pts, T_cf = S.partial_view(mesh, n_points=300, noise_mm=1.0, seed=7)
+        pts, T_cf = synthetic.partial_view(mesh, n_points=300, noise_mm=1.0, seed=7)
         T_true = np.linalg.inv(T_cf)
         vn = np.asarray(to_open3d(mesh).vertex_normals)
-        model = C.VertexModel(jnp.asarray(mesh.vertices), jnp.asarray(vn))
-        cfg = I.ICPConfig(correspondence="vertex_nn", max_iterations=60, step_tol_mm=1e-9, step_tol_rad=1e-11,
+        model = correspondences.VertexModel(jnp.asarray(mesh.vertices), jnp.asarray(vn))
+        cfg = icp.ICPConfig(correspondence="vertex_nn", max_iterations=60, step_tol_mm=1e-9, step_tol_rad=1e-11,
                           damping=0.0)
         P = jnp.asarray(pts)
         w = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.0, len(pts)))
         T0 = jnp.asarray(T_true)
         # the implicit gradient is that of a fixed point: check the solver reached one (with exact NN to
         # vertices, noisy views can also end in a 2-cycle of correspondence sets, where it does not apply)
-        assert bool(I.icp(model, P, w, T0, cfg=cfg).converged)
+        assert bool(icp.icp(model, P, w, T0, cfg=cfg).converged)
         M = jnp.asarray(np.random.default_rng(1).standard_normal((3, 4)))
         loss = lambda pose: jnp.sum(pose[:3, :] * M)
-        gp, gw = jax.grad(lambda p, ww: loss(D.implicit_pose(model, p, ww, T0, cfg)), (0, 1))(P, w)
+        gp, gw = jax.grad(lambda p, ww: loss(diff.implicit_pose(model, p, ww, T0, cfg)), (0, 1))(P, w)
         rng = np.random.default_rng(2)
         Vp = jnp.asarray(rng.standard_normal(P.shape))
         Vw = jnp.asarray(rng.standard_normal(w.shape))
-        f = lambda p, ww: float(loss(I.icp(model, p, ww, T0, cfg=cfg).pose))
+        f = lambda p, ww: float(loss(icp.icp(model, p, ww, T0, cfg=cfg).pose))
         eps = 1e-5
         fd_p = (f(P + eps * Vp, w) - f(P - eps * Vp, w)) / (2 * eps)
         fd_w = (f(P, w + eps * Vw) - f(P, w - eps * Vw)) / (2 * eps)
         assert abs(float(jnp.sum(gp * Vp)) - fd_p) < 1e-5 * max(1.0, abs(fd_p)), (float(jnp.sum(gp * Vp)), fd_p)
         assert abs(float(jnp.sum(gw * Vw)) - fd_w) < 1e-5 * max(1.0, abs(fd_w)), (float(jnp.sum(gw * Vw)), fd_w)
         # unrolled fixed steps agree with the implicit gradient once converged
-        gu = jax.grad(lambda p: loss(D.unrolled_pose(model, p, w, T0, cfg._replace(max_iterations=12))))(P)
+        gu = jax.grad(lambda p: loss(diff.unrolled_pose(model, p, w, T0, cfg._replace(max_iterations=12))))(P)
         np.testing.assert_allclose(gu, gp, rtol=1e-3, atol=1e-6 * float(jnp.max(jnp.abs(gp))) + 1e-9)
 
 
@@ -220,7 +220,7 @@ def test_closed_form_smallest_eigenvalue_matches_numpy():
     for scale in ([30.0, 20.0, 10.0], [40.0, 25.0, 1e-3], [5.0, 5.0, 5.0]):  # generic, nearly planar, isotropic
         Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
         A = Q @ np.diag(np.square(scale)) @ Q.T
-        got = float(I._min_eig_sym3(jnp.asarray(A, jnp.float32)))
+        got = float(icp._min_eig_sym3(jnp.asarray(A, jnp.float32)))
         assert abs(got - np.linalg.eigvalsh(A)[0]) <= 1e-6 * np.trace(A) + 1e-6
 
 
@@ -228,10 +228,10 @@ def test_closed_form_smallest_eigenvalue_matches_numpy():
 def test_statistics_belong_to_the_returned_pose(field, view):
     pts, T_true, c = view
     P = jnp.asarray(pts, jnp.float32)
-    T0 = jnp.asarray(S.perturb(T_true, np.radians(3.0), 3.0, c, np.random.default_rng(11)), jnp.float32)
-    r = I.icp(field, P, None, T0, cfg=I.ICPConfig(max_iterations=4, step_tol_mm=0.0, step_tol_rad=0.0))
+    T0 = jnp.asarray(synthetic.perturb(T_true, np.radians(3.0), 3.0, c, np.random.default_rng(11)), jnp.float32)
+    r = icp.icp(field, P, None, T0, cfg=icp.ICPConfig(max_iterations=4, step_tol_mm=0.0, step_tol_rad=0.0))
     # a zero-iteration run at the returned pose evaluates there and nowhere else
-    z = I.icp(field, P, None, r.pose, cfg=I.ICPConfig(max_iterations=0))
+    z = icp.icp(field, P, None, r.pose, cfg=icp.ICPConfig(max_iterations=0))
     assert int(r.iterations) == 4 and int(z.iterations) == 0
     assert int(r.n_inliers) == int(z.n_inliers)
     np.testing.assert_allclose(float(r.rmse_mm), float(z.rmse_mm), rtol=1e-4)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from mreg.geometry import se3_np
-from mreg.registration import correspondences as C
-from mreg.registration import icp as I
+from mreg.registration import correspondences
+from mreg.registration import icp
 from mreg.registration.kernels import KernelError, check_kernel, kernel_weight
 from mreg.registration.priors import HipPrior, PosePrior, pose_prior, prior_normal_equations
 
@@ -27,7 +27,7 @@ def _surface(n=45, spacing_mm=1.0):
 
 def _model():
     v, n = _surface()
-    return C.VertexModel(jnp.asarray(v, jnp.float32), jnp.asarray(n, jnp.float32)), v, n
+    return correspondences.VertexModel(jnp.asarray(v, jnp.float32), jnp.asarray(n, jnp.float32)), v, n
 
 
 def _offset():
@@ -40,7 +40,7 @@ def _points(v, T_model_points, step=7):
     return se3_np.transform_points(se3_np.inverse(T_model_points), p)
 
 
-CFG = I.ICPConfig(max_iterations=40, correspondence="vertex_nn", step_tol_mm=1e-5, step_tol_rad=1e-7)
+CFG = icp.ICPConfig(max_iterations=40, correspondence="vertex_nn", step_tol_mm=1e-5, step_tol_rad=1e-7)
 
 
 def _cost(prior, A, centroid):
@@ -116,16 +116,16 @@ def test_strong_pose_prior_holds_the_reference_and_a_zero_one_is_plain_icp():
     model, v, _ = _model()
     T_true = _offset()
     pts = jnp.asarray(_points(v, T_true), jnp.float32)
-    plain = I.icp(model, pts, None, None, cfg=CFG)
+    plain = icp.icp(model, pts, None, None, cfg=CFG)
     assert np.abs(np.asarray(plain.pose) - T_true).max() < 0.02  # ICP alone finds the offset
     T_ref = se3_np.exp(np.array([0.3, 0.2, -0.1, 0.002, 0.001, -0.003]))
-    held = I.icp(model, pts, None, None, prior=pose_prior(T_ref, 1e-4, 1e-5), cfg=CFG)
+    held = icp.icp(model, pts, None, None, prior=pose_prior(T_ref, 1e-4, 1e-5), cfg=CFG)
     np.testing.assert_allclose(np.asarray(held.pose), T_ref, atol=1e-3)
-    free = I.icp(model, pts, None, None, prior=PosePrior(jnp.asarray(T_ref, jnp.float32), jnp.zeros((6, 6))), cfg=CFG)
+    free = icp.icp(model, pts, None, None, prior=PosePrior(jnp.asarray(T_ref, jnp.float32), jnp.zeros((6, 6))), cfg=CFG)
     np.testing.assert_allclose(np.asarray(free.pose), np.asarray(plain.pose), atol=1e-5)
     assert int(free.iterations) == int(plain.iterations)
     # a moderate prior lands between the data's pose and the reference
-    mid = I.icp(model, pts, None, None, prior=pose_prior(T_ref, 0.05, 0.05), cfg=CFG)
+    mid = icp.icp(model, pts, None, None, prior=pose_prior(T_ref, 0.05, 0.05), cfg=CFG)
     d_true = np.linalg.norm(np.asarray(mid.pose)[:3, 3] - T_true[:3, 3])
     d_ref = np.linalg.norm(np.asarray(mid.pose)[:3, 3] - T_ref[:3, 3])
     assert d_true > 0.05 and d_ref > 0.05
@@ -138,8 +138,8 @@ def test_hip_prior_enters_as_a_prior_term():
     pts = jnp.asarray(_points(v, _offset()), jnp.float32)
     hip = HipPrior(jnp.asarray([5.0, 60.0, -300.0], jnp.float32), jnp.asarray([4.0, 62.0, -300.0], jnp.float32),
                    jnp.eye(3, dtype=jnp.float32) * 10.0)
-    one = I.icp(model, pts, None, None, prior=hip, cfg=CFG)
-    both = I.icp(model, pts, None, None, prior=(hip, PosePrior(jnp.eye(4), jnp.zeros((6, 6)))), cfg=CFG)
+    one = icp.icp(model, pts, None, None, prior=hip, cfg=CFG)
+    both = icp.icp(model, pts, None, None, prior=(hip, PosePrior(jnp.eye(4), jnp.zeros((6, 6)))), cfg=CFG)
     np.testing.assert_allclose(np.asarray(both.pose), np.asarray(one.pose), atol=1e-5)
     assert np.abs(np.asarray(one.pose) - _offset()).max() > 0.05  # the hip term pulled it
 
@@ -166,9 +166,9 @@ def test_occlusion_aware_kernel_is_narrow_behind_the_surface():
 def test_normal_compatible_accepts_either_sign_and_rejects_other_orientations():
     n = np.array([[0.0, 0.0, 1.0]] * 4)
     m = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [np.sin(0.5), 0.0, np.cos(0.5)], [1.0, 0.0, 0.0]])
-    np.testing.assert_array_equal(np.asarray(C.normal_compatible(jnp.asarray(m), jnp.asarray(n), 0.9)),
+    np.testing.assert_array_equal(np.asarray(correspondences.normal_compatible(jnp.asarray(m), jnp.asarray(n), 0.9)),
                                   [True, True, False, False])
-    np.testing.assert_array_equal(np.asarray(C.normal_compatible(jnp.asarray(m.T), jnp.asarray(n.T), 0.0, axis=0)),
+    np.testing.assert_array_equal(np.asarray(correspondences.normal_compatible(jnp.asarray(m.T), jnp.asarray(n.T), 0.0, axis=0)),
                                   [True] * 4)
 
 
@@ -184,12 +184,12 @@ def test_normal_gate_and_behind_kernel_drop_the_pairs_the_labeller_rejects():
     rot = se3_np.exp(np.array([0, 0, 0, np.radians(60.0), 0, 0]))[:3, :3]
     nrm[turned] = nrm[turned] @ rot.T
     cfg = CFG._replace(max_iterations=0, min_normal_cos=0.9)
-    r = I.icp(model, jnp.asarray(p, jnp.float32), None, None, cfg=cfg, normals=jnp.asarray(nrm, jnp.float32))
+    r = icp.icp(model, jnp.asarray(p, jnp.float32), None, None, cfg=cfg, normals=jnp.asarray(nrm, jnp.float32))
     assert int(r.n_inliers) == int((~turned).sum())
-    no_gate = I.icp(model, jnp.asarray(p, jnp.float32), None, None, cfg=CFG._replace(max_iterations=0))
+    no_gate = icp.icp(model, jnp.asarray(p, jnp.float32), None, None, cfg=CFG._replace(max_iterations=0))
     assert int(no_gate.n_inliers) == len(idx)
-    with pytest.raises(I.RegistrationError, match="normals"):
-        I.icp(model, jnp.asarray(p, jnp.float32), None, None, cfg=cfg)
+    with pytest.raises(icp.RegistrationError, match="normals"):
+        icp.icp(model, jnp.asarray(p, jnp.float32), None, None, cfg=cfg)
     # residual sign: points moved 2 mm along (behind) / against (in front of) the normal, which faces +z
     from mreg.registration.icp import _evaluate, _prepare
 
@@ -198,7 +198,7 @@ def test_normal_gate_and_behind_kernel_drop_the_pairs_the_labeller_rejects():
         pp = _prepare(jnp.asarray(q, jnp.float32), None, None)
         A = jnp.asarray(se3_np.translation(np.asarray(pp.centroid)), jnp.float32)
         c = CFG._replace(kernel="tukey", kernel_scale_mm=5.0, kernel_scale_behind_mm=1.5)
-        _, w, gate, _ = _evaluate(C.vertex_nn, model, A, pp.pc, pp.w0, pp.valid, c)
+        _, w, gate, _ = _evaluate(correspondences.vertex_nn, model, A, pp.pc, pp.w0, pp.valid, c)
         inner = np.asarray(gate) & (np.abs(v[idx, 0]) < 15) & (np.abs(v[idx, 1]) < 15)  # away from the patch's rim
         assert inner.sum() > 50
         assert np.all(np.asarray(w)[inner] > 0.5) == weighted and np.all(np.asarray(w)[inner] == 0.0) != weighted
@@ -208,12 +208,12 @@ def test_kdtree_correspondence_is_the_brute_force_nearest_vertex_and_skips_paddi
     rng = np.random.default_rng(0)
     v = rng.uniform(-20, 20, (700, 3)).astype(np.float32)
     nrm = rng.normal(size=(700, 3)).astype(np.float32)
-    padded = C.VertexModel(jnp.asarray(np.concatenate([v, np.full((324, 3), np.inf, np.float32)])),
+    padded = correspondences.VertexModel(jnp.asarray(np.concatenate([v, np.full((324, 3), np.inf, np.float32)])),
                            jnp.asarray(np.concatenate([nrm, np.zeros((324, 3), np.float32)])))
     x = jnp.asarray(rng.uniform(-25, 25, (300, 3)), jnp.float32)
-    q, n, ok = C.vertex_kdtree(padded, x)
-    q_ref, n_ref, ok_ref = C.vertex_nn(C.VertexModel(jnp.asarray(v), jnp.asarray(nrm)), x)
+    q, n, ok = correspondences.vertex_kdtree(padded, x)
+    q_ref, n_ref, ok_ref = correspondences.vertex_nn(correspondences.VertexModel(jnp.asarray(v), jnp.asarray(nrm)), x)
     np.testing.assert_array_equal(np.asarray(q), np.asarray(q_ref))
     np.testing.assert_array_equal(np.asarray(n), np.asarray(n_ref))
     assert np.all(np.asarray(ok)) and np.all(np.asarray(ok_ref))
-    assert "vertex_kdtree" in C.CORRESPONDENCES
+    assert "vertex_kdtree" in correspondences.CORRESPONDENCES

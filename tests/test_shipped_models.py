@@ -8,7 +8,7 @@ from mreg.data.make import capture_to_record
 from mreg.models import ModelMismatchError
 from mreg.sim import capture, motion
 from mreg.sim.leg import leg_axes
-from mreg.train import checkpoint as C, loop as L, steps as St
+from mreg.train import checkpoint, loop, steps
 from mreg.train.commands import gt_arrays
 
 @pytest.fixture(scope="module")
@@ -31,9 +31,9 @@ def fresh_capture():
 @pytest.mark.slow
 @pytest.mark.parametrize("network", ["segmenter", "localiser"])
 def test_shipped_checkpoint_works_on_a_fresh_capture(network, fresh_capture):
-    task, state, cfg = L.load_trained(C.SHIPPED_MODELS_DIR / network, "best")
+    task, state, cfg = loop.load_trained(checkpoint.SHIPPED_MODELS_DIR / network, "best")
     arrays = gt_arrays(cfg, fresh_capture, np.arange(len(fresh_capture["session"])))
-    per = L.evaluate_arrays(task, St.make_eval_step(task), state, arrays, 2)
+    per = loop.evaluate_arrays(task, steps.make_eval_step(task), state, arrays, 2)
     if network == "segmenter":
         assert np.mean(per["weighted_iou"]) > 0.5  # against the simulator's ground truth
     else:
@@ -43,12 +43,12 @@ def test_shipped_checkpoint_works_on_a_fresh_capture(network, fresh_capture):
 def test_shipped_checkpoint_refuses_another_width():
     import jax
 
-    cfg = C.read_config(C.SHIPPED_MODELS_DIR / "segmenter")
+    cfg = checkpoint.read_config(checkpoint.SHIPPED_MODELS_DIR / "segmenter")
     cfg.model.base_width = int(cfg.model.base_width) * 2
-    task = St.make_task(cfg)
-    template = jax.eval_shape(lambda: St.init_state(task, 0))
+    task = steps.make_task(cfg)
+    template = jax.eval_shape(lambda: steps.init_state(task, 0))
     with pytest.raises(ModelMismatchError, match="base_width"):
-        C.restore(C.SHIPPED_MODELS_DIR / "segmenter", template, "best", expected_signature=C.model_cfg_signature(cfg.model))
+        checkpoint.restore(checkpoint.SHIPPED_MODELS_DIR / "segmenter", template, "best", expected_signature=checkpoint.model_cfg_signature(cfg.model))
 
 
 def _flat(d, prefix=""):
@@ -63,8 +63,8 @@ def test_shipped_configs_read_complete_with_their_saved_values(name):
 
     from mreg.configs import CONFIGS_DIR
 
-    saved = _flat(json.loads((C.SHIPPED_MODELS_DIR / name / "config.json").read_text()))
-    cfg = _flat(C.read_config(C.SHIPPED_MODELS_DIR / name).to_dict())
+    saved = _flat(json.loads((checkpoint.SHIPPED_MODELS_DIR / name / "config.json").read_text()))
+    cfg = _flat(checkpoint.read_config(checkpoint.SHIPPED_MODELS_DIR / name).to_dict())
     default = _flat(load_config(CONFIGS_DIR / f"train_{cfg['task']}.py").to_dict())
     assert set(default) <= set(cfg)
     for key, value in saved.items():

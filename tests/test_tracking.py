@@ -9,7 +9,7 @@ import pytest
 from mreg.config import load_config
 from mreg.geometry.pose_error import pose_errors
 from mreg.io.frames import save_frame
-from mreg.tracking import pipeline as PL
+from mreg.tracking import pipeline
 from mreg.tracking.run import track
 
 pytestmark = pytest.mark.slow
@@ -30,7 +30,7 @@ def setup():
                                                         *tidy_overrides("sim.")])
     src = SimSource(cfg.sim)
     frames = list(src.frames())
-    pipe = PL.Pipeline.build(cfg, load_model_for(cfg, src.bench.knee))
+    pipe = pipeline.Pipeline.build(cfg, load_model_for(cfg, src.bench.knee))
     return cfg, pipe, frames
 
 
@@ -50,13 +50,13 @@ def _error(pipe, est, frame):
 def test_acquires_tracks_and_reacquires_after_the_camera_moves(setup):
     cfg, pipe, frames = setup
     ests = _run(pipe, frames)
-    assert ests[0].mode == PL.ACQUIRE and ests[0].accepted and "localise" in ests[0].stage_ms
+    assert ests[0].mode == pipeline.ACQUIRE and ests[0].accepted and "localise" in ests[0].stage_ms
     for est, f in zip(ests, frames):
         if est.accepted:
             t, r = _error(pipe, est, f)
             assert t < 2.0 and r < 2.0, (est.index, t, r)
     # while tracking the localiser is off the per-frame path
-    assert all("localise" not in e.stage_ms for e in ests[1:4]) and all(e.mode == PL.TRACK for e in ests[1:4])
+    assert all("localise" not in e.stage_ms for e in ests[1:4]) and all(e.mode == pipeline.TRACK for e in ests[1:4])
     # the camera jumps to a new pose at frame 4: the tracked registration is refused, then re-acquired
     assert not ests[4].accepted and any(f.startswith("rejected") for f in ests[4].flags)
     assert any(e.accepted for e in ests[5:])
@@ -173,7 +173,7 @@ def test_nothing_compiles_after_the_warm_up(setup, caplog):
             ests = _run(pipe, frames)
     finally:
         jax.config.update("jax_log_compiles", False)
-    assert sum(e.accepted for e in ests) >= 6 and any(e.mode == PL.LOST for e in ests)
+    assert sum(e.accepted for e in ests) >= 6 and any(e.mode == pipeline.LOST for e in ests)
     compiled = [r.getMessage()[:120] for r in caplog.records if "Compiling" in r.getMessage()]
     assert compiled == []
 
@@ -181,7 +181,7 @@ def test_nothing_compiles_after_the_warm_up(setup, caplog):
 def test_depth_correction_undoes_a_known_device_bias(setup):
     """Frames read through a unit with a smooth 3 mm bias: with the unit's correction the pipeline's poses are
     those of the unbiased frames; without it they move."""
-    from mreg.data import depth_correction as DC
+    from mreg.data import depth_correction
     from mreg.geometry import se3_np
 
     cfg, pipe, frames = setup
@@ -190,14 +190,14 @@ def test_depth_correction_undoes_a_known_device_bias(setup):
     xs, ys = np.linspace(-0.66, 0.66, gx), np.linspace(-0.38, 0.38, gy)
     bias = (3.0 + 2.0 * np.sin(6.0 * xs[None, :]) * np.cos(4.0 * ys[:, None])).astype(np.float32)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
-    corr = DC.DepthCorrection(bias_mm=bias, x_range=f32((-0.66, 0.66)), y_range=f32((-0.38, 0.38)),
+    corr = depth_correction.DepthCorrection(bias_mm=bias, x_range=f32((-0.66, 0.66)), y_range=f32((-0.38, 0.38)),
                               z_ref_mm=f32(500.0), T_depth_colour=f32(T_depth_colour),
                               T_colour_depth=f32(se3_np.inverse(T_depth_colour)))
 
     def biased(frame):
         p = se3_np.transform_points(T_depth_colour, frame.xyz.reshape(-1, 3).astype(np.float64))
         z = np.where(p[:, 2] > 0, p[:, 2], 1.0)
-        e = np.asarray(DC.error_mm(corr, p.astype(np.float32)), np.float64)
+        e = np.asarray(depth_correction.error_mm(corr, p.astype(np.float32)), np.float64)
         p = p * ((z + e) / z)[:, None]
         xyz = se3_np.transform_points(se3_np.inverse(T_depth_colour), p).reshape(frame.xyz.shape)
         return dataclasses.replace(frame, xyz=np.where(frame.valid[..., None], xyz, 0.0).astype(np.float32))

@@ -9,13 +9,13 @@ import pytest
 
 from mreg.config import ConfigError, load_config
 from mreg.configs import CONFIGS_DIR
-from mreg.train import commands as Cm
+from mreg.train import commands
 
 
 def _parser():
     p = argparse.ArgumentParser()
     p.add_argument("--config", default=str(CONFIGS_DIR / "train_segmenter.py"))
-    Cm.add_network_arg(p)
+    commands.add_network_arg(p)
     return p
 
 
@@ -29,10 +29,10 @@ def test_network_positional_picks_the_default_config():
 @pytest.mark.parametrize("name", ["train_segmenter.py", "train_localiser.py", "sweep.py"])
 def test_configs_build_tasks(name):
     """Every setting the task holds is the config's value (the config files are the one home of the defaults)."""
-    from mreg.train import steps as St
+    from mreg.train import steps
 
     cfg = load_config(CONFIGS_DIR / name)
-    task = St.make_task(cfg, 1000)
+    task = steps.make_task(cfg, 1000)
     assert task.kind == cfg.task and task.loss_kind == cfg.loss.kind
     assert task.steps_per_epoch == 1000 // cfg.train.batch_size
     assert (task.monitor, task.monitor_mode, task.ema_decay) == (cfg.train.monitor, cfg.train.monitor_mode,
@@ -54,33 +54,33 @@ def test_configs_build_tasks(name):
 
 
 def test_a_missing_config_key_is_an_error():
-    from mreg.train import steps as St
+    from mreg.train import steps
 
     cfg = load_config(CONFIGS_DIR / "train_segmenter.py")
     del cfg.train["ema_decay"]
     with pytest.raises(AttributeError, match="ema_decay"):
-        St.make_task(cfg)
+        steps.make_task(cfg)
 
 
 def test_a_model_override_reaches_the_network():
     import jax
 
-    from mreg.train import steps as St
+    from mreg.train import steps
 
     cfg = load_config(CONFIGS_DIR / "train_segmenter.py", ["model.base_width=6", "model.depth=2", "model.in_channels=4"])
-    task = St.make_task(cfg)
-    params = jax.eval_shape(lambda: St.init_state(task, 0)).params
+    task = steps.make_task(cfg)
+    params = jax.eval_shape(lambda: steps.init_state(task, 0)).params
     assert params["down0"]["conv0"]["kernel"].shape == (3, 3, 4, 6)  # 4 input channels, width 6
     assert params["bottom"]["conv0"]["kernel"].shape == (3, 3, 12, 24)  # depth 2: 6-12, bottom 24
     assert "down2" not in params
-    loc = St.make_task(load_config(CONFIGS_DIR / "train_localiser.py", ["model.widths=(4, 8, 8, 8, 6)"]))
-    assert jax.eval_shape(lambda: St.init_state(loc, 0)).params["conv4"]["kernel"].shape == (3, 3, 8, 6)
+    loc = steps.make_task(load_config(CONFIGS_DIR / "train_localiser.py", ["model.widths=(4, 8, 8, 8, 6)"]))
+    assert jax.eval_shape(lambda: steps.init_state(loc, 0)).params["conv4"]["kernel"].shape == (3, 3, 8, 6)
 
 
 def test_prepare_localiser_arrays_moves_the_centre_with_the_pixels():
     rgb = np.zeros((1, 40, 60, 3), np.uint8)
     rgb[0, 20:24, 30:34] = 200  # a 4x4 block, centre (21.5, 31.5)
-    out = Cm.prepare_localiser_arrays(rgb, np.array([[21.5, 31.5]]), crop_hw=(32, 48), downscale=2)
+    out = commands.prepare_localiser_arrays(rgb, np.array([[21.5, 31.5]]), crop_hw=(32, 48), downscale=2)
     assert out["rgb"].shape == (1, 16, 24, 3)
     r, c = out["centre_rc"][0]
     m = out["rgb"][0, ..., 0].astype(float)
@@ -91,7 +91,7 @@ def test_prepare_localiser_arrays_moves_the_centre_with_the_pixels():
 def test_network_must_match_config():
     cfg = load_config(CONFIGS_DIR / "train_localiser.py")
     with pytest.raises(ConfigError, match="task 'localiser' but the command asks for 'segmenter'"):
-        Cm.train_cmd(cfg, Path("/nonexistent"), argparse.Namespace(network="segmenter"))
+        commands.train_cmd(cfg, Path("/nonexistent"), argparse.Namespace(network="segmenter"))
 
 
 TINY_SEG = ["model.base_width=4", "model.depth=1", "train.batch_size=4", "train.eval_batch_size=8",
@@ -104,11 +104,11 @@ TINY_SEG = ["model.base_width=4", "model.depth=1", "train.batch_size=4", "train.
 def test_train_then_evaluate_segmenter(tmp_path):
     from mreg.config import to_dict
     from mreg.models import model_signature
-    from mreg.train import checkpoint as C, loop as L, steps as St
+    from mreg.train import checkpoint, loop, steps
 
     cfg = load_config(CONFIGS_DIR / "train_segmenter.py", TINY_SEG)
     args = argparse.Namespace(network="segmenter")
-    r = Cm.train_cmd(cfg, tmp_path / "run", args)
+    r = commands.train_cmd(cfg, tmp_path / "run", args)
     assert {"weighted_iou", "weighted_pa", "iou", "pa", "precision", "recall"} <= set(r)
     assert r["task"] == "segmenter" and r["epochs_run"] == 1 and r["n_train"] == 12 and r["n_test"] == 4
     ckpt = tmp_path / "run" / "checkpoints"
@@ -117,16 +117,16 @@ def test_train_then_evaluate_segmenter(tmp_path):
     assert saved == to_dict(cfg)
     assert saved["model"]["base_width"] == 4 and saved["augment"]["crop_size"] == 16
     assert json.loads((ckpt / "signature.json").read_text()) == model_signature(cfg.model.to_dict())
-    assert to_dict(C.read_config(ckpt)) == to_dict(cfg)
+    assert to_dict(checkpoint.read_config(ckpt)) == to_dict(cfg)
     # restore round trip: the best state, evaluated on the test split again, gives the reported metrics
-    task, state, _ = L.load_trained(ckpt)
+    task, state, _ = loop.load_trained(ckpt)
     assert int(state.step) == r["best_step"] and task.model.base_width == 4
-    test = L.summarize_task(task, L.evaluate_arrays(task, St.make_eval_step(task), state,
-                                                    Cm.training_data(cfg)["test"], cfg.train.eval_batch_size))
+    test = loop.summarize_task(task, loop.evaluate_arrays(task, steps.make_eval_step(task), state,
+                                                    commands.training_data(cfg)["test"], cfg.train.eval_batch_size))
     for k in ("weighted_iou", "iou", "precision", "recall"):
         assert test[k] == pytest.approx(r[k], rel=1e-6, abs=1e-7), k
     ev_cfg = load_config(CONFIGS_DIR / "train_segmenter.py", TINY_SEG + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
-    e = Cm.evaluate_cmd(ev_cfg, tmp_path / "ev", args)
+    e = commands.evaluate_cmd(ev_cfg, tmp_path / "ev", args)
     assert e["n_images"] == 6 and 0 <= e["weighted_iou"] <= 1 and e["step"] == r["best_step"]
     assert set(json.loads((tmp_path / "run" / "results.json").read_text())) >= set(r) - {"history"}
 
@@ -137,10 +137,10 @@ def test_evaluate_localiser_reports_full_resolution_pixels(tmp_path):
             "data.source='synthetic'", "data.n_synthetic=16", "data.input_hw=(48, 80)", "data.downscale=2",
             "train.progress=False", "train.ckpt_every_steps=0", "eval.n_images=4", "eval.source=synthetic"]
     cfg = load_config(CONFIGS_DIR / "train_localiser.py", over)
-    r = Cm.train_cmd(cfg, tmp_path / "run", argparse.Namespace(network="localiser"))
+    r = commands.train_cmd(cfg, tmp_path / "run", argparse.Namespace(network="localiser"))
     assert r["loc_error_px_mean"] == pytest.approx(2 * r["loc_error_input_px_mean"])
     ev = load_config(CONFIGS_DIR / "train_localiser.py", over + [f"eval.checkpoint='{tmp_path / 'run' / 'checkpoints'}'"])
-    e = Cm.evaluate_cmd(ev, tmp_path / "ev", argparse.Namespace(network="localiser"))
+    e = commands.evaluate_cmd(ev, tmp_path / "ev", argparse.Namespace(network="localiser"))
     assert {"loc_error_px_mean", "loc_error_px_sd"} <= set(e) and e["n_images"] == 4
 
 
@@ -148,12 +148,12 @@ def test_a_checkpoint_config_without_a_newer_key_reads_complete(tmp_path):
     """read_config fills the keys an older checkpoint lacks from the current defaults, keeps the saved ones,
     and locks the result."""
     from mreg.config import to_dict
-    from mreg.train import checkpoint as C
+    from mreg.train import checkpoint
 
     saved = to_dict(load_config(CONFIGS_DIR / "train_segmenter.py", ["model.base_width=4", "optim.lr=0.01"]))
     del saved["train"]["ema_decay"], saved["augment"]["photometric"], saved["eval"]
     (tmp_path / "config.json").write_text(json.dumps(saved))
-    cfg = C.read_config(tmp_path)
+    cfg = checkpoint.read_config(tmp_path)
     default = load_config(CONFIGS_DIR / "train_segmenter.py")
     assert cfg.train.ema_decay == default.train.ema_decay == 0.0
     assert cfg.augment.photometric is True and cfg.eval.to_dict() == default.eval.to_dict()
@@ -162,18 +162,18 @@ def test_a_checkpoint_config_without_a_newer_key_reads_complete(tmp_path):
     with pytest.raises(AttributeError, match="locked"):
         cfg.train.new_key = 1
     (tmp_path / "config.json").write_text(json.dumps(dict(saved, task="resnet")))
-    with pytest.raises(C.CheckpointError, match="task"):
-        C.read_config(tmp_path)
+    with pytest.raises(checkpoint.CheckpointError, match="task"):
+        checkpoint.read_config(tmp_path)
 
 
 def _tiny_dataset(directory, n=10):
     """A dataset folder of n captures whose automatic labels differ from the simulator's."""
-    from mreg.data import dataset as D
+    from mreg.data import dataset
 
     rng = np.random.default_rng(0)
     recs = []
     for i in range(n):
-        rec = {k: np.zeros(shape if shape is not None else (180, 220, 3), dtype) for k, (dtype, shape) in D.SHARD_KEYS.items()}
+        rec = {k: np.zeros(shape if shape is not None else (180, 220, 3), dtype) for k, (dtype, shape) in dataset.SHARD_KEYS.items()}
         rec["rgb"] = rng.integers(0, 256, rec["rgb"].shape, dtype=np.uint8)
         rec["crop_origin"] = np.array([2 * i, 6 * i], np.int32)  # where the 160x160 crop lies in the image
         rec["valid"][:] = True
@@ -184,18 +184,18 @@ def _tiny_dataset(directory, n=10):
         rec["session"], rec["camera_pose_id"] = np.int32(i), np.int32(0)
         recs.append(rec)
     (directory / "shards").mkdir(parents=True)
-    D.write_shard(directory / "shards" / "shard_00000.npz", recs)
+    dataset.write_shard(directory / "shards" / "shard_00000.npz", recs)
     (directory / "index.json").write_text(json.dumps({"shards": ["shard_00000.npz"]}))
 
 
 def test_training_data_labels_auto_or_ground_truth(tmp_path):
     _tiny_dataset(tmp_path / "ds")
     over = [f"data.dir='{tmp_path / 'ds'}'"]
-    auto = Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over))
-    gt = Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='ground_truth'"]))
-    from mreg.data import dataset as D
+    auto = commands.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over))
+    gt = commands.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='ground_truth'"]))
+    from mreg.data import dataset
 
-    ds = D.load_dataset(tmp_path / "ds")
+    ds = dataset.load_dataset(tmp_path / "ds")
     for split in ("train", "val", "test"):
         assert len(gt[split]["label"]) == len(auto[split]["label"]) > 0
         # the simulator's femur class on the valid-depth pixels
@@ -208,4 +208,4 @@ def test_training_data_labels_auto_or_ground_truth(tmp_path):
                     for c in a["rgb"]]
             assert all(sum(h) == 1 for h in hits)
     with pytest.raises(ConfigError, match="data.labels must be 'auto' or 'ground_truth'"):
-        Cm.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='oracle'"]))
+        commands.training_data(load_config(CONFIGS_DIR / "train_segmenter.py", over + ["data.labels='oracle'"]))

@@ -7,13 +7,13 @@ import textwrap
 
 import pytest
 
-from mreg.train import parallel as Par
+from mreg.train import parallel
 
 SCRIPT = textwrap.dedent("""
     import os
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     import numpy as np, jax
-    from mreg.train import parallel as Par, steps as St, synthetic as S
+    from mreg.train import parallel, steps, synthetic
     assert jax.device_count() == 4, jax.devices()
     from mreg.config import load_config
     from mreg.configs import CONFIGS_DIR
@@ -21,15 +21,15 @@ SCRIPT = textwrap.dedent("""
         "model.dropout=0.2", "loss.kind='paper_mse'", "loss.relu_pretrain_epochs=1", "optim.lr=3e-3",
         "optim.schedule='constant'", "optim.warmup_steps=0", "optim.clip_norm=0.0", "train.batch_size=8",
         "train.epochs=2", "data.stored_size=24", "augment.crop_size=16"])
-    task = St.make_task(cfg, 8)
-    d = S.segmenter_arrays(8, 24, 0)
-    mesh = Par.make_mesh()
-    ts, es = Par.make_sharded_steps(task, mesh)
-    one = St.make_train_step(task)
-    s1 = St.init_state(task, 0)
-    s4 = Par.replicate(St.init_state(task, 0), mesh)
+    task = steps.make_task(cfg, 8)
+    d = synthetic.segmenter_arrays(8, 24, 0)
+    mesh = parallel.make_mesh()
+    ts, es = parallel.make_sharded_steps(task, mesh)
+    one = steps.make_train_step(task)
+    s1 = steps.init_state(task, 0)
+    s4 = parallel.replicate(steps.init_state(task, 0), mesh)
     for _ in range(3):
-        b = Par.shard_batch(d, mesh)
+        b = parallel.shard_batch(d, mesh)
         assert len(b["xyz"].sharding.device_set) == 4
         assert b["xyz"].addressable_shards[0].data.shape == (2, 24, 24, 3)
         s4, m4 = ts(s4, b)
@@ -38,12 +38,12 @@ SCRIPT = textwrap.dedent("""
     np.testing.assert_allclose(float(m4["loss"]), float(m1["loss"]), rtol=1e-5)
     for a, c in zip(jax.tree_util.tree_leaves(s4), jax.tree_util.tree_leaves(s1)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-4, atol=1e-6)
-    e4 = es(s4, Par.shard_batch(d, mesh)); e1 = St.make_eval_step(task)(s1, d)
+    e4 = es(s4, parallel.shard_batch(d, mesh)); e1 = steps.make_eval_step(task)(s1, d)
     np.testing.assert_allclose(np.asarray(e4["weighted_iou"]), np.asarray(e1["weighted_iou"]), rtol=1e-4, atol=1e-6)
     try:
-        Par.shard_batch({k: v[:6] for k, v in d.items()}, mesh)
+        parallel.shard_batch({k: v[:6] for k, v in d.items()}, mesh)
         raise SystemExit("no error for 6 rows on 4 devices")
-    except St.DataMismatchError as e:
+    except steps.DataMismatchError as e:
         assert "not divisible by 4 devices" in str(e)
     print("SHARDED_OK")
 """)
@@ -52,7 +52,7 @@ SCRIPT = textwrap.dedent("""
 @pytest.mark.slow
 def test_sharded_step_equals_single_device_on_4_fake_cpus():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    for v in Par.ENV_VARS:
+    for v in parallel.ENV_VARS:
         env.pop(v, None)
     r = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=600,
                        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -60,11 +60,11 @@ def test_sharded_step_equals_single_device_on_4_fake_cpus():
 
 
 def test_distributed_settings_from_environment():
-    assert Par.distributed_settings({}) is None
+    assert parallel.distributed_settings({}) is None
     env = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"}
-    assert Par.distributed_settings(env) == {"coordinator_address": "10.0.0.1:1234", "num_processes": 2,
+    assert parallel.distributed_settings(env) == {"coordinator_address": "10.0.0.1:1234", "num_processes": 2,
                                              "process_id": 1}
-    with pytest.raises(Par.DistributedConfigError, match="missing JAX_PROCESS_ID"):
-        Par.distributed_settings({k: v for k, v in env.items() if k != "JAX_PROCESS_ID"})
-    with pytest.raises(Par.DistributedConfigError, match=r"must be in \[0, 2\)"):
-        Par.distributed_settings(dict(env, JAX_PROCESS_ID="2"))
+    with pytest.raises(parallel.DistributedConfigError, match="missing JAX_PROCESS_ID"):
+        parallel.distributed_settings({k: v for k, v in env.items() if k != "JAX_PROCESS_ID"})
+    with pytest.raises(parallel.DistributedConfigError, match=r"must be in \[0, 2\)"):
+        parallel.distributed_settings(dict(env, JAX_PROCESS_ID="2"))

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import pytest
 
 from mreg.geometry.camera import deproject_depth, intrinsics_matrix, project
-from mreg.data import transforms as T
+from mreg.data import transforms
 
 H_IMG, W_IMG = 120, 200  # small "full image"
 K = intrinsics_matrix(150.3, 149.7, 101.4, 58.6)  # fx != fy on purpose
@@ -60,10 +60,10 @@ def test_full_image_projects_onto_itself():
 @pytest.mark.parametrize("mode", ["clamp", "pad"])
 def test_crop_keeps_projection_with_shifted_principal_point(mode):
     s = _scene()
-    c = T.crop(s, jnp.array([40.3, 70.6]), 64, mode=mode)
+    c = transforms.crop(s, jnp.array([40.3, 70.6]), 64, mode=mode)
     assert c["xyz"].shape == (64, 64, 3)
     np.testing.assert_array_equal(np.asarray(c["origin"]), [40 - 32, 71 - 32])
-    Kc = T.transformed_intrinsics(K, c["origin"], 64, "identity")
+    Kc = transforms.transformed_intrinsics(K, c["origin"], 64, "identity")
     assert _reprojection_error(c, Kc) < 1e-3
     np.testing.assert_allclose(np.asarray(c["centre"]), [50 - 8, 90 - 39])
     np.testing.assert_array_equal(np.asarray(c["label"]), np.asarray(s["label"])[8:72, 39:103])
@@ -71,49 +71,49 @@ def test_crop_keeps_projection_with_shifted_principal_point(mode):
 
 def test_crop_clamp_and_pad_at_border():
     s = _scene()
-    cl = T.crop(s, jnp.array([2.0, 195.0]), 32, mode="clamp")
+    cl = transforms.crop(s, jnp.array([2.0, 195.0]), 32, mode="clamp")
     np.testing.assert_array_equal(np.asarray(cl["origin"]), [0, W_IMG - 32])
     np.testing.assert_array_equal(np.asarray(cl["xyz"]), np.asarray(s["xyz"])[:32, -32:])
-    pd = T.crop(s, jnp.array([2.0, 195.0]), 32, mode="pad")
+    pd = transforms.crop(s, jnp.array([2.0, 195.0]), 32, mode="pad")
     np.testing.assert_array_equal(np.asarray(pd["origin"]), [2 - 16, 195 - 16])
     # rows above the image and columns right of it are invalid zeros
     assert not np.asarray(pd["valid"])[:14].any() and not np.asarray(pd["valid"])[:, 21:].any()
     assert np.all(np.asarray(pd["xyz"])[:14] == 0) and np.all(np.asarray(pd["label"])[:, 21:] == 0)
     np.testing.assert_array_equal(np.asarray(pd["xyz"])[14:, :21], np.asarray(s["xyz"])[:18, 179:])
-    Kc = T.transformed_intrinsics(K, pd["origin"], 32, "identity")
+    Kc = transforms.transformed_intrinsics(K, pd["origin"], 32, "identity")
     assert _reprojection_error(pd, Kc) < 1e-3
-    with pytest.raises(T.TransformError, match="larger than image"):
-        T.crop(s, jnp.array([0.0, 0.0]), 500)
+    with pytest.raises(transforms.TransformError, match="larger than image"):
+        transforms.crop(s, jnp.array([0.0, 0.0]), 500)
 
 
 @pytest.mark.slow
 def test_label_centre():
     s = _scene()
-    c, ok = T.label_centre(s["label"], s["valid"])
+    c, ok = transforms.label_centre(s["label"], s["valid"])
     m = (np.asarray(s["label"]) == 1) & np.asarray(s["valid"])
     r, col = np.nonzero(m)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(c), [r.mean(), col.mean()], rtol=1e-5)
-    c0, ok0 = T.label_centre(jnp.zeros((10, 20), jnp.uint8), jnp.ones((10, 20), bool))
+    c0, ok0 = transforms.label_centre(jnp.zeros((10, 20), jnp.uint8), jnp.ones((10, 20), bool))
     assert not bool(ok0)
     np.testing.assert_allclose(np.asarray(c0), [4.5, 9.5])
     # float masks work too
-    c2, _ = T.label_centre(jnp.asarray(m, jnp.float32), jnp.ones_like(s["valid"]))
+    c2, _ = transforms.label_centre(jnp.asarray(m, jnp.float32), jnp.ones_like(s["valid"]))
     np.testing.assert_allclose(np.asarray(c2), np.asarray(c), rtol=1e-5)
 
 
 @pytest.mark.slow
 def test_random_crop_is_a_window_with_origin():
     s = _scene()
-    w = T.crop(s, jnp.array([60.0, 100.0]), 80)
-    rc = T.random_crop(w, jax.random.PRNGKey(3), 48)
+    w = transforms.crop(s, jnp.array([60.0, 100.0]), 80)
+    rc = transforms.random_crop(w, jax.random.PRNGKey(3), 48)
     o = np.asarray(rc["origin"])
     xyz = np.asarray(s["xyz"])
     np.testing.assert_array_equal(np.asarray(rc["xyz"]), xyz[o[0]:o[0] + 48, o[1]:o[1] + 48])
-    Kc = T.transformed_intrinsics(K, o, 48, "identity")
+    Kc = transforms.transformed_intrinsics(K, o, 48, "identity")
     assert _reprojection_error(rc, Kc) < 1e-3
     # different keys give different windows, all inside
-    origins = {tuple(np.asarray(T.random_crop(w, jax.random.PRNGKey(i), 48)["origin"])) for i in range(12)}
+    origins = {tuple(np.asarray(transforms.random_crop(w, jax.random.PRNGKey(i), 48)["origin"])) for i in range(12)}
     assert len(origins) > 3
     for r, c in origins:
         assert 20 <= r <= 20 + 32 and 60 <= c <= 60 + 32
@@ -122,16 +122,16 @@ def test_random_crop_is_a_window_with_origin():
 def _crop(seed=0, size=64, hw=None):
     s = _scene(seed)
     if hw is None:
-        return T.crop(s, jnp.array([55.0, 97.0]), size)
+        return transforms.crop(s, jnp.array([55.0, 97.0]), size)
     # non-square window: crop a square then slice
-    c = T.crop(s, jnp.array([55.0, 97.0]), size)
+    c = transforms.crop(s, jnp.array([55.0, 97.0]), size)
     return {k: (v[:hw[0], :hw[1]] if getattr(v, "ndim", 0) >= 2 else v) for k, v in c.items()}
 
 
-@pytest.mark.parametrize("name,fn,n", [("hflip", T.hflip, 2), ("vflip", T.vflip, 2),
-                                        ("rot90", lambda s: T.rot90(s, 1), 4),
-                                        ("rot270", lambda s: T.rot90(s, -1), 4),
-                                        ("rot180", lambda s: T.rot90(s, 2), 2)])
+@pytest.mark.parametrize("name,fn,n", [("hflip", transforms.hflip, 2), ("vflip", transforms.vflip, 2),
+                                        ("rot90", lambda s: transforms.rot90(s, 1), 4),
+                                        ("rot270", lambda s: transforms.rot90(s, -1), 4),
+                                        ("rot180", lambda s: transforms.rot90(s, 2), 2)])
 def test_transform_power_is_identity(name, fn, n):
     c = _crop()
     out = c
@@ -144,7 +144,7 @@ def test_transform_power_is_identity(name, fn, n):
 
 def test_scale_inverse_is_identity_up_to_rounding():
     c = _crop()
-    out = T.scale_jitter(T.scale_jitter(c, 1.07), 1.0 / 1.07)
+    out = transforms.scale_jitter(transforms.scale_jitter(c, 1.07), 1.0 / 1.07)
     np.testing.assert_allclose(np.asarray(out["xyz"]), np.asarray(c["xyz"]), rtol=1e-6, atol=1e-4)
 
 
@@ -153,32 +153,32 @@ def test_scale_inverse_is_identity_up_to_rounding():
                                        ("hflip", "rot90"), ("rot270", "vflip", "hflip")])
 def test_transformed_points_reproject_onto_their_pixels(transform, hw):
     c = _crop(hw=hw)
-    fns = {"hflip": T.hflip, "vflip": T.vflip, "rot90": lambda s: T.rot90(s, 1),
-           "rot270": lambda s: T.rot90(s, -1), "rot180": lambda s: T.rot90(s, 2)}
+    fns = {"hflip": transforms.hflip, "vflip": transforms.vflip, "rot90": lambda s: transforms.rot90(s, 1),
+           "rot270": lambda s: transforms.rot90(s, -1), "rot180": lambda s: transforms.rot90(s, 2)}
     names = [transform] if isinstance(transform, str) else list(transform)
     out = c
     for t in names:
         out = fns[t](out)
     size = c["valid"].shape
-    Kt = T.transformed_intrinsics(K, c["origin"], size, names)
+    Kt = transforms.transformed_intrinsics(K, c["origin"], size, names)
     assert _reprojection_error(out, Kt) < 1e-3
     # without the transform the same K is badly wrong (the test can fail)
-    Kc = T.transformed_intrinsics(K, c["origin"], size, "identity")
+    Kc = transforms.transformed_intrinsics(K, c["origin"], size, "identity")
     if out["valid"].shape == size:
         assert _reprojection_error(out, Kc) > 1.0
 
 
 def test_hflip_principal_point_formula():
-    cxy = T.transformed_principal_point(K, (10, 20), (64, 48), "hflip")
+    cxy = transforms.transformed_principal_point(K, (10, 20), (64, 48), "hflip")
     np.testing.assert_allclose(cxy, [48 - 1 - (K[0, 2] - 20), K[1, 2] - 10])
-    Kr = T.transformed_intrinsics(K, (10, 20), (64, 48), "rot90")
+    Kr = transforms.transformed_intrinsics(K, (10, 20), (64, 48), "rot90")
     np.testing.assert_allclose([Kr[0, 0], Kr[1, 1]], [K[1, 1], K[0, 0]])
 
 
 def test_rot90_without_focal_swap_is_off_by_focal_ratio_only():
     c = _crop()
-    out = T.rot90(c, 1)
-    Kt = T.transformed_intrinsics(K, c["origin"], 64, "rot90")
+    out = transforms.rot90(c, 1)
+    Kt = transforms.transformed_intrinsics(K, c["origin"], 64, "rot90")
     Knoswap = Kt.copy()
     Knoswap[0, 0], Knoswap[1, 1] = K[0, 0], K[1, 1]
     err = _reprojection_error(out, Knoswap)
@@ -189,14 +189,14 @@ def test_rot90_without_focal_swap_is_off_by_focal_ratio_only():
 
 def test_scale_jitter_keeps_projection_and_zeros():
     c = _crop()
-    Kc = T.transformed_intrinsics(K, c["origin"], 64, "scale")
+    Kc = transforms.transformed_intrinsics(K, c["origin"], 64, "scale")
     for s in (0.9, 1.1):
-        out = T.scale_jitter(c, s)
+        out = transforms.scale_jitter(c, s)
         assert _reprojection_error(out, Kc) < 1e-3
         np.testing.assert_allclose(np.asarray(out["xyz"]), np.asarray(c["xyz"]) * s, rtol=1e-6)
 
 
-@pytest.mark.parametrize("fn", [T.hflip, T.vflip, lambda s: T.rot90(s, 1), lambda s: T.scale_jitter(s, 0.95)])
+@pytest.mark.parametrize("fn", [transforms.hflip, transforms.vflip, lambda s: transforms.rot90(s, 1), lambda s: transforms.scale_jitter(s, 0.95)])
 def test_invalid_pixels_stay_exact_positive_zero(fn):
     out = fn(_crop())
     xyz, valid = np.asarray(out["xyz"]), np.asarray(out["valid"])
@@ -214,9 +214,9 @@ def test_labels_and_centre_move_with_pixels():
     marker = np.zeros_like(lab)
     marker[r, col] = 1
     c2 = dict(c, marker=jnp.asarray(marker))
-    for fn, expect_lab in [(T.hflip, lab[:, ::-1]), (T.vflip, lab[::-1]),
-                           (lambda s: T.rot90(s, 1), np.rot90(lab, 1)),
-                           (lambda s: T.rot90(s, -1), np.rot90(lab, -1))]:
+    for fn, expect_lab in [(transforms.hflip, lab[:, ::-1]), (transforms.vflip, lab[::-1]),
+                           (lambda s: transforms.rot90(s, 1), np.rot90(lab, 1)),
+                           (lambda s: transforms.rot90(s, -1), np.rot90(lab, -1))]:
         out = fn(c2)
         np.testing.assert_array_equal(np.asarray(out["label"]), expect_lab)
         rr, cc = np.argwhere(np.asarray(out["marker"]))[0]
@@ -228,12 +228,12 @@ def test_labels_and_centre_move_with_pixels():
 def test_jit_and_vmap_match_plain_calls():
     crops = [_crop(seed) for seed in range(3)]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *crops)
-    for fn in [T.hflip, T.vflip, lambda s: T.rot90(s, 1), lambda s: T.rot90(s, -1)]:
+    for fn in [transforms.hflip, transforms.vflip, lambda s: transforms.rot90(s, 1), lambda s: transforms.rot90(s, -1)]:
         _assert_tree_equal(jax.jit(fn)(crops[0]), fn(crops[0]))
         vb = jax.vmap(fn)(batch)
         for i, c in enumerate(crops):
             _assert_tree_equal(jax.tree_util.tree_map(lambda a: a[i], vb), fn(c))
-    sj = lambda s, f: T.scale_jitter(s, f)
+    sj = lambda s, f: transforms.scale_jitter(s, f)
     f = jnp.array([0.9, 1.0, 1.1])
     vb = jax.vmap(sj)(batch, f)
     for i, c in enumerate(crops):
@@ -242,9 +242,9 @@ def test_jit_and_vmap_match_plain_calls():
     full = [_scene(seed) for seed in range(3)]
     fb = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *full)
     centres = jnp.array([[30.0, 40.0], [60.0, 100.0], [110.0, 190.0]])
-    cb = jax.vmap(lambda s, c: T.crop(s, c, 48))(fb, centres)
+    cb = jax.vmap(lambda s, c: transforms.crop(s, c, 48))(fb, centres)
     for i in range(3):
-        _assert_tree_equal(jax.tree_util.tree_map(lambda a: a[i], cb), T.crop(full[i], centres[i], 48))
+        _assert_tree_equal(jax.tree_util.tree_map(lambda a: a[i], cb), transforms.crop(full[i], centres[i], 48))
 
 
 @pytest.mark.slow
@@ -253,7 +253,7 @@ def test_augment_segmenter_jit_vmap_and_consistency():
     crops = [_crop(seed) for seed in range(4)]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *crops)
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
-    aug = lambda s, k: T.augment_segmenter(s, k, cfg, return_params=True)
+    aug = lambda s, k: transforms.augment_segmenter(s, k, cfg, return_params=True)
     vb, vp = jax.jit(jax.vmap(aug))(batch, keys)
     assert vb["xyz"].shape == (4, 40, 40, 3)
     seen_k = set()
@@ -267,7 +267,7 @@ def test_augment_segmenter_jit_vmap_and_consistency():
         kk = int(p_i["k"])
         seen_k.add(kk)
         names += {0: [], 1: ["rot90"], 3: ["rot270"]}[kk]
-        Kt = T.transformed_intrinsics(K, s_i["origin"], 40, names or "identity")
+        Kt = transforms.transformed_intrinsics(K, s_i["origin"], 40, names or "identity")
         assert _reprojection_error(s_i, Kt) < 1e-3
         assert 0.9 <= float(p_i["scale"]) <= 1.1
     # several keys exercise several branches
@@ -283,10 +283,10 @@ def test_rgb_flip_moves_target():
     # a bright dot at the target pixel follows the target
     rgb = rgb.at[7, 12].set(5.0)
     for horizontal in (True, False):
-        out, c = T.flip_rgb_target(rgb, centre, horizontal)
+        out, c = transforms.flip_rgb_target(rgb, centre, horizontal)
         r, col = np.unravel_index(np.argmax(np.asarray(out)[..., 0]), (30, 50))
         np.testing.assert_allclose(np.asarray(c), [r, col])
-        back, c2 = T.flip_rgb_target(out, c, horizontal)
+        back, c2 = transforms.flip_rgb_target(out, c, horizontal)
         np.testing.assert_array_equal(np.asarray(back), np.asarray(rgb))
         np.testing.assert_allclose(np.asarray(c2), np.asarray(centre))
 
@@ -298,7 +298,7 @@ def test_augment_localiser_target_follows_flips():
     cfg = dict(LOC_AUG, brightness=0.0, contrast=0.0, saturation=0.0)  # geometry only
     outs = set()
     for i in range(16):
-        out, c = T.augment_localiser(jnp.asarray(rgb), jnp.array([7.0, 12.0]), jax.random.PRNGKey(i), cfg)
+        out, c = transforms.augment_localiser(jnp.asarray(rgb), jnp.array([7.0, 12.0]), jax.random.PRNGKey(i), cfg)
         r, col = np.unravel_index(np.argmax(np.asarray(out)[..., 0]), (30, 50))
         np.testing.assert_allclose(np.asarray(c), [r, col])
         outs.add((r, col))
@@ -307,9 +307,9 @@ def test_augment_localiser_target_follows_flips():
     rgbs = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 30, 50, 3), dtype=np.uint8))
     cs = jnp.array([[3.0, 4.0], [10.0, 20.0], [25.0, 45.0]])
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
-    vo, vc = jax.jit(jax.vmap(lambda r, c, k: T.augment_localiser(r, c, k, LOC_AUG)))(rgbs, cs, keys)
+    vo, vc = jax.jit(jax.vmap(lambda r, c, k: transforms.augment_localiser(r, c, k, LOC_AUG)))(rgbs, cs, keys)
     for i in range(3):
-        o, c = T.augment_localiser(rgbs[i], cs[i], keys[i], LOC_AUG)
+        o, c = transforms.augment_localiser(rgbs[i], cs[i], keys[i], LOC_AUG)
         np.testing.assert_allclose(np.asarray(vo[i]), np.asarray(o), atol=1e-6)
         np.testing.assert_allclose(np.asarray(vc[i]), np.asarray(c))
 
@@ -317,37 +317,37 @@ def test_augment_localiser_target_follows_flips():
 def test_photometric_adjustments():
     rng = np.random.default_rng(2)
     rgb = jnp.asarray(rng.uniform(0.2, 0.8, size=(8, 9, 3)).astype(np.float32))
-    np.testing.assert_allclose(np.asarray(T.adjust_brightness(rgb, 0.1)), np.asarray(rgb) + 0.1, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(T.adjust_contrast(rgb, 1.0)), np.asarray(rgb), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(T.adjust_saturation(rgb, 1.0)), np.asarray(rgb), atol=1e-6)
-    grey = np.asarray(T.adjust_saturation(rgb, 0.0))
+    np.testing.assert_allclose(np.asarray(transforms.adjust_brightness(rgb, 0.1)), np.asarray(rgb) + 0.1, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(transforms.adjust_contrast(rgb, 1.0)), np.asarray(rgb), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(transforms.adjust_saturation(rgb, 1.0)), np.asarray(rgb), atol=1e-6)
+    grey = np.asarray(transforms.adjust_saturation(rgb, 0.0))
     np.testing.assert_allclose(grey[..., 0], grey[..., 1], atol=1e-6)
     np.testing.assert_allclose(grey[..., 0], np.asarray(rgb) @ np.array([0.299, 0.587, 0.114]), atol=1e-6)
-    flat = np.asarray(T.adjust_contrast(rgb, 0.0))
+    flat = np.asarray(transforms.adjust_contrast(rgb, 0.0))
     assert np.ptp(flat) < 1e-6
-    out = np.asarray(T.photometric_jitter(jnp.asarray((np.asarray(rgb) * 255).astype(np.uint8)),
+    out = np.asarray(transforms.photometric_jitter(jnp.asarray((np.asarray(rgb) * 255).astype(np.uint8)),
                                           jax.random.PRNGKey(0), **JITTER))
     assert out.dtype == np.float32 and out.min() >= 0 and out.max() <= 1
     assert not np.allclose(out, np.asarray(rgb), atol=1e-2)
-    planes = np.asarray(T.photometric_jitter(jnp.moveaxis(rgb, -1, 0), jax.random.PRNGKey(1), **JITTER, channel_axis=0))
+    planes = np.asarray(transforms.photometric_jitter(jnp.moveaxis(rgb, -1, 0), jax.random.PRNGKey(1), **JITTER, channel_axis=0))
     np.testing.assert_allclose(np.moveaxis(planes, 0, -1),
-                               np.asarray(T.photometric_jitter(rgb, jax.random.PRNGKey(1), **JITTER)), atol=1e-6)
+                               np.asarray(transforms.photometric_jitter(rgb, jax.random.PRNGKey(1), **JITTER)), atol=1e-6)
 
 
 def test_bad_input_errors():
-    with pytest.raises(T.TransformError, match="valid"):
-        T.hflip({"xyz": jnp.zeros((4, 4, 3))})
-    with pytest.raises(T.TransformError, match="xyz"):
-        T.hflip({"xyz": jnp.zeros((4, 5, 3)), "valid": jnp.zeros((4, 4), bool)})
-    with pytest.raises(T.TransformError, match="unknown transform"):
-        T.transformed_intrinsics(K, (0, 0), 10, "shear")
+    with pytest.raises(transforms.TransformError, match="valid"):
+        transforms.hflip({"xyz": jnp.zeros((4, 4, 3))})
+    with pytest.raises(transforms.TransformError, match="xyz"):
+        transforms.hflip({"xyz": jnp.zeros((4, 5, 3)), "valid": jnp.zeros((4, 4), bool)})
+    with pytest.raises(transforms.TransformError, match="unknown transform"):
+        transforms.transformed_intrinsics(K, (0, 0), 10, "shear")
     c = _crop(hw=(64, 40))
-    with pytest.raises(T.TransformError, match="square"):
-        T.augment_segmenter(c, jax.random.PRNGKey(0), dict(SEG_AUG, crop_size=None))
-    with pytest.raises(T.TransformError, match=r"augment settings \['rot_ks'\]"):
-        T.augment_segmenter(c, jax.random.PRNGKey(0), {k: v for k, v in SEG_AUG.items() if k != "rot_ks"})
-    with pytest.raises(T.TransformError, match=r"augment settings \['shift_px', 'rot_deg'\]"):
-        T.augment_localiser(c["xyz"], jnp.zeros(2), jax.random.PRNGKey(0),
+    with pytest.raises(transforms.TransformError, match="square"):
+        transforms.augment_segmenter(c, jax.random.PRNGKey(0), dict(SEG_AUG, crop_size=None))
+    with pytest.raises(transforms.TransformError, match=r"augment settings \['rot_ks'\]"):
+        transforms.augment_segmenter(c, jax.random.PRNGKey(0), {k: v for k, v in SEG_AUG.items() if k != "rot_ks"})
+    with pytest.raises(transforms.TransformError, match=r"augment settings \['shift_px', 'rot_deg'\]"):
+        transforms.augment_localiser(c["xyz"], jnp.zeros(2), jax.random.PRNGKey(0),
                             {k: v for k, v in LOC_AUG.items() if k not in ("shift_px", "rot_deg")})
 
 
@@ -368,7 +368,7 @@ def _centroid(img, rr, cc):
 def test_warp_moves_target_with_the_pixels(scale, angle, shift):
     tgt = np.array([17.3, 31.7])
     img, rr, cc = _blob(40, 60, tgt)
-    out, c = T.warp_rgb_target(jnp.asarray(img), tgt, scale, angle, jnp.asarray(shift))
+    out, c = transforms.warp_rgb_target(jnp.asarray(img), tgt, scale, angle, jnp.asarray(shift))
     # the blob's centroid lands on the moved target (bilinear resampling: sub-0.05 px)
     np.testing.assert_allclose(_centroid(out, rr, cc), np.asarray(c), atol=0.05)
     # analytic target: A (p - m) + m + t with A = s R(angle)
@@ -381,19 +381,19 @@ def test_warp_moves_target_with_the_pixels(scale, angle, shift):
 def test_warp_identity_and_inverse():
     rng = np.random.default_rng(3)
     img = jnp.asarray(rng.uniform(size=(24, 36, 3)).astype(np.float32))
-    out, c = T.warp_rgb_target(img, jnp.array([5.0, 7.0]), 1.0, 0.0, jnp.zeros(2))
+    out, c = transforms.warp_rgb_target(img, jnp.array([5.0, 7.0]), 1.0, 0.0, jnp.zeros(2))
     np.testing.assert_allclose(np.asarray(out), np.asarray(img), atol=1e-6)
     np.testing.assert_allclose(np.asarray(c), [5.0, 7.0], atol=1e-6)
     # a quarter turn of a square image is a pixel permutation: equals jnp.rot90 (counter-clockwise)
     sq = img[:, :24]
-    out, _ = T.warp_rgb_target(sq, jnp.zeros(2), 1.0, np.pi / 2, jnp.zeros(2))
+    out, _ = transforms.warp_rgb_target(sq, jnp.zeros(2), 1.0, np.pi / 2, jnp.zeros(2))
     np.testing.assert_allclose(np.asarray(out), np.asarray(jnp.rot90(sq, 1)), atol=1e-5)
     # the inverse similarity brings the target back exactly
     s, a, t = 1.08, 0.15, jnp.array([2.0, -3.0])
-    _, c1 = T.warp_rgb_target(img, jnp.array([9.0, 20.0]), s, a, t)
-    A = np.asarray(T.similarity_matrix(s, a))
+    _, c1 = transforms.warp_rgb_target(img, jnp.array([9.0, 20.0]), s, a, t)
+    A = np.asarray(transforms.similarity_matrix(s, a))
     t_inv = -np.linalg.inv(A) @ np.asarray(t)
-    _, c2 = T.warp_rgb_target(img, c1, 1.0 / s, -a, t_inv)
+    _, c2 = transforms.warp_rgb_target(img, c1, 1.0 / s, -a, t_inv)
     np.testing.assert_allclose(np.asarray(c2), [9.0, 20.0], atol=1e-4)
 
 
@@ -403,17 +403,17 @@ def test_augment_localiser_geometry():
     img, rr, cc = _blob(40, 60, tgt)
     cfg = dict(LOC_AUG, brightness=0.0, contrast=0.0, saturation=0.0, shift_px=5.0, scale_min=0.9, scale_max=1.1,
                rot_deg=15.0)
-    fn = jax.jit(jax.vmap(lambda r, c, k: T.augment_localiser(r, c, k, cfg)))
+    fn = jax.jit(jax.vmap(lambda r, c, k: transforms.augment_localiser(r, c, k, cfg)))
     keys = jax.random.split(jax.random.PRNGKey(2), 8)
     outs, cs = fn(jnp.repeat(jnp.asarray(img)[None], 8, 0), jnp.repeat(jnp.asarray(tgt)[None], 8, 0), keys)
     moved = []
     for i in range(8):
         np.testing.assert_allclose(_centroid(outs[i], rr, cc), np.asarray(cs[i]), atol=0.05)
-        o, c = T.augment_localiser(jnp.asarray(img), tgt, keys[i], cfg)  # jit + vmap = plain call
+        o, c = transforms.augment_localiser(jnp.asarray(img), tgt, keys[i], cfg)  # jit + vmap = plain call
         np.testing.assert_allclose(np.asarray(outs[i]), np.asarray(o), atol=1e-5)
         moved.append(np.asarray(c))
     assert len({tuple(np.round(c, 3)) for c in moved}) == 8  # every draw differs
     rgb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (30, 50, 3), dtype=np.uint8))
     for bad in (dict(scale_min=1.2, scale_max=1.1), dict(shift_px=-1.0), dict(scale_min=0.0)):
-        with pytest.raises(T.TransformError):
-            T.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(0), dict(LOC_AUG, **bad))
+        with pytest.raises(transforms.TransformError):
+            transforms.augment_localiser(rgb, jnp.array([3.0, 4.0]), jax.random.PRNGKey(0), dict(LOC_AUG, **bad))

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mreg.data import dataset as ds
+from mreg.data import dataset
 from mreg.data.executors import check_executor, run_sessions
 from mreg.data.labelling import LabellingError, auto_label, averaged_frame, label_kwargs, mask_iou
 from mreg.io.frames import LABELS, FrameError, validate_frame
@@ -70,13 +70,13 @@ def capture_to_record(frame, P_femurMarker, T_camMarker_cam, cfg, label_frame=No
     rows, cols = np.nonzero(mask)
     centre = np.array([rows.mean(), cols.mean()], np.float32)
     auto = mask.astype(np.uint8)
-    xyz, valid, label, gt, origin = ds.crop_capture(frame["xyz"], frame["valid"], auto, frame["label"], centre)
+    xyz, valid, label, gt, origin = dataset.crop_capture(frame["xyz"], frame["valid"], auto, frame["label"], centre)
     if valid.mean() < float(lab.min_valid_fraction):
         return None, "no_valid_depth_in_roi"
     if label.sum() == 0:
         return None, "empty_label"
     record = dict(
-        xyz=ds.encode_xyz(xyz, valid), valid=valid, label=label, gt_label=gt, crop_origin=origin, centre_rc=centre,
+        xyz=dataset.encode_xyz(xyz, valid), valid=valid, label=label, gt_label=gt, crop_origin=origin, centre_rc=centre,
         rgb=frame["rgb"], K=frame["K"], T_cam_femur=frame["T_cam_femur"],
         session=int(frame.get("capture_session", 0)), camera_pose_id=int(frame.get("camera_pose_id", 0)),
         auto_label_iou=mask_iou(mask, frame["label"] == LABELS["femur"], frame["valid"]),
@@ -122,7 +122,7 @@ def store_session(out_dir, records, stats):
     session = int(stats["session"])
     shard = out_dir / "shards" / f"shard_{session:05d}.npz"
     if records:
-        ds.write_shard(shard, records)
+        dataset.write_shard(shard, records)
     stats = dict(stats, shard=shard.name if records else None)
     tmp = out_dir / "shards" / f"session_{session:05d}.json.tmp"
     tmp.parent.mkdir(parents=True, exist_ok=True)
@@ -149,8 +149,8 @@ def run(cfg, out_dir, args=None):
         try:
             done[s] = json.loads(marker.read_text())
             if done[s]["shard"] is not None:
-                ds.read_shard(out_dir / "shards" / done[s]["shard"])  # a corrupt shard is redone
-        except (OSError, ValueError, ds.DatasetError):
+                dataset.read_shard(out_dir / "shards" / done[s]["shard"])  # a corrupt shard is redone
+        except (OSError, ValueError, dataset.DatasetError):
             done.pop(s, None)
             todo.append(s)
     resumed = len(done)
@@ -171,7 +171,7 @@ def run(cfg, out_dir, args=None):
         skipped.update(st["skipped"])
     ious = np.array([v for st in sessions for v in st["auto_label_iou"]])
     if n_captures == 0:
-        raise ds.DatasetError("no capture could be labelled; see the skipped counts in the session files")
+        raise dataset.DatasetError("no capture could be labelled; see the skipped counts in the session files")
     index = {"shards": shards, "n_captures": n_captures, "seed": int(cfg.seed),
              "image_size": [int(cfg.camera.width), int(cfg.camera.height)], "format_version": 1}
     (out_dir / "index.json").write_text(json.dumps(index, indent=2))

@@ -18,7 +18,7 @@ import numpy as np
 
 from mreg.geometry.normals import vertex_normals
 from mreg.io.mesh import EXTENT_RANGE_MM, MeshError, load_mesh
-from mreg.registration import field as F
+from mreg.registration.field import ClosestPointField, cached_field
 
 
 class BoneModel(NamedTuple):
@@ -26,7 +26,7 @@ class BoneModel(NamedTuple):
 
     mesh: object                 # mreg.io.mesh.Mesh (vertices mm)
     frame: object                # mreg.sim.femur_frame.FemurFrame
-    field: F.ClosestPointField   # over the distal region (+ margin)
+    field: ClosestPointField   # over the distal region (+ margin)
     field_path: str              # its cache file
     distal_vertices: np.ndarray  # (M, 3) float64: vertices within length_mm of the distal end
     distal_normals: np.ndarray   # (M, 3) float64 unit outward vertex normals (area-weighted)
@@ -68,7 +68,7 @@ def load_bone_model(mesh_or_path, side="right", voxel_mm=1.0, length_mm=120.0, m
     except (ValueError, IndexError, np.linalg.LinAlgError) as e:  # e.g. a hull or fit on a shape unlike a femur
         raise MeshError(f"{name}: not usable as a {side} femur model: its shape does not fit a femur "
                                 f"({type(e).__name__}: {e})") from None
-    field, path = F.cached_field(mesh, voxel_mm=voxel_mm, region=region, length_mm=length_mm, margin_mm=margin_mm,
+    field, path = cached_field(mesh, voxel_mm=voxel_mm, region=region, length_mm=length_mm, margin_mm=margin_mm,
                                  cache_dir=cache_dir, axis=frame.mechanical_axis)
     keep = distal_mask(mesh.vertices, frame, length_mm)
     normals = vertex_normals(mesh.vertices, mesh.triangles)

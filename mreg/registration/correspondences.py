@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mreg.geometry.normals import triangle_normals
-from mreg.registration import field as F
+from mreg.registration.field import field_key, lookup_nearest, lookup_trilinear
 
 
 class VertexModel(NamedTuple):
@@ -77,12 +77,12 @@ def normal_compatible(n_model, n_points, min_cos, axis=-1):
 
 def field_nearest(field, x):
     """Nearest-voxel closest-point field lookup."""
-    return F.lookup_nearest(field, x)
+    return lookup_nearest(field, x)
 
 
 def field_trilinear(field, x):
     """Trilinear closest-point field lookup."""
-    return F.lookup_trilinear(field, x)
+    return lookup_trilinear(field, x)
 
 
 def vertex_nn(model, x):
@@ -145,7 +145,7 @@ def mesh_exact_correspond(vertices, triangles):
 
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(triangles, np.int64)
-    key = F.field_key(v, f, {})
+    key = field_key(v, f, {})
     if key in _EXACT:  # the same callable for the same mesh, so jit does not retrace
         return _EXACT[key]
     scene, tn = _scene(key, v.tobytes(), f.tobytes(), len(v), len(f))

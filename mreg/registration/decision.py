@@ -31,8 +31,8 @@ import jax
 import numpy as np
 
 from mreg.geometry import se3_np
-from mreg.registration import field as F
-from mreg.registration import icp as I
+from mreg.registration.field import lookup_nearest
+from mreg.registration import icp
 
 
 class DecisionConfig(NamedTuple):
@@ -78,7 +78,7 @@ class Decision(NamedTuple):
 
 @jax.jit
 def _model_normals(field, points_model):
-    return F.lookup_nearest(field, points_model)[1]
+    return lookup_nearest(field, points_model)[1]
 
 
 def expected_residual_mm(field, points_cam, T_model_points, depth_noise_mm=None):
@@ -93,7 +93,7 @@ def expected_residual_mm(field, points_cam, T_model_points, depth_noise_mm=None)
 
         depth_noise_mm = expected_depth_noise_mm(p[:, 2])
     # one jitted lookup per point-count bucket (an eager lookup compiles each op for every new count)
-    x, _ = I.pad_points((p @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+    x, _ = icp.pad_points((p @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
     n = np.asarray(_model_normals(field, x))[:len(p)]
     n_cam = n.astype(np.float64) @ T[:3, :3]  # the model normals in the camera frame
     d = p / np.where(np.abs(p[:, 2:3]) > 1e-9, p[:, 2:3], 1e-9)
@@ -125,13 +125,13 @@ def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None
     runner_up_cost_mm / cost_mm: the ranking cost of the best pose distinct from the chosen one,
     and the chosen one's (global registration).
     """
-    r = I.to_numpy(icp_result)
+    r = icp.to_numpy(icp_result)
     s = float(np.sqrt(np.mean(np.square(np.asarray(expected_noise_mm, np.float64)))))
     limit = cfg.max_rms_ratio * float(np.hypot(s, cfg.model_error_mm))
     reasons = []
     status = int(r.status)
-    if status & I.FAILURE_MASK:
-        reasons += ["solver: " + m for m in I.status_messages(status & I.FAILURE_MASK)]
+    if status & icp.FAILURE_MASK:
+        reasons += ["solver: " + m for m in icp.status_messages(status & icp.FAILURE_MASK)]
     n_valid, radius = int(r.n_valid), float(r.radius_mm)
     rms, fit, cond = float(r.rmse_mm), float(r.fitness), float(r.condition)
     if n_valid < cfg.min_points:
@@ -159,7 +159,7 @@ def decide(icp_result, expected_noise_mm, cfg=DecisionConfig(), T_predicted=None
     pred_mm = pred_deg = float("nan")
     if T_predicted is not None:
         if centre_model is None:
-            raise I.RegistrationError("decide: T_predicted needs centre_model (where the translation is gated)")
+            raise icp.RegistrationError("decide: T_predicted needs centre_model (where the translation is gated)")
         pred_mm, pred_deg = pose_gap(r.pose, T_predicted, centre_model)
         if not (pred_mm <= cfg.max_pred_mm and pred_deg <= cfg.max_pred_deg):
             reasons.append(f"inconsistent with the prediction: {pred_mm:.1f} mm / {pred_deg:.1f} deg away "

@@ -20,13 +20,13 @@ import jax
 import jax.numpy as jnp
 
 from mreg.geometry import se3
-from mreg.registration import correspondences as C
-from mreg.registration import icp as I
+from mreg.registration import correspondences
+from mreg.registration import icp
 from mreg.registration.kernels import kernel_weight
 
 
 def _corr(cfg, correspond):
-    return correspond if correspond is not None else C.CORRESPONDENCES[cfg.correspondence]
+    return correspond if correspond is not None else correspondences.CORRESPONDENCES[cfg.correspondence]
 
 
 def _frozen_objective(correspond, model, pose, points, weights, cfg):
@@ -59,11 +59,11 @@ def _frozen_objective(correspond, model, pose, points, weights, cfg):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
 def _implicit(model, points, weights, T_init, cfg, correspond):
-    return I.icp(model, points, weights, T_init, cfg=cfg, correspond=correspond).pose
+    return icp.icp(model, points, weights, T_init, cfg=cfg, correspond=correspond).pose
 
 
 def _implicit_fwd(model, points, weights, T_init, cfg, correspond):
-    pose = I.icp(model, points, weights, T_init, cfg=cfg, correspond=correspond).pose
+    pose = icp.icp(model, points, weights, T_init, cfg=cfg, correspond=correspond).pose
     return pose, (model, points, weights, T_init, pose)
 
 
@@ -86,7 +86,7 @@ def _implicit_bwd(cfg, correspond, res, pose_bar):
 _implicit.defvjp(_implicit_fwd, _implicit_bwd)
 
 
-def implicit_pose(model, points, weights, T_init, cfg=I.ICPConfig(), correspond=None):
+def implicit_pose(model, points, weights, T_init, cfg=icp.ICPConfig(), correspond=None):
     """Registered pose (4, 4) T_model_points, differentiable w.r.t. points (N, 3) and weights (N,)
     by implicit differentiation at the fixed point (no gradient w.r.t. T_init or the model)."""
     points = jnp.asarray(points)
@@ -94,6 +94,6 @@ def implicit_pose(model, points, weights, T_init, cfg=I.ICPConfig(), correspond=
     return _implicit(model, points, weights, jnp.asarray(T_init, points.dtype), cfg, correspond)
 
 
-def unrolled_pose(model, points, weights, T_init, cfg=I.ICPConfig(), correspond=None):
+def unrolled_pose(model, points, weights, T_init, cfg=icp.ICPConfig(), correspond=None):
     """Registered pose differentiable by unrolling cfg.max_iterations masked Gauss-Newton steps."""
-    return I.icp(model, points, weights, T_init, cfg=cfg._replace(fixed_iterations=True), correspond=correspond).pose
+    return icp.icp(model, points, weights, T_init, cfg=cfg._replace(fixed_iterations=True), correspond=correspond).pose

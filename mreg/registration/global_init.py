@@ -34,10 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mreg.registration import decision as DEC
-from mreg.registration import field as F
-from mreg.registration import icp as I
-from mreg.registration import init as INIT
+from mreg.registration.decision import Decision, DecisionConfig, decide, expected_residual_mm, pose_gap
+from mreg.registration.field import lookup_nearest
+from mreg.registration.icp import ICPConfig, ICPResult, RegistrationError, bucket_size, icp, icp_batch, pad_points
+from mreg.registration import init
 
 
 class GlobalConfig(NamedTuple):
@@ -58,16 +58,16 @@ class GlobalConfig(NamedTuple):
     refine_iterations: int = 20
     trim_mm: float = 5.0              # residual cap of the ranking cost
     seed: int = 0                     # subsampling and RANSAC
-    icp: I.ICPConfig = I.ICPConfig()  # final refinement (and the second stage's gate)
-    decision: DEC.DecisionConfig = DEC.DecisionConfig()
+    icp: ICPConfig = ICPConfig()  # final refinement (and the second stage's gate)
+    decision: DecisionConfig = DecisionConfig()
 
 
 class GlobalResult(NamedTuple):
     """What global_register found (NumPy except icp)."""
 
     T_femur_cam: np.ndarray     # (4, 4) float64, = T_model_points of the chosen hypothesis after refinement
-    icp: I.ICPResult            # the final refinement (unbatched)
-    decision: DEC.Decision      # accept / reject with reasons
+    icp: ICPResult            # the final refinement (unbatched)
+    decision: Decision      # accept / reject with reasons
     cost_mm: float              # trimmed_rms_mm of the final pose (all points)
     n_hypotheses: int
     method: str                 # "prior" | "fpfh": where the chosen hypothesis came from
@@ -139,7 +139,7 @@ def fpfh_hypotheses(model, points, cfg):
     """T_model_points (S, 4, 4) from Open3D FPFH + RANSAC, one per seed."""
     out = []
     for s in range(cfg.fpfh_seeds):
-        T, _ = INIT.fpfh_ransac(points, model.distal_vertices, voxel_mm=cfg.fpfh_voxel_mm, seed=cfg.seed + s,
+        T, _ = init.fpfh_ransac(points, model.distal_vertices, voxel_mm=cfg.fpfh_voxel_mm, seed=cfg.seed + s,
                                 max_iteration=cfg.fpfh_max_iteration)
         out.append(T)
     return np.stack(out) if out else np.zeros((0, 4, 4))
@@ -157,7 +157,7 @@ def trimmed_rms_mm(field, points, weights, poses, trim_mm):
     """
     def one(T):
         x = points @ T[:3, :3].T + T[:3, 3]
-        q, n, inside = F.lookup_nearest(field, x)
+        q, n, inside = lookup_nearest(field, x)
         r = jnp.abs(jnp.sum(n * (x - q), -1))
         r = jnp.where(inside & jnp.isfinite(r), jnp.minimum(r, trim_mm), trim_mm)
         return jnp.sqrt(jnp.sum(weights * r * r) / jnp.maximum(jnp.sum(weights), 1e-30))
@@ -183,7 +183,7 @@ def subsample(points, weights, n, seed=0):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "trim_mm"))
 def _refine_and_rank(field, points, weights, T0, cfg, trim_mm):
-    res = I.icp_batch(field, points, weights, T0, cfg=cfg)
+    res = icp_batch(field, points, weights, T0, cfg=cfg)
     return res, trimmed_rms_mm(field, points, weights, res.pose, trim_mm)
 
 
@@ -201,7 +201,7 @@ def _distinct_best(poses, costs, k, centre, min_mm=5.0, min_deg=5.0):
 
 
 def _far(Ta, Tb, centre, min_mm, min_deg):
-    mm, deg = DEC.pose_gap(Ta, Tb, centre)
+    mm, deg = pose_gap(Ta, Tb, centre)
     return mm > min_mm or deg > min_deg
 
 
@@ -249,21 +249,21 @@ def global_register(model, points_cam, weights=None, cfg=GlobalConfig(), depth_n
     p = np.asarray(points_cam, np.float32)
     w = np.ones(len(p), np.float32) if weights is None else np.asarray(weights, np.float32)
     if p.ndim != 2 or p.shape[1] != 3 or w.shape != (len(p),):
-        raise I.RegistrationError(f"points must be (N, 3) with weights (N,), got {p.shape} and {w.shape}")
+        raise RegistrationError(f"points must be (N, 3) with weights (N,), got {p.shape} and {w.shape}")
     ok = np.all(np.isfinite(p), 1) & np.isfinite(w) & (w > 0)
     if ok.sum() < cfg.icp.min_points:
-        raise I.RegistrationError(f"{int(ok.sum())} valid points: too few to register")
+        raise RegistrationError(f"{int(ok.sum())} valid points: too few to register")
     poses, costs, sources, n_hyp = search(model, p[ok], w[ok], cfg)
     others = [c for T, c in zip(poses[1:], costs[1:]) if _far(T, poses[0], model.distal_centre, 5.0, 5.0)]
     runner_up = float(min(others)) if others else float("inf")
 
     # padded to the bucket of the input's length: a new count of valid points among a fixed number of
     # inputs (the tracker's crop) reuses one compiled solver, and any input length reuses its bucket's
-    pp, wp = I.pad_points(p[ok], w[ok], buckets=(I.bucket_size(len(p)),))
-    res = I.icp(model.field, jnp.asarray(pp), jnp.asarray(wp), jnp.asarray(poses[0], jnp.float32), cfg=cfg.icp)
+    pp, wp = pad_points(p[ok], w[ok], buckets=(bucket_size(len(p)),))
+    res = icp(model.field, jnp.asarray(pp), jnp.asarray(wp), jnp.asarray(poses[0], jnp.float32), cfg=cfg.icp)
     cost = float(trimmed_rms_mm(model.field, jnp.asarray(pp), jnp.asarray(wp), res.pose[None], cfg.trim_mm)[0])
-    noise = DEC.expected_residual_mm(model.field, p[ok], np.asarray(res.pose, np.float64), depth_noise_mm)
-    dec = DEC.decide(res, noise, cfg.decision, runner_up_cost_mm=runner_up, cost_mm=float(costs[0]))
+    noise = expected_residual_mm(model.field, p[ok], np.asarray(res.pose, np.float64), depth_noise_mm)
+    dec = decide(res, noise, cfg.decision, runner_up_cost_mm=runner_up, cost_mm=float(costs[0]))
     return GlobalResult(T_femur_cam=np.asarray(res.pose, np.float64), icp=res, decision=dec, cost_mm=cost,
                         n_hypotheses=n_hyp, method=str(sources[0]), runner_up_cost_mm=runner_up,
                         candidates=poses, candidate_costs=costs, seconds=time.perf_counter() - t0)

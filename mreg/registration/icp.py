@@ -39,8 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mreg.geometry import se3
-from mreg.registration import correspondences as C
-from mreg.registration import field as F
+from mreg.registration import correspondences
+from mreg.registration import field
 from mreg.registration.kernels import check_kernel, kernel_weight
 from mreg.registration.priors import prior_normal_equations
 
@@ -138,8 +138,8 @@ def _corr_soa(correspond, model, xT):
 
     The nearest-voxel field has a native (3, N) path (XLA on CPU vectorises along the minor axis).
     """
-    if correspond is C.field_nearest:
-        return F.lookup_nearest_soa(model, xT)
+    if correspond is correspondences.field_nearest:
+        return field.lookup_nearest_soa(model, xT)
     q, n, ok = correspond(model, xT.T)
     return q.T, n.T, ok
 
@@ -159,7 +159,7 @@ def _evaluate(correspond, model, A, pcT, w0, valid, cfg, normals_T=None):
     gate = valid & inside & (dist2 <= cfg.max_distance_mm ** 2) & jnp.isfinite(r)
     m = R.T @ nT  # normals in the points' frame (3, N)
     if cfg.min_normal_cos is not None:
-        gate = gate & C.normal_compatible(m, normals_T, cfg.min_normal_cos, axis=0)
+        gate = gate & correspondences.normal_compatible(m, normals_T, cfg.min_normal_cos, axis=0)
     if cfg.trim_keep < 1.0:
         dg = jnp.where(gate, dist2, jnp.inf)
         k = jnp.clip(jnp.floor(cfg.trim_keep * jnp.sum(gate)).astype(jnp.int32) - 1, 0, dist2.shape[0] - 1)
@@ -357,9 +357,9 @@ def icp(model, points, weights=None, T_init=None, prior=None, cfg=ICPConfig(), c
     """
     check_kernel(cfg.kernel, cfg.kernel_scale_mm, cfg.kernel_scale_behind_mm)
     if correspond is None:
-        if cfg.correspondence not in C.CORRESPONDENCES:
-            raise RegistrationError(f"unknown correspondence {cfg.correspondence!r}; known: {sorted(C.CORRESPONDENCES)}")
-        correspond = C.CORRESPONDENCES[cfg.correspondence]
+        if cfg.correspondence not in correspondences.CORRESPONDENCES:
+            raise RegistrationError(f"unknown correspondence {cfg.correspondence!r}; known: {sorted(correspondences.CORRESPONDENCES)}")
+        correspond = correspondences.CORRESPONDENCES[cfg.correspondence]
     if points.ndim != 2 or points.shape[-1] != 3:
         raise RegistrationError(f"points must have shape (N, 3), got {points.shape}")
     if cfg.min_normal_cos is not None and (normals is None or normals.shape != points.shape):

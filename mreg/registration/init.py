@@ -18,13 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from mreg.geometry import se3
-from mreg.registration import icp as I
+from mreg.registration import icp
 
 
 class MultiStartResult(NamedTuple):
-    best: I.ICPResult        # the chosen registration (unbatched)
+    best: icp.ICPResult        # the chosen registration (unbatched)
     index: jax.Array         # () which start
-    all: I.ICPResult         # every start (batched)
+    all: icp.ICPResult         # every start (batched)
     scores: jax.Array        # (K,) selection cost, lower is better
 
 
@@ -49,7 +49,7 @@ def initial_poses(points, weights, rotations, T_guess=None, model_centre=None):
     w = np.ones(len(p)) if weights is None else np.asarray(weights, np.float64)
     ok = np.all(np.isfinite(p), 1) & np.isfinite(w) & (w > 0)
     if not ok.any():
-        raise I.RegistrationError("no valid points to initialise from")
+        raise icp.RegistrationError("no valid points to initialise from")
     pbar = (w[ok, None] * p[ok]).sum(0) / w[ok].sum()
     G = np.eye(4) if T_guess is None else np.asarray(T_guess, np.float64)
     m = G[:3, :3] @ pbar + G[:3, 3] if model_centre is None else np.asarray(model_centre, np.float64)
@@ -63,16 +63,16 @@ def initial_poses(points, weights, rotations, T_guess=None, model_centre=None):
 def selection_cost(result, cfg):
     """rmse + gate * (1 - fitness), +inf for flagged failures; batched."""
     cost = result.rmse_mm + cfg.max_distance_mm * (1.0 - result.fitness)
-    return jnp.where((result.status & I.FAILURE_MASK) != 0, jnp.inf, cost)
+    return jnp.where((result.status & icp.FAILURE_MASK) != 0, jnp.inf, cost)
 
 
 def multi_start(model, points, weights=None, T_guess=None, rotations=None, model_centre=None,
-                cfg=I.ICPConfig(), hip=None):
+                cfg=icp.ICPConfig(), hip=None):
     """Run ICP from every start (vmapped) and keep the best. Returns MultiStartResult."""
     rotations = rotation_set() if rotations is None else rotations
     dtype = jnp.asarray(points).dtype
     T0 = jnp.asarray(initial_poses(points, weights, rotations, T_guess, model_centre), dtype)
-    allr = I.icp_batch(model, jnp.asarray(points), None if weights is None else jnp.asarray(weights, dtype), T0,
+    allr = icp.icp_batch(model, jnp.asarray(points), None if weights is None else jnp.asarray(weights, dtype), T0,
                        prior=hip, cfg=cfg)
     scores = selection_cost(allr, cfg)
     k = jnp.argmin(scores)

@@ -78,18 +78,18 @@ def load_init(path):
 
 def icp_config(cfg):
     """ICPConfig from the config's ``icp`` block (keys as ICPConfig fields)."""
-    from mreg.registration import icp as I
+    from mreg.registration import icp
 
-    return I.ICPConfig(**{k: cfg.icp[k] for k in cfg.icp.keys()}) if cfg is not None and "icp" in cfg else I.ICPConfig()
+    return icp.ICPConfig(**{k: cfg.icp[k] for k in cfg.icp.keys()}) if cfg is not None and "icp" in cfg else icp.ICPConfig()
 
 
 def global_config(cfg):
     """GlobalConfig from the config's ``global_init``, ``decision`` and ``icp`` blocks (keys as the fields)."""
-    from mreg.registration import decision as DEC
-    from mreg.registration import global_init as G
+    from mreg.registration import decision
+    from mreg.registration import global_init
 
-    g = G.GlobalConfig(**{k: cfg.global_init[k] for k in cfg.global_init.keys()}) if "global_init" in cfg else G.GlobalConfig()
-    d = DEC.DecisionConfig(**{k: cfg.decision[k] for k in cfg.decision.keys()}) if "decision" in cfg else DEC.DecisionConfig()
+    g = global_init.GlobalConfig(**{k: cfg.global_init[k] for k in cfg.global_init.keys()}) if "global_init" in cfg else global_init.GlobalConfig()
+    d = decision.DecisionConfig(**{k: cfg.decision[k] for k in cfg.decision.keys()}) if "decision" in cfg else decision.DecisionConfig()
     return g._replace(icp=icp_config(cfg), decision=d)
 
 
@@ -98,12 +98,12 @@ def run(cfg, out_dir, args):
     import jax.numpy as jnp
 
     from mreg.config import UserError
-    from mreg.registration import bone_model as B
-    from mreg.registration import decision as DEC
-    from mreg.registration import global_init as G
-    from mreg.registration import icp as I
-    from mreg.registration import init as INIT
-    from mreg.registration import synthetic as S
+    from mreg.registration import bone_model
+    from mreg.registration import decision
+    from mreg.registration import global_init
+    from mreg.registration import icp
+    from mreg.registration import init
+    from mreg.registration import synthetic
     from mreg.io.mesh import MeshError
 
     try:
@@ -111,7 +111,7 @@ def run(cfg, out_dir, args):
         T_init = load_init(args.init) if args.init else None
         gcfg = global_config(cfg)
         fcfg = cfg.field
-        model = B.load_bone_model(args.model, voxel_mm=fcfg.voxel_mm, length_mm=fcfg.length_mm, margin_mm=fcfg.margin_mm,
+        model = bone_model.load_bone_model(args.model, voxel_mm=fcfg.voxel_mm, length_mm=fcfg.length_mm, margin_mm=fcfg.margin_mm,
                                   cache_dir=fcfg.cache_dir or None, region=fcfg.region)
     except (MeshError, RegisterInputError, TypeError) as e:
         raise UserError(str(e)) from e
@@ -120,33 +120,33 @@ def run(cfg, out_dir, args):
     extra = {}
     if T_init is None and init_method == "global":
         try:
-            g = G.global_register(model, pts, w, gcfg)
-        except I.RegistrationError as e:
+            g = global_init.global_register(model, pts, w, gcfg)
+        except icp.RegistrationError as e:
             raise UserError(f"registration impossible: {e}") from e
         res, dec = g.icp, g.decision
         how = f"global ({g.n_hypotheses} hypotheses, best from {g.method}, {g.seconds:.2f} s)"
         extra = dict(cost_mm=g.cost_mm, runner_up_cost_mm=g.runner_up_cost_mm)
     else:
-        pp, wp = I.pad_points(pts, w)  # one compiled solver per size bucket
+        pp, wp = icp.pad_points(pts, w)  # one compiled solver per size bucket
         P, W = jnp.asarray(pp), jnp.asarray(wp)
         if T_init is not None:
-            res, how = I.icp(model.field, P, W, jnp.asarray(T_init, jnp.float32), cfg=icfg), "from --init"
+            res, how = icp.icp(model.field, P, W, jnp.asarray(T_init, jnp.float32), cfg=icfg), "from --init"
         elif init_method == "fpfh":
-            T_g, _ = INIT.fpfh_ransac(pts[w > 0], model.distal_vertices)
-            res = I.icp(model.field, P, W, jnp.asarray(T_g, jnp.float32), cfg=icfg)
+            T_g, _ = init.fpfh_ransac(pts[w > 0], model.distal_vertices)
+            res = icp.icp(model.field, P, W, jnp.asarray(T_g, jnp.float32), cfg=icfg)
             how = "Open3D FPFH + RANSAC, then ICP"
         elif init_method == "multi_start":
             # rotations about the identity (points' frame roughly aligned with the model), the points'
             # centroid placed on the centroid of the distal 60 mm of the model
-            ms = INIT.multi_start(model.field, P, W, cfg=icfg,
-                                  model_centre=S.distal_centre(model.mesh.vertices, axis=model.frame.mechanical_axis))
+            ms = init.multi_start(model.field, P, W, cfg=icfg,
+                                  model_centre=synthetic.distal_centre(model.mesh.vertices, axis=model.frame.mechanical_axis))
             res, how = ms.best, f"multi-start ({int(ms.scores.shape[0])} starts, best #{int(ms.index)})"
         else:
             raise UserError(f"init_method must be 'global', 'multi_start' or 'fpfh', got {init_method!r}")
         valid = w > 0
-        noise = DEC.expected_residual_mm(model.field, pts[valid], np.asarray(res.pose, np.float64))
-        dec = DEC.decide(res, noise, gcfg.decision)
-    out = I.summary(res, icfg)
+        noise = decision.expected_residual_mm(model.field, pts[valid], np.asarray(res.pose, np.float64))
+        dec = decision.decide(res, noise, gcfg.decision)
+    out = icp.summary(res, icfg)
     solver_ok = out["ok"]
     finite = lambda v: None if isinstance(v, float) and not np.isfinite(v) else v  # noqa: E731  (strict JSON)
     out.update(ok=bool(solver_ok and dec.accept), solver_ok=solver_ok, accepted=bool(dec.accept), reasons=list(dec.reasons),

@@ -34,12 +34,12 @@ from typing import NamedTuple, Optional
 import jax.numpy as jnp
 import numpy as np
 
-from mreg import inference as INF
+from mreg import inference
 from mreg.geometry import se3_np
 from mreg.geometry.camera import project
-from mreg.registration import icp as I
-from mreg.registration import init as INIT
-from mreg.tracking import filters as FL
+from mreg.registration import icp
+from mreg.registration import init
+from mreg.tracking import filters
 
 ACQUIRE, TRACK, LOST = "acquire", "track", "lost"
 
@@ -48,8 +48,8 @@ class TrackState(NamedTuple):
     """What the pipeline carries from one frame to the next."""
 
     mode: str = ACQUIRE
-    kalman: Optional[FL.KalmanState] = None  # the motion model (tracking only)
-    average: FL.MovingAverageState = FL.MovingAverageState(poses=())
+    kalman: Optional[filters.KalmanState] = None  # the motion model (tracking only)
+    average: filters.MovingAverageState = filters.MovingAverageState(poses=())
     centre_visible_femur: Optional[np.ndarray] = None  # (3,) centroid of the registered points, femur frame
     misses: int = 0  # consecutive frames without an accepted registration while tracking
     last_accept_s: float = -np.inf
@@ -85,11 +85,11 @@ class Estimate(NamedTuple):
 
 def icp_config(block):
     """ICPConfig from a config block with ICPConfig's field names."""
-    return I.ICPConfig(**{k: block[k] for k in block.keys()})
+    return icp.ICPConfig(**{k: block[k] for k in block.keys()})
 
 
 def kalman_config(block):
-    return FL.KalmanConfig(**{k: float(block[k]) for k in block.keys()})
+    return filters.KalmanConfig(**{k: float(block[k]) for k in block.keys()})
 
 
 def decision_config(block):
@@ -116,23 +116,23 @@ class Pipeline:
 
     cfg: object  # the track config (ConfigDict): tracking, icp, kalman, decision, init blocks
     model: object  # registration.bone_model.BoneModel
-    localise: INF.Localise
-    segment: INF.Segment
+    localise: inference.Localise
+    segment: inference.Segment
     depth_correction: object = None  # data.depth_correction.DepthCorrection of the camera; None: none
 
     @classmethod
     def build(cls, cfg, model=None):
         """Networks from ``cfg.models``, the bone model from ``cfg.anatomy`` (or the given one), the
         camera's depth correction from ``cfg.depth_correction`` (a file; "" = none)."""
-        from mreg.data import depth_correction as DC
+        from mreg.data import depth_correction
         from mreg.tracking.setup import load_model_for
 
         model = load_model_for(cfg) if model is None else model
         tta = cfg.models.tta
         return cls(cfg=cfg, model=model,
-                   localise=INF.Localise(INF.load_network(cfg.models.localiser), tta=tta),
-                   segment=INF.Segment(INF.load_network(cfg.models.segmenter), tta=tta),
-                   depth_correction=DC.load(cfg.depth_correction) if cfg.depth_correction else None)
+                   localise=inference.Localise(inference.load_network(cfg.models.localiser), tta=tta),
+                   segment=inference.Segment(inference.load_network(cfg.models.segmenter), tta=tta),
+                   depth_correction=depth_correction.load(cfg.depth_correction) if cfg.depth_correction else None)
 
     # ------------------------------------------------------------------ pieces
 
@@ -161,9 +161,9 @@ class Pipeline:
     def _corrected_xyz(self):
         import jax
 
-        from mreg.data import depth_correction as DC
+        from mreg.data import depth_correction
 
-        return jax.jit(functools.partial(DC.apply, self.depth_correction))
+        return jax.jit(functools.partial(depth_correction.apply, self.depth_correction))
 
     def _corrected(self, frame):
         """The frame with the camera's depth correction applied to its point map (if there is one)."""
@@ -173,7 +173,7 @@ class Pipeline:
 
     def _points(self, frame, prob, origin):
         s = self.segment.crop
-        pts, w = INF.crop_points(frame.xyz, np.asarray(prob), origin, s, int(self.tcfg.point_stride),
+        pts, w = inference.crop_points(frame.xyz, np.asarray(prob), origin, s, int(self.tcfg.point_stride),
                                  float(self.tcfg.min_prob))
         return np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(w, np.float32)
 
@@ -183,42 +183,42 @@ class Pipeline:
         and its consistency with the prediction, whose gates widen with the time ``gap_s`` since the
         last accepted registration (``tracking.gate_growth_*``: the motion model's error grows with
         the horizon)."""
-        from mreg.registration import decision as DEC
+        from mreg.registration import decision
 
         tc = self.tcfg
         dcfg = self.decision_cfg
         extra = max(float(gap_s) - 1.0 / 30.0, 0.0)
         dcfg = dcfg._replace(max_pred_mm=dcfg.max_pred_mm + float(tc.gate_growth_mm_s) * extra,
                              max_pred_deg=dcfg.max_pred_deg + float(tc.gate_growth_deg_s) * extra)
-        noise = DEC.expected_residual_mm(self.model.field, points[weights > 0], result.pose)
-        return DEC.decide(result, noise, dcfg, T_predicted=se3_np.inverse(T_cam_femur_pred),
+        noise = decision.expected_residual_mm(self.model.field, points[weights > 0], result.pose)
+        return decision.decide(result, noise, dcfg, T_predicted=se3_np.inverse(T_cam_femur_pred),
                           centre_model=self.model.distal_centre)
 
     def _register_from(self, points, weights, T_cam_femur_start):
-        return I.to_numpy(I.icp(self.model.field, jnp.asarray(points), jnp.asarray(weights),
+        return icp.to_numpy(icp.icp(self.model.field, jnp.asarray(points), jnp.asarray(weights),
                                 jnp.asarray(se3_np.inverse(T_cam_femur_start), jnp.float32), cfg=self.icp_cfg))
 
     def _local_restarts(self, points, weights, T_cam_femur_pred):
         """ICP from ``tracking.local_restarts`` starts about the prediction (rotations about the visible
         centroid, vmapped); the best by the multi-start cost."""
         n = int(self.tcfg.local_restarts)
-        rot = INIT.rotation_set(max(n - 1, 1), (float(self.tcfg.local_restart_deg),))[:n]
-        T0 = INIT.initial_poses(points, weights, rot, T_guess=se3_np.inverse(T_cam_femur_pred))
-        allr = I.icp_batch(self.model.field, jnp.asarray(points), jnp.asarray(weights), jnp.asarray(T0, jnp.float32),
+        rot = init.rotation_set(max(n - 1, 1), (float(self.tcfg.local_restart_deg),))[:n]
+        T0 = init.initial_poses(points, weights, rot, T_guess=se3_np.inverse(T_cam_femur_pred))
+        allr = icp.icp_batch(self.model.field, jnp.asarray(points), jnp.asarray(weights), jnp.asarray(T0, jnp.float32),
                            cfg=self.icp_cfg)
-        k = int(jnp.argmin(INIT.selection_cost(allr, self.icp_cfg)))
-        return I.to_numpy(type(allr)(*[a[k] for a in allr]))
+        k = int(jnp.argmin(init.selection_cost(allr, self.icp_cfg)))
+        return icp.to_numpy(type(allr)(*[a[k] for a in allr]))
 
     def _acquire(self, points, weights):
         """Registration from scratch: the set-up prior's hypotheses first (~0.1 s), and only when that is
         refused the full initialisation with the FPFH + RANSAC hypotheses too (seconds)."""
-        from mreg.registration import global_init as GI
+        from mreg.registration import global_init
 
         full = self.global_cfg
-        g = GI.global_register(self.model, points, weights, full._replace(fpfh_seeds=0))
+        g = global_init.global_register(self.model, points, weights, full._replace(fpfh_seeds=0))
         if g.decision.accept or full.fpfh_seeds == 0:
             return g
-        return GI.global_register(self.model, points, weights, full)
+        return global_init.global_register(self.model, points, weights, full)
 
     def _expected_roi(self, T_cam_femur_pred, centre_femur, K, shape_hw):
         uv = project(se3_np.transform_points(T_cam_femur_pred, centre_femur)[None], K)[0]
@@ -254,15 +254,15 @@ class Pipeline:
         self._register_from(points, weights, T_cam_femur)
         if int(self.tcfg.local_restarts) > 0:
             self._local_restarts(points, weights, T_cam_femur)
-        from mreg.registration import global_init as GI
+        from mreg.registration import global_init
 
-        from mreg.registration import decision as DEC
+        from mreg.registration import decision
 
         full = self.global_cfg
         for gcfg in {full._replace(fpfh_seeds=0), full}:  # both hypothesis counts of _acquire
-            GI.global_register(self.model, points, weights, gcfg)
-        for b in (b for b in I.POINT_BUCKETS if b <= n):  # the decision's lookups, one per point-count bucket
-            DEC.expected_residual_mm(self.model.field, points[:b], np.linalg.inv(T_cam_femur))
+            global_init.global_register(self.model, points, weights, gcfg)
+        for b in (b for b in icp.POINT_BUCKETS if b <= n):  # the decision's lookups, one per point-count bucket
+            decision.expected_residual_mm(self.model.field, points[:b], np.linalg.inv(T_cam_femur))
 
     def _observe(self, state, frame, T_pred, flags, fit, stage):
         """Localise (acquiring) or place the crop from the prediction (tracking), segment, register and
@@ -320,29 +320,29 @@ class Pipeline:
         tc, kcfg = self.tcfg, self.kalman_cfg
         kalman, average = state.kalman, state.average
         if T_reg is not None:  # an accepted registration
-            R = FL.measurement_cov(T_reg, result.covariance, self.model.distal_centre, kcfg)
+            R = filters.measurement_cov(T_reg, result.covariance, self.model.distal_centre, kcfg)
             if tracking:
-                kalman, nis = FL.kalman_update(FL.kalman_predict(kalman, t, kcfg), T_reg, R)
+                kalman, nis = filters.kalman_update(filters.kalman_predict(kalman, t, kcfg), T_reg, R)
                 fit["nis"] = round(nis, 3)
             else:
-                kalman = FL.kalman_init(T_reg, R, t, self.model.distal_centre, kcfg)
-                average = FL.moving_average_init()
+                kalman = filters.kalman_init(T_reg, R, t, self.model.distal_centre, kcfg)
+                average = filters.moving_average_init()
                 again = state.last_accept_s > -np.inf or state.mode == LOST
                 flags.append(f"{'reacquired' if again else 'acquired'}_after_s:{t - state.lost_since_s:.3f}")
             w = weights.astype(np.float64)
             centre = (w[:, None] * points).sum(0) / w.sum()
-            average, T_avg = FL.moving_average_update(average, T_reg, int(tc.moving_average_n))
+            average, T_avg = filters.moving_average_update(average, T_reg, int(tc.moving_average_n))
             state = state._replace(centre_visible_femur=se3_np.transform_points(se3_np.inverse(T_reg), centre),
                                    misses=0, last_accept_s=t, mode=TRACK, lost_since_s=None, kalman=kalman,
                                    average=average)
-            return state, {"none": T_reg, "moving_average": T_avg, "kalman": kalman.T}[FL.check_filter(tc.filter)]
+            return state, {"none": T_reg, "moving_average": T_avg, "kalman": kalman.T}[filters.check_filter(tc.filter)]
         if tracking:
             misses = state.misses + 1
             if misses > int(tc.max_coast_frames) or t - state.last_accept_s > float(tc.max_coast_s):
                 flags.append("lost")
                 return state._replace(mode=LOST, misses=0, lost_since_s=t, kalman=None), None
             flags.append("coasting")
-            kalman = FL.kalman_predict(kalman, t, kcfg)
+            kalman = filters.kalman_predict(kalman, t, kcfg)
             return state._replace(misses=misses, kalman=kalman), kalman.T
         return (state if state.mode == LOST else state._replace(mode=ACQUIRE)), None
 
@@ -358,7 +358,7 @@ class Pipeline:
         state = state._replace(last_index=max(int(frame.index), state.last_index))
         tracking = state.mode == TRACK and state.kalman is not None
         mode = TRACK if tracking else (LOST if state.mode == LOST else ACQUIRE)
-        T_pred = FL.predicted_pose(state.kalman, t) if tracking else None
+        T_pred = filters.predicted_pose(state.kalman, t) if tracking else None
 
         roi, origin, prob, points, weights, result, decision = self._observe(state, frame, T_pred, flags, fit, stage)
         T_reg = None if result is None else se3_np.inverse(np.asarray(result.pose, np.float64))

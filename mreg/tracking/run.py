@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from mreg.geometry import se3_np
-from mreg.tracking import pipeline as PL
+from mreg.tracking.pipeline import ACQUIRE, LOST, Pipeline, TRACK, deliver
 
 _END = object()
 
@@ -169,7 +169,7 @@ def track(cfg, out_dir, pipeline=None, source=None, progress=True):
     if pipeline is None:
         from mreg.tracking.setup import load_model_for
 
-        pipeline = PL.Pipeline.build(cfg, load_model_for(cfg, sim_knee))
+        pipeline = Pipeline.build(cfg, load_model_for(cfg, sim_knee))
     frames = iter(source.frames())
     info = getattr(source, "info", {})
     if info.get("height") and info.get("width"):
@@ -206,7 +206,7 @@ def track(cfg, out_dir, pipeline=None, source=None, progress=True):
             t_out = time.perf_counter()
             latency_s = t_out - t_arrival
             t_deliver = frame.timestamp_s + latency_s
-            T_out = PL.deliver(est, t_deliver, bool(cfg.tracking.extrapolate), float(cfg.tracking.max_extrapolate_s))
+            T_out = deliver(est, t_deliver, bool(cfg.tracking.extrapolate), float(cfg.tracking.max_extrapolate_s))
             record = est.summary()
             record.update(T_cam_femur_estimated=record["T_cam_femur"], T_cam_femur=None if T_out is None else T_out.tolist(),
                           t_deliver_s=t_deliver,
@@ -260,7 +260,7 @@ def summarise(rows, truth, model, wall_s):
                         for k in ("localise", "segment", "register", "filter", "total")},
            "accepted": int(sum(r["accepted"] for r in rows)),
            "with_pose": int(sum(r["T_cam_femur"] is not None for r in rows)),
-           "modes": {m: int(sum(r["mode"] == m for r in rows)) for m in (PL.ACQUIRE, PL.TRACK, PL.LOST)}}
+           "modes": {m: int(sum(r["mode"] == m for r in rows)) for m in (ACQUIRE, TRACK, LOST)}}
     flags = {}
     for r in rows:
         for f in r["flags"]:

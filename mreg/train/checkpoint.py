@@ -29,7 +29,7 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
-from mreg import models as Mo
+from mreg import models
 from mreg.config import to_dict
 
 
@@ -63,7 +63,7 @@ def _manager(path, keep):
 
 
 def model_cfg_signature(model_cfg):
-    return Mo.model_signature(model_cfg.to_dict() if hasattr(model_cfg, "to_dict") else dict(model_cfg))
+    return models.model_signature(model_cfg.to_dict() if hasattr(model_cfg, "to_dict") else dict(model_cfg))
 
 
 class Checkpointer:
@@ -76,7 +76,7 @@ class Checkpointer:
             sig = model_cfg_signature(cfg.model)
             sig_path = self.dir / "signature.json"
             if sig_path.is_file():  # resuming into a folder of another model: refuse
-                Mo.check_signature(sig, json.loads(sig_path.read_text()), what=f"checkpoint {self.dir}")
+                models.check_signature(sig, json.loads(sig_path.read_text()), what=f"checkpoint {self.dir}")
             sig_path.write_text(json.dumps(sig, indent=2, sort_keys=True))
             (self.dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2, sort_keys=True))
         self.latest = _manager(self.dir / "latest", keep_latest)
@@ -162,7 +162,7 @@ def restore(directory, template, which="best", step=None, expected_signature=Non
     if which not in ("best", "latest"):
         raise CheckpointError(f"which must be 'best' or 'latest', got {which!r}")
     if expected_signature is not None:
-        Mo.check_signature(expected_signature, read_signature(directory), what=f"checkpoint {directory}")
+        models.check_signature(expected_signature, read_signature(directory), what=f"checkpoint {directory}")
     own = managers is None
     mgr = _manager(directory / which, 1 if which == "best" else 2) if own else getattr(managers, which)
     try:

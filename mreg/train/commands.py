@@ -82,13 +82,13 @@ def prepare_localiser_arrays(rgb, centre_rc, crop_hw=(355, 627), downscale=2):
     coordinate u maps to (u - (f-1)/2) / f; errors in the output's pixels times f are errors in
     source pixels (``data.downscale`` in the results).
     """
-    from mreg.train import steps as St
+    from mreg.train import steps
 
     rgb = np.asarray(rgb)
     N, H, W, _ = rgb.shape
     ch, cw = crop_hw
     if H < ch or W < cw:
-        raise St.DataMismatchError(f"localiser images {H}x{W} are smaller than the crop {ch}x{cw}")
+        raise steps.DataMismatchError(f"localiser images {H}x{W} are smaller than the crop {ch}x{cw}")
     r0, c0 = (H - ch) // 2, (W - cw) // 2
     crop = rgb[:, r0:r0 + ch, c0:c0 + cw]
     c = np.asarray(centre_rc, np.float64) - [r0, c0]
@@ -97,14 +97,14 @@ def prepare_localiser_arrays(rgb, centre_rc, crop_hw=(355, 627), downscale=2):
 
 
 def _synthetic(cfg, n, seed):
-    from mreg.train import synthetic as S
+    from mreg.train import synthetic
 
     if cfg.task == "segmenter":
-        arrays = S.segmenter_arrays(n, int(cfg.data.stored_size), seed)
+        arrays = synthetic.segmenter_arrays(n, int(cfg.data.stored_size), seed)
         if not _uses_rgb(cfg):
             arrays.pop("rgb")
         return arrays
-    return S.localiser_arrays(n, tuple(cfg.data.input_hw), seed)
+    return synthetic.localiser_arrays(n, tuple(cfg.data.input_hw), seed)
 
 
 def _uses_rgb(cfg):
@@ -114,9 +114,9 @@ def _uses_rgb(cfg):
 def _with_rgb(cfg, ds, idx, arrays):
     """Add the colour crops registered to the point-map crops for a 7-channel segmenter."""
     if _uses_rgb(cfg):
-        from mreg.data import dataset as D
+        from mreg.data import dataset
 
-        arrays["rgb"] = D.rgb_crops(ds["rgb"][idx], ds["crop_origin"][idx], ds["xyz"].shape[1])
+        arrays["rgb"] = dataset.rgb_crops(ds["rgb"][idx], ds["crop_origin"][idx], ds["xyz"].shape[1])
     return arrays
 
 
@@ -129,17 +129,17 @@ def _task_arrays(cfg, ds, idx):
 
 def training_data(cfg):
     """{'train', 'val', 'test'} arrays for ``cfg.task`` from ``cfg.data`` (see module doc)."""
-    from mreg.train import synthetic as S
+    from mreg.train import synthetic
 
     src = cfg.data.source
     if src == "synthetic":
         arrays = _synthetic(cfg, int(cfg.data.n_synthetic), int(cfg.data.seed))
-        return S.split(arrays, tuple(cfg.data.split_fractions))
+        return synthetic.split(arrays, tuple(cfg.data.split_fractions))
     if src == "dataset":
-        from mreg.data import dataset as D
+        from mreg.data import dataset
 
-        ds = D.load_dataset(cfg.data.dir)
-        splits = D.split_captures(ds["session"], ds["camera_pose_id"], tuple(cfg.data.split_fractions),
+        ds = dataset.load_dataset(cfg.data.dir)
+        splits = dataset.split_captures(ds["session"], ds["camera_pose_id"], tuple(cfg.data.split_fractions),
                                   mode=cfg.data.split_mode, seed=int(cfg.data.seed))
         labels = cfg.data.labels
         if labels not in ("auto", "ground_truth"):
@@ -171,13 +171,13 @@ def simulate_test_set(cfg, out_dir):
     seed ``eval.seed``: never the training data's seed) into ``out_dir``; returns the dataset dict."""
     from mreg.config import load_config
     from mreg.configs import CONFIGS_DIR
-    from mreg.data import dataset as D, make
+    from mreg.data import dataset, make
 
     dcfg = load_config(CONFIGS_DIR / "dataset.py", [f"seed={int(cfg.eval.seed)}",
                                                    f"n_sessions={int(cfg.eval.sim_sessions)}",
                                                    f"poses_per_session={int(cfg.eval.sim_poses)}"])
     make.run(dcfg, out_dir)
-    return D.load_dataset(out_dir)
+    return dataset.load_dataset(out_dir)
 
 
 def evaluation_data(cfg, trained_cfg, out_dir=None):
@@ -188,9 +188,9 @@ def evaluation_data(cfg, trained_cfg, out_dir=None):
         return _synthetic(trained_cfg, int(cfg.eval.n_images), int(cfg.eval.seed))
     d = cfg.eval.data_dir
     if d:
-        from mreg.data import dataset as D
+        from mreg.data import dataset
 
-        ds = D.load_dataset(d)
+        ds = dataset.load_dataset(d)
     else:
         ds = simulate_test_set(cfg, Path(out_dir or "runs/evaluate") / "test_set")
     return gt_arrays(trained_cfg, ds, np.arange(len(ds["session"])))
@@ -204,23 +204,23 @@ TRAIN_DATA_HOOK = training_data
 
 def train_cmd(cfg, out_dir, args):
     """``mreg train localiser|segmenter``: train, keep the best checkpoint, test metrics."""
-    from mreg.train import loop as L
+    from mreg.train import loop
 
     _check_network(cfg, args)
     data = TRAIN_DATA_HOOK(cfg)
-    return L.train(cfg, data, out_dir, resume=bool(cfg.train.resume), progress=bool(cfg.train.progress))
+    return loop.train(cfg, data, out_dir, resume=bool(cfg.train.resume), progress=bool(cfg.train.progress))
 
 
 def sweep_cmd(cfg, out_dir, args):
     """``mreg sweep``: vmapped hyperparameter sweep; table, plot and per-member results."""
-    from mreg.train import sweep as W
+    from mreg.train import sweep
 
-    return W.sweep(cfg, TRAIN_DATA_HOOK(cfg), out_dir, progress=bool(cfg.train.progress))
+    return sweep.sweep(cfg, TRAIN_DATA_HOOK(cfg), out_dir, progress=bool(cfg.train.progress))
 
 
 def evaluate_cmd(cfg, out_dir, args):
     """``mreg evaluate segmenter|localiser``: metrics of ``eval.checkpoint`` on fresh test data."""
-    from mreg.train import loop as L, steps as St
+    from mreg.train import loop, steps
     from mreg.train.checkpoint import CheckpointError, resolve_checkpoint
 
     _check_network(cfg, args)
@@ -228,19 +228,19 @@ def evaluate_cmd(cfg, out_dir, args):
         ckpt = resolve_checkpoint(cfg.eval.checkpoint)
     except CheckpointError as e:
         raise UserError(str(e)) from e
-    task, state, saved = L.load_trained(ckpt, cfg.eval.which)
+    task, state, saved = loop.load_trained(ckpt, cfg.eval.which)
     if saved.task != cfg.task:
         raise ConfigError(f"checkpoint {ckpt} holds a {saved.task}, not a {cfg.task}")
     arrays = EVAL_DATA_HOOK(cfg, saved, out_dir)
-    St.check_arrays(task, arrays, "evaluation data")
+    steps.check_arrays(task, arrays, "evaluation data")
     bs = int(saved.train.eval_batch_size)
     tta = str(cfg.eval.tta)
     from mreg.models.localiser import TTA_FLIPS
 
     if tta not in TTA_FLIPS:
         raise ConfigError(f"eval.tta must be one of {sorted(TTA_FLIPS)}, got {tta!r}")
-    per = L.evaluate_arrays(task, St.make_eval_step(task, tta), state, arrays, bs)
-    res = L.summarize_task(task, per, float(saved.data.downscale))
+    per = loop.evaluate_arrays(task, steps.make_eval_step(task, tta), state, arrays, bs)
+    res = loop.summarize_task(task, per, float(saved.data.downscale))
     res.update({"checkpoint": str(ckpt), "step": int(state.step), "task": task.kind})
     res["tta"] = tta
     return res

@@ -37,10 +37,10 @@ import jax
 import jax.numpy as jnp
 from tqdm.auto import tqdm
 
-from mreg import metrics as M
+from mreg import metrics
 from mreg.config import to_dict
-from mreg.train import checkpoint as C
-from mreg.train import steps as St
+from mreg.train import checkpoint
+from mreg.train import steps
 from mreg.train.state import averaged
 
 
@@ -86,10 +86,10 @@ def evaluate_arrays(task, eval_fn, state, arrays, batch_size, put=None):
 def summarize_task(task, per_image, downscale=1.0):
     """results dict from per-image metrics: means (and ``_sd``) over images, paper key names."""
     if task.kind == "segmenter":
-        s = M.summarize({k: per_image[k] for k in St.SEG_METRICS})
+        s = metrics.summarize({k: per_image[k] for k in steps.SEG_METRICS})
         return s
     err = np.asarray(per_image["loc_error_px"], np.float64)
-    s = M.summarize({"loc_error_px": err * downscale, "loc_error_input_px": err})
+    s = metrics.summarize({"loc_error_px": err * downscale, "loc_error_input_px": err})
     return {"loc_error_px_mean": s["loc_error_px"], "loc_error_px_sd": s["loc_error_px_sd"],
             "loc_error_input_px_mean": s["loc_error_input_px"],
             "loc_error_input_px_sd": s["loc_error_input_px_sd"], "n_images": s["n_images"]}
@@ -127,7 +127,7 @@ def _cached_task_and_steps(cfg, n_train):
     if key not in _STEP_CACHE:
         if len(_STEP_CACHE) > 8:
             _STEP_CACHE.clear()
-        task = St.make_task(cfg, n_train)
+        task = steps.make_task(cfg, n_train)
         _STEP_CACHE[key] = (task, _step_fns(task, cfg))
     return _STEP_CACHE[key]
 
@@ -144,13 +144,13 @@ class Steps(NamedTuple):
 def _step_fns(task, cfg):
     """Steps on a single device, or data-parallel (``train.data_parallel``)."""
     if cfg.train.data_parallel:
-        from mreg.train import parallel as P
+        from mreg.train import parallel
 
-        mesh = P.make_mesh()
-        ts, es = P.make_sharded_steps(task, mesh)
-        return Steps(ts, es, lambda b: P.shard_batch(b, mesh), lambda s: P.replicate(s, mesh))
+        mesh = parallel.make_mesh()
+        ts, es = parallel.make_sharded_steps(task, mesh)
+        return Steps(ts, es, lambda b: parallel.shard_batch(b, mesh), lambda s: parallel.replicate(s, mesh))
     ident = lambda x: x
-    return Steps(St.make_train_step(task), St.make_eval_step(task), ident, ident)
+    return Steps(steps.make_train_step(task), steps.make_eval_step(task), ident, ident)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,7 +173,7 @@ class LoopSettings:
                 ckpt_every_steps=int(cfg.train.ckpt_every_steps), log_every_steps=int(cfg.train.log_every_steps),
                 downscale=float(cfg.data.downscale))
         if s.log_every_steps < 1:
-            raise St.TrainConfigError(f"train.log_every_steps must be >= 1, got {s.log_every_steps}")
+            raise steps.TrainConfigError(f"train.log_every_steps must be >= 1, got {s.log_every_steps}")
         return s
 
 
@@ -187,18 +187,18 @@ def _check_splits(task, data, batch_size):
     """Number of training samples, after checking every split against ``task``."""
     for name in ("train", "val", "test"):
         if name not in data:
-            raise St.DataMismatchError(f"data has no {name!r} split (has {sorted(data)})")
-    n_train = St.check_arrays(task, data["train"], "train split")
-    St.check_arrays(task, data["val"], "val split")
-    St.check_arrays(task, data["test"], "test split")
+            raise steps.DataMismatchError(f"data has no {name!r} split (has {sorted(data)})")
+    n_train = steps.check_arrays(task, data["train"], "train split")
+    steps.check_arrays(task, data["val"], "val split")
+    steps.check_arrays(task, data["test"], "test split")
     if n_train < batch_size:
-        raise St.DataMismatchError(f"train split has {n_train} samples, fewer than batch_size {batch_size}")
+        raise steps.DataMismatchError(f"train split has {n_train} samples, fewer than batch_size {batch_size}")
     return n_train
 
 
 def _initial_state(cfg, task, ckpt, log, resume):
     """(state, meta) to start from: ``latest`` when resuming, else fresh weights (or ``train.init_from``'s)."""
-    state = St.init_state(task, int(cfg.seed))
+    state = steps.init_state(task, int(cfg.seed))
     if resume and ckpt.latest_step() is not None:
         state, meta = ckpt.restore(state)
         log(event="resume", step=int(state.step))
@@ -209,7 +209,7 @@ def _initial_state(cfg, task, ckpt, log, resume):
     return state, _fresh_meta()
 
 
-def _train_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start, progress, stop_after_steps):
+def _train_epoch(task, step_fns, state, data, epoch, settings, ckpt, log, meta, t_start, progress, stop_after_steps):
     """One epoch of optimizer steps (from where ``state`` stands in it). Returns (state, step at
     which ``stop_after_steps`` interrupted it, else None)."""
     spe = task.steps_per_epoch
@@ -220,7 +220,7 @@ def _train_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_s
     try:
         for batch, _ in batches_from_arrays(data["train"], settings.batch_size, settings.data_seed, epoch, True,
                                             True, start_batch, task.input_keys):
-            state, m = steps.train(state, steps.put_batch(batch))
+            state, m = step_fns.train(state, step_fns.put_batch(batch))
             step += 1  # counted here: int(state.step) would wait for the step to finish
             bar.update(1)
             if step % settings.log_every_steps == 0 or step == 1:
@@ -237,16 +237,16 @@ def _train_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_s
     return state, None
 
 
-def _split_summary(task, steps, state, data, split, settings):
+def _split_summary(task, step_fns, state, data, split, settings):
     """Metric summary (``summarize_task``) of ``state`` on one split."""
-    per = evaluate_arrays(task, steps.eval, state, data[split], settings.eval_batch_size, steps.put_batch)
+    per = evaluate_arrays(task, step_fns.eval, state, data[split], settings.eval_batch_size, step_fns.put_batch)
     return summarize_task(task, per, settings.downscale)
 
 
-def _validate_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start):
+def _validate_epoch(task, step_fns, state, data, epoch, settings, ckpt, log, meta, t_start):
     """Validate the moving-average weights after ``epoch``, update ``meta`` (best, patience) and
     save ``best`` (when improved) and ``latest``."""
-    val = _split_summary(task, steps, averaged(state), data, "val", settings)
+    val = _split_summary(task, step_fns, averaged(state), data, "val", settings)
     v = float(monitor_value(task, val))
     if not np.isfinite(v):
         raise FloatingPointError(f"validation {task.monitor} is {v} after epoch {epoch + 1}")
@@ -266,14 +266,14 @@ def _validate_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, 
     ckpt.save_latest(state, meta)
 
 
-def _test_best(task, steps, state, data, settings, ckpt):
+def _test_best(task, step_fns, state, data, settings, ckpt):
     """(best state, its test and validation summaries on the averaged weights, its test summary
     on the raw weights or None without averaging)."""
     best_state, _ = ckpt.restore(state, which="best")
-    best_state = steps.put_state(best_state)
-    test = _split_summary(task, steps, averaged(best_state), data, "test", settings)
-    val = _split_summary(task, steps, averaged(best_state), data, "val", settings)
-    raw = _split_summary(task, steps, best_state, data, "test", settings) if best_state.ema is not None else None
+    best_state = step_fns.put_state(best_state)
+    test = _split_summary(task, step_fns, averaged(best_state), data, "test", settings)
+    val = _split_summary(task, step_fns, averaged(best_state), data, "val", settings)
+    raw = _split_summary(task, step_fns, best_state, data, "test", settings) if best_state.ema is not None else None
     return best_state, test, val, raw
 
 
@@ -306,23 +306,23 @@ def train(cfg, data, out_dir, *, resume=True, progress=True, stop_after_steps=No
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = LoopSettings.from_config(cfg)
-    n_train = _check_splits(St.make_task(cfg), data, settings.batch_size)
-    task, steps = _cached_task_and_steps(cfg, n_train)
-    ckpt = C.Checkpointer(out / "checkpoints", cfg)
+    n_train = _check_splits(steps.make_task(cfg), data, settings.batch_size)
+    task, step_fns = _cached_task_and_steps(cfg, n_train)
+    ckpt = checkpoint.Checkpointer(out / "checkpoints", cfg)
     log = _Log(out / "metrics.jsonl")
     try:
         state, meta = _initial_state(cfg, task, ckpt, log, resume)
-        state = steps.put_state(state)
+        state = step_fns.put_state(state)
         t_start = time.perf_counter() - float(meta["train_seconds"])
         for epoch in range(int(meta["epochs_done"]), settings.epochs):
             if meta["stopped_early"]:
                 break
-            state, stopped_at = _train_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start,
+            state, stopped_at = _train_epoch(task, step_fns, state, data, epoch, settings, ckpt, log, meta, t_start,
                                              progress, stop_after_steps)
             if stopped_at is not None:
                 return {"interrupted_at_step": stopped_at}
-            _validate_epoch(task, steps, state, data, epoch, settings, ckpt, log, meta, t_start)
-        best_state, test, val_best, test_raw = _test_best(task, steps, state, data, settings, ckpt)
+            _validate_epoch(task, step_fns, state, data, epoch, settings, ckpt, log, meta, t_start)
+        best_state, test, val_best, test_raw = _test_best(task, step_fns, state, data, settings, ckpt)
     finally:
         log.close()
         ckpt.close()
@@ -342,14 +342,14 @@ def init_from_trained(state, ckpt_dir):
 
     The optimizer, step and random key stay ``state``'s own: training starts afresh from those
     weights (fine-tuning on new data). A checkpoint of another architecture is a
-    ``St.DataMismatchError`` naming the difference.
+    ``steps.DataMismatchError`` naming the difference.
     """
     _, trained, _ = load_trained(ckpt_dir, "best")
     for name in ("params", "batch_stats"):
         want = jax.tree_util.tree_map(lambda a: (tuple(a.shape), str(a.dtype)), getattr(state, name))
         have = jax.tree_util.tree_map(lambda a: (tuple(a.shape), str(a.dtype)), getattr(trained, name))
         if want != have:
-            raise St.DataMismatchError(f"train.init_from={ckpt_dir}: its {name} do not match this config's model "
+            raise steps.DataMismatchError(f"train.init_from={ckpt_dir}: its {name} do not match this config's model "
                                        "(another architecture or input channels)")
     weights = {"params": trained.params, "batch_stats": trained.batch_stats}
     ema = None if state.ema is None else jax.tree_util.tree_map(lambda a: jnp.array(a, copy=True), weights)  # own buffers (donated)
@@ -359,10 +359,10 @@ def init_from_trained(state, ckpt_dir):
 def load_trained(ckpt_dir, which="best"):
     """(task, state, cfg) of a trained checkpoint folder, the model rebuilt from its saved config;
     a state trained with ``train.ema_decay`` comes with its moving-average weights in place.
-    ``ckpt_dir``: a folder or a name under the models folder (``C.resolve_checkpoint``)."""
-    ckpt_dir = C.resolve_checkpoint(ckpt_dir)
-    cfg = C.read_config(ckpt_dir)
-    task = St.make_task(cfg)
-    template = jax.eval_shape(lambda: St.init_state(task, 0))
-    state, _ = C.restore(ckpt_dir, template, which, expected_signature=C.model_cfg_signature(cfg.model))
+    ``ckpt_dir``: a folder or a name under the models folder (``checkpoint.resolve_checkpoint``)."""
+    ckpt_dir = checkpoint.resolve_checkpoint(ckpt_dir)
+    cfg = checkpoint.read_config(ckpt_dir)
+    task = steps.make_task(cfg)
+    template = jax.eval_shape(lambda: steps.init_state(task, 0))
+    state, _ = checkpoint.restore(ckpt_dir, template, which, expected_signature=checkpoint.model_cfg_signature(cfg.model))
     return task, averaged(state), cfg

@@ -28,7 +28,7 @@ import numpy as np
 import jax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from mreg.train import steps as St
+from mreg.train import steps
 
 ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
 
@@ -88,7 +88,7 @@ def _check_divisible(batch, mesh):
     n = mesh.devices.size
     for k, v in batch.items():
         if v.shape[0] % n:
-            raise St.DataMismatchError(f"batch {k!r} has {v.shape[0]} rows, not divisible by {n} devices "
+            raise steps.DataMismatchError(f"batch {k!r} has {v.shape[0]} rows, not divisible by {n} devices "
                                        f"(make train.batch_size / eval_batch_size a multiple of {n})")
 
 
@@ -114,7 +114,7 @@ def replicate(tree, mesh):
 def make_sharded_steps(task, mesh):
     """(train_step, eval_step) jitted with params replicated and the batch sharded on 'data'."""
     rep, dat = replicated(mesh), batch_sharding(mesh)
-    ts = jax.jit(lambda s, b: St.train_step(task, s, b), in_shardings=(rep, dat),
+    ts = jax.jit(lambda s, b: steps.train_step(task, s, b), in_shardings=(rep, dat),
                  out_shardings=(rep, rep), donate_argnums=(0,))
-    es = jax.jit(lambda s, b: St.eval_step(task, s, b)[0], in_shardings=(rep, dat), out_shardings=rep)
+    es = jax.jit(lambda s, b: steps.eval_step(task, s, b)[0], in_shardings=(rep, dat), out_shardings=rep)
     return ts, es

@@ -59,10 +59,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mreg import metrics as M
-from mreg import models as Mo
-from mreg.data import transforms as T
-from mreg.train import losses as LS
+from mreg.metrics import localisation_error_px, segmentation_metrics
+from mreg import models
+from mreg.data import transforms
+from mreg.train import losses
 from mreg.train.state import TrainState, find_hyperparams
 
 SEG_METRICS = ("weighted_iou", "weighted_pa", "iou", "pa", "precision", "recall")
@@ -182,8 +182,8 @@ def _loss_hparams(cfg, kind, steps_per_epoch):
         hp = {"relu_pretrain_steps": pre, "bce_weight": float(cfg.loss.bce_weight),
               "dice_weight": float(cfg.loss.dice_weight)}
     else:
-        if loss_kind not in LS.LOCALISER_LOSSES:
-            raise TrainConfigError(f"localiser loss.kind must be one of {LS.LOCALISER_LOSSES}, got {loss_kind!r}")
+        if loss_kind not in losses.LOCALISER_LOSSES:
+            raise TrainConfigError(f"localiser loss.kind must be one of {losses.LOCALISER_LOSSES}, got {loss_kind!r}")
         hp = {}
         if loss_kind == "distance_js":
             hp = {"js_weight": float(cfg.loss.js_weight), "js_sigma_px": float(cfg.loss.js_sigma_px)}
@@ -211,7 +211,7 @@ def make_task(cfg, n_train=None):
     want = "unet" if kind == "segmenter" else "localiser"
     if mcfg["architecture"] != want:
         raise TrainConfigError(f"task {kind!r} needs model.architecture {want!r}, got {mcfg['architecture']!r}")
-    model = Mo.build_model(mcfg)
+    model = models.build_model(mcfg)
     bs = int(cfg.train.batch_size)
     n_train = int(n_train) if n_train else bs
     spe = max(n_train // bs, 1)
@@ -312,9 +312,9 @@ def init_state(task, seed, lr=None, weight_decay=None, hparams=None):
 def _segmenter_inputs(task, batch, key, train):
     xyz = batch["xyz"]
     xyz = xyz.astype(jnp.float32) * XYZ_UNIT_MM if xyz.dtype == jnp.int16 else xyz.astype(jnp.float32)
-    sample = {"xyz": xyz, "valid": batch["valid"].astype(bool), "label": jax.vmap(T.femur_target)(batch["label"])}
+    sample = {"xyz": xyz, "valid": batch["valid"].astype(bool), "label": jax.vmap(transforms.femur_target)(batch["label"])}
     if task.uses_rgb:
-        sample["rgb"] = T.to_float_rgb(batch["rgb"])
+        sample["rgb"] = transforms.to_float_rgb(batch["rgb"])
     if train:
         aug = dict(task.augment)
         aug["crop_size"] = task.crop_size
@@ -322,9 +322,9 @@ def _segmenter_inputs(task, batch, key, train):
         jitter = task.uses_rgb and aug["photometric"]
 
         def one(s, k):
-            s = T.augment_segmenter(s, k, aug)  # the colour crop moves with the pixels
+            s = transforms.augment_segmenter(s, k, aug)  # the colour crop moves with the pixels
             if jitter:  # and gets the localiser's photometric jitter
-                s["rgb"] = T.photometric_jitter(s["rgb"], jax.random.fold_in(k, 1), aug["brightness"],
+                s["rgb"] = transforms.photometric_jitter(s["rgb"], jax.random.fold_in(k, 1), aug["brightness"],
                                                 aug["contrast"], aug["saturation"])
             return s
         sample = jax.vmap(one)(sample, keys)
@@ -332,7 +332,7 @@ def _segmenter_inputs(task, batch, key, train):
         S, c = xyz.shape[1], task.crop_size
         o = (S - c) // 2
         sample = {k: v[:, o:o + c, o:o + c] for k, v in sample.items()}
-    x = Mo.unet_input(sample["xyz"], sample["valid"], task.in_channels, sample.get("rgb"))
+    x = models.unet_input(sample["xyz"], sample["valid"], task.in_channels, sample.get("rgb"))
     return x, sample["label"]
 
 
@@ -340,10 +340,10 @@ def _localiser_inputs(task, batch, key, train):
     rgb, c = batch["rgb"], batch["centre_rc"].astype(jnp.float32)
     if train:
         keys = jax.random.split(key, rgb.shape[0])
-        rgb, c = jax.vmap(lambda r, cc, k: T.augment_localiser(r, cc, k, task.augment))(rgb, c, keys)
+        rgb, c = jax.vmap(lambda r, cc, k: transforms.augment_localiser(r, cc, k, task.augment))(rgb, c, keys)
     else:
-        rgb = T.to_float_rgb(rgb)
-    return Mo.normalise_rgb(rgb), c
+        rgb = transforms.to_float_rgb(rgb)
+    return models.normalise_rgb(rgb), c
 
 
 def prepare_inputs(task, batch, key, train):
@@ -364,10 +364,10 @@ def segmenter_loss(kind, logits, target, hparams, step):
     """Scalar loss of (B, H, W) logits against a (B, H, W) float mask (``mreg.train.losses``)."""
     if kind == "paper_mse":  # eq. 2 on the ReLU head during pre-training, the sigmoid head after
         return jnp.where(step < hparams["relu_pretrain_steps"],
-                         LS.mse_pixel_loss(jax.nn.relu(logits), target),
-                         LS.mse_pixel_loss(jax.nn.sigmoid(logits), target))
-    return (hparams["bce_weight"] * LS.bce_with_logits(logits, target)
-            + hparams["dice_weight"] * LS.soft_dice_loss(jax.nn.sigmoid(logits), target))
+                         losses.mse_pixel_loss(jax.nn.relu(logits), target),
+                         losses.mse_pixel_loss(jax.nn.sigmoid(logits), target))
+    return (hparams["bce_weight"] * losses.bce_with_logits(logits, target)
+            + hparams["dice_weight"] * losses.soft_dice_loss(jax.nn.sigmoid(logits), target))
 
 
 def localiser_loss(task, out, target_rc, hparams):
@@ -377,11 +377,11 @@ def localiser_loss(task, out, target_rc, hparams):
     Gaussian of ``js_sigma_px`` at the target (``mreg.train.losses``)."""
     centre, heat = out
     if task.loss_kind == "sq_distance":
-        return LS.localiser_loss(centre, target_rc)
-    loss = LS.localiser_distance_loss(centre, target_rc)
+        return losses.localiser_loss(centre, target_rc)
+    loss = losses.localiser_distance_loss(centre, target_rc)
     if task.loss_kind == "distance_js":
-        pos = jnp.asarray(Mo.position_map(*task.input_hw, task.model.pool_after))
-        loss = loss + hparams["js_weight"] * LS.heatmap_js_loss(heat, pos, target_rc, hparams["js_sigma_px"])
+        pos = jnp.asarray(models.position_map(*task.input_hw, task.model.pool_after))
+        loss = loss + hparams["js_weight"] * losses.heatmap_js_loss(heat, pos, target_rc, hparams["js_sigma_px"])
     return loss
 
 
@@ -451,15 +451,15 @@ def eval_step(task, state, batch, tta="none"):
     net = lambda xi: _apply(task, state.params, state.batch_stats, xi, False)[0]
     if task.kind == "segmenter":
         prob_of = lambda xi: segmenter_prob(net(xi), state.step, state.hparams["relu_pretrain_steps"])
-        prob = prob_of(x) if tta == "none" else Mo.flip_average_prob(prob_of, x, tta)
-        m = M.segmentation_metrics(prob, target)
+        prob = prob_of(x) if tta == "none" else models.flip_average_prob(prob_of, x, tta)
+        m = segmentation_metrics(prob, target)
         res = {k: m[k] for k in SEG_METRICS}
         res["loss"] = jnp.mean((prob - target) ** 2, axis=(1, 2))
         return res, prob
     from mreg.models.localiser import flip_average
 
     centre = net(x)[0] if tta == "none" else flip_average(lambda xi: net(xi)[0], x, tta)
-    err = M.localisation_error_px(centre, target)
+    err = localisation_error_px(centre, target)
     return {"loc_error_px": err, "loss": err ** 2}, centre
 
 

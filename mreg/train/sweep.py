@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 from tqdm.auto import tqdm
 
-from mreg.train import loop as L
-from mreg.train import steps as St
+from mreg.train import loop
+from mreg.train import steps
 
 SWEEP_FIELDS = ("lr", "weight_decay", "seed", "bce_weight", "dice_weight", "js_weight")
 LOSS_WEIGHTS = ("bce_weight", "dice_weight", "js_weight")  # the members' state.hparams
@@ -50,7 +50,7 @@ def members_from_config(cfg):
     weights = swept_loss_weights(cfg)
     for f in LOSS_WEIGHTS:
         if f not in weights and cfg.sweep[f]:
-            raise St.TrainConfigError(f"sweep.{f} does not apply to this {cfg.task}'s loss {cfg.loss.kind!r} "
+            raise steps.TrainConfigError(f"sweep.{f} does not apply to this {cfg.task}'s loss {cfg.loss.kind!r} "
                                       f"(its loss weights: {list(weights)})")
     base = {"lr": float(cfg.optim.lr), "weight_decay": float(cfg.optim.weight_decay), "seed": int(cfg.seed)}
     base.update({f: float(cfg.loss[f]) for f in weights})
@@ -62,7 +62,7 @@ def members_from_config(cfg):
         axes.append([int(v) if f == "seed" else float(v) for v in vals])
     members = [dict(zip(fields, combo)) for combo in itertools.product(*axes)]
     if not members:
-        raise St.TrainConfigError("sweep has no members")
+        raise steps.TrainConfigError("sweep has no members")
     return members
 
 
@@ -84,15 +84,15 @@ def init_members(task, members):
     """Stacked TrainState (leading axis K) of the members, built by one vmapped init."""
     col = lambda f, dt: jnp.asarray([m[f] for m in members], dt)
     hp = {k: col(k, jnp.float32) for k in LOSS_WEIGHTS if k in task.hparams}
-    fn = lambda seed, lr, wd, h: St.init_state(task, seed, lr, wd, h)
+    fn = lambda seed, lr, wd, h: steps.init_state(task, seed, lr, wd, h)
     return jax.jit(jax.vmap(fn))(col("seed", jnp.int32), col("lr", jnp.float32),
                                  col("weight_decay", jnp.float32), hp)
 
 
 def make_sweep_steps(task):
     """(train_step, eval_step) over stacked states; the batch is shared by all members."""
-    ts = jax.jit(jax.vmap(lambda s, b: St.train_step(task, s, b), in_axes=(0, None)), donate_argnums=(0,))
-    es = jax.jit(jax.vmap(lambda s, b: St.eval_step(task, s, b)[0], in_axes=(0, None)))
+    ts = jax.jit(jax.vmap(lambda s, b: steps.train_step(task, s, b), in_axes=(0, None)), donate_argnums=(0,))
+    es = jax.jit(jax.vmap(lambda s, b: steps.eval_step(task, s, b)[0], in_axes=(0, None)))
     return ts, es
 
 
@@ -104,13 +104,13 @@ def member(states, k):
 def _eval_members(task, es, states, arrays, bs, downscale):
     """Per-member summaries (list of K dicts) of a split; es returns (K, B) arrays."""
     per = {}
-    for batch, n_real in L.batches_from_arrays(arrays, bs, shuffle=False, drop_remainder=False,
+    for batch, n_real in loop.batches_from_arrays(arrays, bs, shuffle=False, drop_remainder=False,
                                                keys=task.input_keys):
         for n, v in es(states, batch).items():
             per.setdefault(n, []).append(np.asarray(v)[:, :n_real])
     per = {n: np.concatenate(v, axis=1) for n, v in per.items()}
     K = next(iter(per.values())).shape[0]
-    return [L.summarize_task(task, {n: v[k] for n, v in per.items()}, downscale) for k in range(K)]
+    return [loop.summarize_task(task, {n: v[k] for n, v in per.items()}, downscale) for k in range(K)]
 
 
 def sweep(cfg, data, out_dir, progress=True):
@@ -118,12 +118,12 @@ def sweep(cfg, data, out_dir, progress=True):
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     members = members_from_config(cfg)
-    task0 = St.make_task(cfg)
-    n_train = St.check_arrays(task0, data["train"], "train split")
-    St.check_arrays(task0, data["val"], "val split")
-    St.check_arrays(task0, data["test"], "test split")
-    task = St.make_task(cfg, n_train)
-    settings = L.LoopSettings.from_config(cfg)
+    task0 = steps.make_task(cfg)
+    n_train = steps.check_arrays(task0, data["train"], "train split")
+    steps.check_arrays(task0, data["val"], "val split")
+    steps.check_arrays(task0, data["test"], "test split")
+    task = steps.make_task(cfg, n_train)
+    settings = loop.LoopSettings.from_config(cfg)
     bs, ebs, epochs = settings.batch_size, settings.eval_batch_size, settings.epochs
     data_seed, downscale = settings.data_seed, settings.downscale
     K = len(members)
@@ -138,13 +138,13 @@ def sweep(cfg, data, out_dir, progress=True):
     t0 = time.perf_counter()
     with open(out / "metrics.jsonl", "w") as log:
         for epoch in range(epochs):
-            for batch, _ in tqdm(L.batches_from_arrays(data["train"], bs, data_seed, epoch, keys=keys),
+            for batch, _ in tqdm(loop.batches_from_arrays(data["train"], bs, data_seed, epoch, keys=keys),
                                  total=task.steps_per_epoch, disable=not progress, leave=False,
                                  desc=f"sweep K={K} epoch {epoch + 1}/{epochs}"):
                 states, m = ts(states, batch)
             loss = np.asarray(m["loss"])
             vals = _eval_members(task, es, states, data["val"], ebs, downscale)
-            v = np.array([L.monitor_value(task, s) for s in vals])
+            v = np.array([loop.monitor_value(task, s) for s in vals])
             curves[:, epoch] = v
             improved = np.isnan(best_val) | (sign * v > sign * best_val)
             best_val = np.where(improved, v, best_val)
