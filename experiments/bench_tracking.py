@@ -218,7 +218,7 @@ def report(res, cfg):
 
 def sequence_model(cfg, name):
     """The BoneModel of a sequence's femur: the knee its frames show (session 0 of its simulate config)."""
-    from mreg.sim.femur_shape import session_knee
+    from mreg.sim.anatomy import session_knee
     from mreg.tracking.setup import load_model_for
 
     return load_model_for(cfg.track, session_knee(_sequence_config(cfg, name), 0))

@@ -176,7 +176,7 @@ def test_session_femur_draws_from_the_population_minus_held_out():
 def test_shape_off_and_one_femur_give_the_default_knee():
     cfg = sim_config()
     cfg.anatomy.shape.enabled, cfg.anatomy.population = False, ("FemurR.stl",)
-    k = femur_shape.session_knee(cfg, 4)
+    k = anatomy.session_knee(cfg, 4)
     k0 = anatomy.assemble_knee(cfg.knee.flexion_deg, side=cfg.knee.side, patella=cfg.knee.patella)
     assert k.femur_source.bone_scale == 1.0 and k.femur_source.shape == {}
     for b in anatomy.KNEE_BONES:
@@ -196,7 +196,7 @@ def test_a_drawn_knee_carries_its_provenance_into_frame_records(tmp_path):
     from mreg.sim import capture
 
     cfg = sim_config()
-    k = femur_shape.session_knee(cfg, 2)
+    k = anatomy.session_knee(cfg, 2)
     src = k.femur_source
     entry, shape = femur_shape.session_femur(cfg.anatomy, cfg.seed, 2)
     path = (anatomy.anatomy_dir() / entry).resolve()

@@ -22,8 +22,6 @@ from its own layer or any layer below):
 11. ``models``, ``metrics``, ``config``, ``cpu``: leaves
 
 ``REGISTRATION_FROM_SIM`` pins the edges from registration into the simulator.
-``KNOWN_CYCLES`` lists the cycles that exist in mreg/sim until its modules are split; an entry
-that no longer exists fails the test, so the list only shrinks.
 """
 
 import ast
@@ -51,13 +49,6 @@ REGISTRATION_FROM_SIM = {
     ("mreg.registration.decision", "mreg.sim.d415"),  # the D415 noise model (expected_depth_noise_mm)
     ("mreg.registration.synthetic", "mreg.sim.motion"),  # directions uniform on a cap (sample_cap)
 }
-
-# Cycles (as sorted module tuples) inside mreg/sim, to be opened by splitting its modules.
-KNOWN_CYCLES = {
-    ("mreg.sim.anatomy", "mreg.sim.femur_shape"),
-    ("mreg.sim.capture", "mreg.sim.motion_effects"),
-}
-
 
 def _modules():
     out = {}
@@ -167,15 +158,14 @@ def test_registration_takes_from_the_simulator_only_what_is_listed():
 
 
 def test_no_import_cycles():
-    cycles = _cycles(import_graph())
-    new = sorted(cycles - KNOWN_CYCLES)
-    assert not new, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in new)
-    stale = sorted(KNOWN_CYCLES - cycles)
-    assert not stale, f"KNOWN_CYCLES lists cycles that are gone (remove them): {stale}"
+    cycles = sorted(_cycles(import_graph()))
+    assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
 
 
 def test_cycles_named_by_the_issue_are_open():
     graph = import_graph()
     assert "mreg.cli" not in graph["mreg.registration.register_cli"]
     assert "mreg.sim.capture" not in graph["mreg.sim.colour_process"]
+    assert "mreg.sim.anatomy" not in graph["mreg.sim.femur_shape"]
+    assert "mreg.sim.capture" not in graph["mreg.sim.motion_effects"]
     assert not any("mreg.cli" in targets for m, targets in graph.items() if m not in ("mreg.__main__",))

@@ -20,6 +20,7 @@ from mreg.geometry.se3_np import (from_rt, inverse, minimal_rotation, orthogonal
                                   transform_points, translation, unit)
 from mreg.io.mesh import MeshError, load_mesh, raycasting_scene, read_only
 from mreg.sim.femur_frame import FEMUR_LANDMARKS, SIDES, AnatomyError, FemurFrame, femur_anatomical_frame, side_sign
+from mreg.sim.femur_shape import deform_femur, session_femur
 from mreg.sim.parametric import parametric_femur, parametric_fibula, parametric_patella, parametric_tibia
 
 # The repository's sibling ``shared/data/anatomy``; override with MREG_ANATOMY_DIR
@@ -406,8 +407,6 @@ def _right_knee(dir_key, parametric, femur_key=None, shape=None):
     femur_key: (resolved femur path, femur_axes spec), None = the folder's FemurR.stl (or the
     parametric femur); shape: a femur_shape.FemurShape (None = none).
     """
-    from mreg.sim import femur_shape
-
     others, ref_width = _companion_bones(dir_key, parametric)
     if parametric:
         femur, file_side, T_twin_file = parametric_femur(), "right", np.eye(4)
@@ -417,7 +416,7 @@ def _right_knee(dir_key, parametric, femur_key=None, shape=None):
         femur, file_side, T_twin_file = _twin_femur(path_key, dir_key, axes_spec)
         sha = file_sha256(path_key)
     if shape is not None and not shape.is_identity():
-        femur = read_only(femur_shape.deform_femur(femur, femur_anatomical_frame(femur, "right"), shape))
+        femur = read_only(deform_femur(femur, femur_anatomical_frame(femur, "right"), shape))
     ff = femur_anatomical_frame(femur, "right")
     bone_scale = float(ff.epicondylar_width_mm / ref_width)
     if bone_scale != 1.0:
@@ -632,3 +631,17 @@ def assemble_knee(flexion_deg=30.0, side="right", patella="everted", joint_gap_m
                          instance=instance, bone_scale=k.bone_scale)
     return Knee(side=side, flexion_deg=flexion, patella=patella, joint_gap_mm=gap, meshes=meshes,
                 T_femur_bone=T, femur_frame=frame, landmarks=lm, parametric=parametric, femur_source=source)
+
+
+def session_knee(cfg, session, *, flexion_deg=None, seed=None):
+    """The assembled knee (Knee) of a capture session of a simulate/dataset config: its femur
+    from ``femur_shape.session_femur``, the ``knee`` block's side, flexion (unless given) and patella.
+    ``anatomy.femur_axes`` applies to ``anatomy.femur``; population femurs are read by their shape."""
+    seed = int(cfg.seed if seed is None else seed)
+    femur, shape = session_femur(cfg.anatomy, seed, session)
+    return assemble_knee(
+        flexion_deg=float(cfg.knee.flexion_deg if flexion_deg is None else flexion_deg),
+        side=cfg.knee.side, patella=cfg.knee.patella, directory=cfg.anatomy.dir or None,
+        parametric=bool(cfg.anatomy.parametric), femur=femur,
+        femur_axes=cfg.anatomy.femur_axes if cfg.anatomy.femur else "", shape=shape,
+        allow_mirror=not cfg.anatomy.femur)

@@ -22,14 +22,11 @@ import weakref
 import cv2
 import numpy as np
 
-from mreg.geometry.camera import deproject_depth
 from mreg.geometry.se3_np import look_at
-from mreg.io.frames import LABELS
 from mreg.sim import anatomy, d415, d415_device, d415_noise, motion_effects, optical_tracker, scene as scenelib
 from mreg.sim.blocks import block_rows, hit_column_span
-from mreg.sim.femur_shape import session_knee
 from mreg.sim.leg import leg_axes
-from mreg.sim.render import SceneRaycaster, blocked_segments, camera_grid, render_view
+from mreg.sim.render import GroupedRaycaster, SceneRaycaster, blocked_segments, camera_grid, render_view
 from mreg.sim.scene_parts import MATERIALS
 from mreg.sim.shading import draw_session_colour, render_fields, shade_rgb, shade_session
 
@@ -70,7 +67,7 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     """Build the fixed set-up of a capture session from a simulate/dataset config."""
     seed = int(cfg.seed if seed is None else seed)
     rng = np.random.default_rng([seed, session, 7])
-    knee = session_knee(cfg, session, flexion_deg=flexion_deg, seed=seed)
+    knee = anatomy.session_knee(cfg, session, flexion_deg=flexion_deg, seed=seed)
     exposure = float(cfg.scene.exposure if exposure is None else exposure)
     parts = scenelib.build_scene(knee, exposure=exposure, n_retractors=int(cfg.scene.n_retractors), seed=seed * 1000 + session,
                                  clutter=cfg.scene, clutter_key=(seed, session))
@@ -106,7 +103,7 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")),
                  colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")),
                  motion_effects=motion_effects.motion_effects_config(cfg.camera.motion, seed, session),
-                 knee_at=functools.partial(session_knee, cfg, session, seed=seed),
+                 knee_at=functools.partial(anatomy.session_knee, cfg, session, seed=seed),
                  colour=draw_session_colour(cfg.colour, seed, session, fr.distal_centre, axes.up),
                  device=d415_device.draw_unit(cfg.camera.device, seed, session, noise_cfg, MATERIALS))
 
@@ -377,8 +374,8 @@ def capture_frame(bench, T_world_cam, T_world_femur, *, timestamp_s=0.0, rng, ra
     if motion is not None:
         if T_world_cam is not None or T_world_femur is not None:
             raise ValueError("capture_frame: with motion, the poses come from motion.pose_at (pass None, None)")
-        return motion_effects.capture_moving_frame(bench, motion, timestamp_s=timestamp_s, rng=rng,
-                                                   T_world_femur_tracker=T_world_femur_tracker, shade_seed=shade_seed)
+        return capture_moving_frame(bench, motion, timestamp_s=timestamp_s, rng=rng,
+                                    T_world_femur_tracker=T_world_femur_tracker, shade_seed=shade_seed)
     cam = bench.cam
     T_world_cam = np.asarray(T_world_cam, np.float64)
     T_world_femur = np.asarray(T_world_femur, np.float64)
@@ -442,6 +439,105 @@ def _frame_record(bench, T_world_cam, T_world_femur, timestamp_s, rgb, xyz, vali
     }
 
 
+
+def _still(motion, t, times):
+    """True when the poses at every one of ``times`` are those at t (nothing moves during the frame)."""
+    ref = motion.pose_at(t)
+    for s in times:
+        p = motion.pose_at(s)
+        if not (np.array_equal(p[0], ref[0]) and np.array_equal(p[1], ref[1]) and float(p[2]) == float(ref[2])):
+            return False
+    return True
+
+
+def _with_flexion(record, rig, T_world_cam, T_world_femur, flexion_deg):
+    """The record's tibia / patella poses and flexion at the frame's flexion."""
+    if float(flexion_deg) == rig.flexion0_deg:
+        return record
+    T_fb = rig.T_femur_bone(flexion_deg)
+    T_cam_world = np.linalg.inv(np.asarray(T_world_cam, np.float64))  # as _frame_record
+    record["T_cam_tibia"] = T_cam_world @ np.asarray(T_world_femur, np.float64) @ T_fb["tibia"]
+    record["T_cam_patella"] = T_cam_world @ np.asarray(T_world_femur, np.float64) @ T_fb["patella"]
+    record["flexion_deg"] = np.float64(flexion_deg)
+    return record
+
+
+def capture_moving_frame(bench, motion, *, timestamp_s, rng, T_world_femur_tracker=None, shade_seed=0):
+    """``capture_frame``'s record of a frame captured during ``motion`` (see mreg.sim.motion_effects).
+
+    With the bench's motion effects off, or nothing moving during the frame, the frame is
+    rendered at one instant (``capture_frame`` with the scene posed at ``timestamp_s``; bit-identical
+    to it when one pose places every part).
+    """
+    if not isinstance(motion, motion_effects.FrameMotion):
+        raise motion_effects.MotionEffectsError(f"motion must be a FrameMotion, got {type(motion).__name__}")
+    me = bench.motion_effects if bench.motion_effects is not None else motion_effects.MotionEffects()
+    t = float(timestamp_s)
+    T_wc, T_wf, flex = motion.pose_at(t)
+    T_wc, T_wf = np.asarray(T_wc, np.float64), np.asarray(T_wf, np.float64)
+    rig = motion_effects.leg_rig(bench)
+    cam = bench.cam
+    Hc, Wc, Hd, Wd = cam.colour.height, cam.colour.width, cam.depth.height, cam.depth.width
+    t_depth = t + me.depth_colour_offset_s
+    span = [t + s * (me.colour_readout_s / 2 + me.colour_exposure_s / 2) for s in (-1, 1)]
+    span += [t_depth + s * (me.depth_readout_s / 2 + me.depth_exposure_s / 2) for s in (-1, 1)] + [t_depth]
+    if not me.enabled or _still(motion, t, span):
+        rc = motion_effects.raycaster_at(bench, motion, t)
+        if isinstance(rc, GroupedRaycaster) and bench.colour_worker == "process":
+            raise motion_effects.MotionEffectsError("a leg posed by groups needs camera.colour_worker = 'thread'")
+        rec = capture_frame(bench, T_wc, T_wf, timestamp_s=t, rng=rng, raycaster=rc,
+                            T_world_femur_tracker=T_world_femur_tracker, shade_seed=shade_seed)
+        return _with_flexion(rec, rig, T_wc, T_wf, flex)
+    grc = rig.raycaster(flex)
+    bands = me.bands
+    col_times = lambda rows: motion_effects.row_times(t, me.colour_readout_s, Hc, rows)
+    dep_times = lambda rows: motion_effects.row_times(t_depth, me.depth_readout_s, Hd, rows)
+    # colour rows mapped to the depth rows that see the same elevation (the imagers are side by side)
+    yn_c = camera_grid(cam.K_colour, 1, Hc)[1]
+    colour_row_in_depth = lambda rows: dep_times(cam.K_depth[1, 1] * np.interp(rows, np.arange(Hc), yn_c) + cam.K_depth[1, 2])
+    eye = np.eye(4)
+    colour_fields = tuple(render_fields(bench.colour)) + ("geometry_id",)
+
+    def colour_branch():
+        """The colour view, its geometry at the depth rows' times (where the point map's surface lies), the shading job, the smear."""
+        cv = motion_effects.render_rolling(rig, grc, motion, col_times, cam.K_colour, eye, Wc, Hc, colour_fields, bands,
+                                           bench.adaptive_cast)
+        shadow_rc = rig.posed(grc, T_wf, motion)  # the scene at the frame's time casts the shadows
+        jobs = [_colour_view_then_shade(shadow_rc, cam, T_wc, int(shade_seed), bench.adaptive_cast,
+                                        colour=bench.colour, view=v)[1]
+                for v in [cv] + [w for w in [motion_effects.world_texture_view(rig, grc, motion, cv)] if w is not None]]
+        cvd = {"hit": cv["hit"], "depth_mm": motion_effects.depth_along_rays_at(rig, grc, motion, cv, colour_row_in_depth)}
+        return cv, cvd, jobs, motion_effects.smear_px(rig, grc, motion, cv, eye, me.colour_exposure_s)
+
+    # the colour branch on a worker thread beside the depth branch, as capture_frame's
+    jobs = [_worker().submit(colour_branch)]
+    try:
+        dv = motion_effects.render_rolling(rig, grc, motion, dep_times, cam.K_depth, cam.T_colour_depth, Wd, Hd,
+                            tuple(DEPTH_FIELDS) + ("geometry_id",), bands, bench.adaptive_cast)
+        T_wc_depth, T_wf_depth, _ = motion.pose_at(t_depth)
+        dv_m, depth_meas, valid_d = _depth_branch(bench, rig.posed(grc, T_wf_depth, motion), T_wc_depth, t_depth,
+                                                  rng, view=dv)
+        if me.depth_exposure_s > 0:
+            su_d, sv_d = motion_effects.smear_px(rig, grc, motion, dv, cam.T_colour_depth, me.depth_exposure_s)
+            valid_d = valid_d & ~motion_effects.smear_edge_mask(dv["depth_mm"], su_d, sv_d, me.blur_samples_max,
+                                                                me.depth_smear_edge_mm)
+            depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
+        cv, cvd, shade_jobs, (su, sv) = jobs[0].result()
+        xyz, valid = _colour_point_map(bench, cvd, dv_m, depth_meas, valid_d)
+    finally:  # never leave a worker running past this frame (the colour branch, then its shading)
+        concurrent.futures.wait(jobs)
+        if jobs[0].exception() is None:
+            concurrent.futures.wait(jobs[0].result()[2])
+    rgb = shade_jobs[0].result()
+    if len(shade_jobs) > 1:  # the world-fixed parts shaded in their own frame (their texture stays put)
+        world = (np.take(grc.geometry_group, cv["geometry_id"], mode="clip") == grc.group_names.index("world")) & cv["hit"]
+        rgb = np.where(world[..., None], shade_jobs[1].result(), rgb)
+    rgb = motion_effects.blur_along(rgb, su, sv, me.blur_samples_max)
+    T_tc, T_tf = _measure_markers(bench, T_wc, T_wf if T_world_femur_tracker is None else T_world_femur_tracker, rng)
+    rec = _frame_record(bench, T_wc, T_wf, t, rgb, xyz, valid, cv["label"], T_tc, T_tf)
+    return _with_flexion(rec, rig, T_wc, T_wf, flex)
+
+
 def capture_burst(bench, T_world_cam, T_world_femur, n_frames, *, timestamp_s=0.0, frame_interval_s=1.0 / 30.0, rng,
                   raycaster=None, T_world_femur_tracker=None, shade_seed=0):
     """``n_frames`` frame records of a camera and knee held still (the static protocol's frames at one pose).
@@ -480,9 +576,3 @@ def capture_burst(bench, T_world_cam, T_world_femur, n_frames, *, timestamp_s=0.
         T_tc, T_tf = _measure_markers(bench, T_world_cam, T_wf_tracker, rng)
         frames.append(_frame_record(bench, T_world_cam, T_world_femur, t, rgb, xyz, valid, cv["label"], T_tc, T_tf))
     return frames
-
-
-def label_fraction(frame, name="femur"):
-    """Fraction of valid pixels with the given class (a quick sanity figure)."""
-    v = frame["valid"]
-    return float(((frame["label"] == LABELS[name]) & v).sum() / max(v.sum(), 1))

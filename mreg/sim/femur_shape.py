@@ -29,7 +29,6 @@ import json
 import numpy as np
 
 from mreg.geometry.fitting import fit_sphere
-from mreg.sim import anatomy
 
 
 class FemurShapeError(ValueError):
@@ -256,17 +255,3 @@ def session_femur(anatomy_cfg, seed, session):
         raise FemurShapeError(f"anatomy.held_out {list(anatomy_cfg.held_out)} leaves no femur of the population to draw")
     entry = pool[int(rng.integers(len(pool)))]
     return entry, draw_femur_shape(anatomy_cfg.shape, rng)
-
-
-def session_knee(cfg, session, *, flexion_deg=None, seed=None):
-    """The assembled knee (anatomy.Knee) of a capture session of a simulate/dataset config: its femur
-    from ``session_femur``, the ``knee`` block's side, flexion (unless given) and patella.
-    ``anatomy.femur_axes`` applies to ``anatomy.femur``; population femurs are read by their shape."""
-    seed = int(cfg.seed if seed is None else seed)
-    femur, shape = session_femur(cfg.anatomy, seed, session)
-    return anatomy.assemble_knee(
-        flexion_deg=float(cfg.knee.flexion_deg if flexion_deg is None else flexion_deg),
-        side=cfg.knee.side, patella=cfg.knee.patella, directory=cfg.anatomy.dir or None,
-        parametric=bool(cfg.anatomy.parametric), femur=femur,
-        femur_axes=cfg.anatomy.femur_axes if cfg.anatomy.femur else "", shape=shape,
-        allow_mirror=not cfg.anatomy.femur)

@@ -1,5 +1,7 @@
 """A D415 frame of a moving scene: rolling shutter, exposure blur, the depth-to-colour time offset, and the leg posed by groups.
 
+The models, which ``capture.capture_moving_frame`` composes into a frame record.
+
 Time of a frame. A frame's ``timestamp_s`` t is the mid-exposure of the colour image's centre
 row; its ground truth (``T_cam_femur`` ...) is the pose at t. Both D415 imagers are rolling
 shutter (the colour sensor and the two depth imagers are OmniVision OV2740s; the D435's depth
@@ -40,7 +42,6 @@ the femur and camera poses at their own times. Unknown part names move with the 
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import weakref
 
@@ -48,7 +49,6 @@ import numpy as np
 
 from mreg.geometry import se3_np
 from mreg.sim.props import ROOM_PART_NAMES
-from mreg.sim.shading import render_fields
 from mreg.sim.render import GroupedRaycaster, SceneRaycaster, camera_grid, render_view
 
 
@@ -451,104 +451,3 @@ def world_texture_view(rig, grc, motion, view):
     n = view["normal_cam"]
     normal_rest = np.stack([n[..., 0] * R[i, 0] + n[..., 1] * R[i, 1] + n[..., 2] * R[i, 2] for i in range(3)], -1)
     return dict(view, T_world_scene=T_rest, normal_scene=normal_rest)
-
-
-# ----------------------------------------------------------------------------- the frame
-
-
-def _still(motion, t, times):
-    """True when the poses at every one of ``times`` are those at t (nothing moves during the frame)."""
-    ref = motion.pose_at(t)
-    for s in times:
-        p = motion.pose_at(s)
-        if not (np.array_equal(p[0], ref[0]) and np.array_equal(p[1], ref[1]) and float(p[2]) == float(ref[2])):
-            return False
-    return True
-
-
-def _with_flexion(record, rig, T_world_cam, T_world_femur, flexion_deg):
-    """The record's tibia / patella poses and flexion at the frame's flexion."""
-    if float(flexion_deg) == rig.flexion0_deg:
-        return record
-    T_fb = rig.T_femur_bone(flexion_deg)
-    T_cam_world = np.linalg.inv(np.asarray(T_world_cam, np.float64))  # as capture._frame_record
-    record["T_cam_tibia"] = T_cam_world @ np.asarray(T_world_femur, np.float64) @ T_fb["tibia"]
-    record["T_cam_patella"] = T_cam_world @ np.asarray(T_world_femur, np.float64) @ T_fb["patella"]
-    record["flexion_deg"] = np.float64(flexion_deg)
-    return record
-
-
-def capture_moving_frame(bench, motion, *, timestamp_s, rng, T_world_femur_tracker=None, shade_seed=0):
-    """``capture.capture_frame``'s record of a frame captured during ``motion`` (see the module docstring).
-
-    With the bench's motion effects off, or nothing moving during the frame, the frame is
-    rendered at one instant (``capture_frame`` with the scene posed at ``timestamp_s``; bit-identical
-    to it when one pose places every part).
-    """
-    from mreg.sim import capture
-
-    if not isinstance(motion, FrameMotion):
-        raise MotionEffectsError(f"motion must be a FrameMotion, got {type(motion).__name__}")
-    me = bench.motion_effects if bench.motion_effects is not None else MotionEffects()
-    t = float(timestamp_s)
-    T_wc, T_wf, flex = motion.pose_at(t)
-    T_wc, T_wf = np.asarray(T_wc, np.float64), np.asarray(T_wf, np.float64)
-    rig = leg_rig(bench)
-    cam = bench.cam
-    Hc, Wc, Hd, Wd = cam.colour.height, cam.colour.width, cam.depth.height, cam.depth.width
-    t_depth = t + me.depth_colour_offset_s
-    span = [t + s * (me.colour_readout_s / 2 + me.colour_exposure_s / 2) for s in (-1, 1)]
-    span += [t_depth + s * (me.depth_readout_s / 2 + me.depth_exposure_s / 2) for s in (-1, 1)] + [t_depth]
-    if not me.enabled or _still(motion, t, span):
-        rc = raycaster_at(bench, motion, t)
-        if isinstance(rc, GroupedRaycaster) and bench.colour_worker == "process":
-            raise MotionEffectsError("a leg posed by groups needs camera.colour_worker = 'thread'")
-        rec = capture.capture_frame(bench, T_wc, T_wf, timestamp_s=t, rng=rng, raycaster=rc,
-                                    T_world_femur_tracker=T_world_femur_tracker, shade_seed=shade_seed)
-        return _with_flexion(rec, rig, T_wc, T_wf, flex)
-    grc = rig.raycaster(flex)
-    bands = me.bands
-    col_times = lambda rows: row_times(t, me.colour_readout_s, Hc, rows)
-    dep_times = lambda rows: row_times(t_depth, me.depth_readout_s, Hd, rows)
-    # colour rows mapped to the depth rows that see the same elevation (the imagers are side by side)
-    yn_c = camera_grid(cam.K_colour, 1, Hc)[1]
-    colour_row_in_depth = lambda rows: dep_times(cam.K_depth[1, 1] * np.interp(rows, np.arange(Hc), yn_c) + cam.K_depth[1, 2])
-    eye = np.eye(4)
-    colour_fields = tuple(render_fields(bench.colour)) + ("geometry_id",)
-
-    def colour_branch():
-        """The colour view, its geometry at the depth rows' times (where the point map's surface lies), the shading job, the smear."""
-        cv = render_rolling(rig, grc, motion, col_times, cam.K_colour, eye, Wc, Hc, colour_fields, bands, bench.adaptive_cast)
-        shadow_rc = rig.posed(grc, T_wf, motion)  # the scene at the frame's time casts the shadows
-        jobs = [capture._colour_view_then_shade(shadow_rc, cam, T_wc, int(shade_seed), bench.adaptive_cast,
-                                                colour=bench.colour, view=v)[1]
-                for v in [cv] + [w for w in [world_texture_view(rig, grc, motion, cv)] if w is not None]]
-        cvd = {"hit": cv["hit"], "depth_mm": depth_along_rays_at(rig, grc, motion, cv, colour_row_in_depth)}
-        return cv, cvd, jobs, smear_px(rig, grc, motion, cv, eye, me.colour_exposure_s)
-
-    # the colour branch on a worker thread beside the depth branch, as capture_frame's
-    jobs = [capture._worker().submit(colour_branch)]
-    try:
-        dv = render_rolling(rig, grc, motion, dep_times, cam.K_depth, cam.T_colour_depth, Wd, Hd,
-                            tuple(capture.DEPTH_FIELDS) + ("geometry_id",), bands, bench.adaptive_cast)
-        T_wc_depth, T_wf_depth, _ = motion.pose_at(t_depth)
-        dv_m, depth_meas, valid_d = capture._depth_branch(bench, rig.posed(grc, T_wf_depth, motion), T_wc_depth, t_depth,
-                                                          rng, view=dv)
-        if me.depth_exposure_s > 0:
-            su_d, sv_d = smear_px(rig, grc, motion, dv, cam.T_colour_depth, me.depth_exposure_s)
-            valid_d = valid_d & ~smear_edge_mask(dv["depth_mm"], su_d, sv_d, me.blur_samples_max, me.depth_smear_edge_mm)
-            depth_meas = np.where(valid_d, depth_meas, np.float32(0.0))
-        cv, cvd, shade_jobs, (su, sv) = jobs[0].result()
-        xyz, valid = capture._colour_point_map(bench, cvd, dv_m, depth_meas, valid_d)
-    finally:  # never leave a worker running past this frame (the colour branch, then its shading)
-        concurrent.futures.wait(jobs)
-        if jobs[0].exception() is None:
-            concurrent.futures.wait(jobs[0].result()[2])
-    rgb = shade_jobs[0].result()
-    if len(shade_jobs) > 1:  # the world-fixed parts shaded in their own frame (their texture stays put)
-        world = (np.take(grc.geometry_group, cv["geometry_id"], mode="clip") == grc.group_names.index("world")) & cv["hit"]
-        rgb = np.where(world[..., None], shade_jobs[1].result(), rgb)
-    rgb = blur_along(rgb, su, sv, me.blur_samples_max)
-    T_tc, T_tf = capture._measure_markers(bench, T_wc, T_wf if T_world_femur_tracker is None else T_world_femur_tracker, rng)
-    rec = capture._frame_record(bench, T_wc, T_wf, t, rgb, xyz, valid, cv["label"], T_tc, T_tf)
-    return _with_flexion(rec, rig, T_wc, T_wf, flex)

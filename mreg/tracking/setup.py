@@ -16,7 +16,7 @@ def femur_mesh_for(cfg, sim_knee=None):
     from mreg.sim import anatomy
 
     if sim_knee is None and str(cfg.source) == "sim":
-        from mreg.sim.femur_shape import session_knee
+        from mreg.sim.anatomy import session_knee
 
         sim_knee = session_knee(sim_config_for(cfg), 0)
     if sim_knee is not None:
