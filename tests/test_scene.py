@@ -51,10 +51,14 @@ def test_scene_parts_labels_materials_and_budget(knee):
     assert by_label[LABELS["instrument"]] == {"metal"}
     assert by_label[LABELS["soft_tissue"]] == {"skin", "fat", "muscle", "remnant"}
     assert by_label[LABELS["background"]] == {"drape", "table", "rig"}
-    # The femur parts are the femur mesh itself (femur frame); the tibia parts are posed.
-    fem = np.concatenate([p.mesh.vertices[np.unique(p.mesh.triangles)] for p in parts if p.label == LABELS["femur"]])
-    assert len(fem) == len(np.unique(knee.meshes["femur"].vertices, axis=0)) or len(fem) >= len(knee.meshes["femur"].vertices)
-    np.testing.assert_allclose(np.sort(fem[:, 2])[[0, -1]], np.sort(knee.meshes["femur"].vertices[:, 2])[[0, -1]])
+    # The femur parts are the femur mesh itself (femur frame): its vertices, its triangles split
+    # between bone and cartilage; the tibia parts are posed.
+    femur = knee.meshes["femur"]
+    femur_parts = [p for p in parts if p.label == LABELS["femur"]]
+    for p in femur_parts:
+        np.testing.assert_array_equal(p.mesh.vertices, femur.vertices)
+    tri = np.concatenate([p.mesh.triangles for p in femur_parts])
+    np.testing.assert_array_equal(tri[np.lexsort(tri.T[::-1])], femur.triangles[np.lexsort(femur.triangles.T[::-1])])
     assert all(np.all(np.isfinite(p.mesh.vertices)) for p in parts)
 
 
