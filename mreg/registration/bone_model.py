@@ -26,7 +26,7 @@ class BoneModel(NamedTuple):
 
     mesh: object                 # mreg.io.mesh.Mesh (vertices mm)
     frame: object                # mreg.sim.femur_frame.FemurFrame
-    field: ClosestPointField   # over the distal region (+ margin)
+    field: ClosestPointField     # over the distal region (+ margin)
     field_path: str              # its cache file
     distal_vertices: np.ndarray  # (M, 3) float64: vertices within length_mm of the distal end
     distal_normals: np.ndarray   # (M, 3) float64 unit outward vertex normals (area-weighted)

@@ -34,10 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mreg.registration import init
 from mreg.registration.decision import Decision, DecisionConfig, decide, expected_residual_mm, pose_gap
 from mreg.registration.field import lookup_nearest
 from mreg.registration.icp import ICPConfig, ICPResult, RegistrationError, bucket_size, icp, icp_batch, pad_points
-from mreg.registration import init
 
 
 class GlobalConfig(NamedTuple):
@@ -58,7 +58,7 @@ class GlobalConfig(NamedTuple):
     refine_iterations: int = 20
     trim_mm: float = 5.0              # residual cap of the ranking cost
     seed: int = 0                     # subsampling and RANSAC
-    icp: ICPConfig = ICPConfig()  # final refinement (and the second stage's gate)
+    icp: ICPConfig = ICPConfig()      # final refinement (and the second stage's gate)
     decision: DecisionConfig = DecisionConfig()
 
 
@@ -66,8 +66,8 @@ class GlobalResult(NamedTuple):
     """What global_register found (NumPy except icp)."""
 
     T_femur_cam: np.ndarray     # (4, 4) float64, = T_model_points of the chosen hypothesis after refinement
-    icp: ICPResult            # the final refinement (unbatched)
-    decision: Decision      # accept / reject with reasons
+    icp: ICPResult              # the final refinement (unbatched)
+    decision: Decision          # accept / reject with reasons
     cost_mm: float              # trimmed_rms_mm of the final pose (all points)
     n_hypotheses: int
     method: str                 # "prior" | "fpfh": where the chosen hypothesis came from

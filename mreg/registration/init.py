@@ -22,9 +22,9 @@ from mreg.registration import icp
 
 
 class MultiStartResult(NamedTuple):
-    best: icp.ICPResult        # the chosen registration (unbatched)
+    best: icp.ICPResult      # the chosen registration (unbatched)
     index: jax.Array         # () which start
-    all: icp.ICPResult         # every start (batched)
+    all: icp.ICPResult       # every start (batched)
     scores: jax.Array        # (K,) selection cost, lower is better
 
 
