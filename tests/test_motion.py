@@ -5,7 +5,7 @@ import pytest
 
 from mreg.geometry import se3_np
 from mreg.geometry.camera import intrinsics_matrix, project
-from mreg.sim import motion as mo
+from mreg.sim import motion
 from mreg.sim.anatomy import load_bone
 
 
@@ -47,7 +47,7 @@ def test_static_protocol_geometry():
     rng = np.random.default_rng(0)
     target = np.array([10.0, -20.0, 30.0])
     n_poses, fpp, cone = 40, 5, 35.0
-    frames = mo.static_protocol(n_poses, fpp, target, rng=rng, cone_deg=cone, aim_jitter_mm=0.0,
+    frames = motion.static_protocol(n_poses, fpp, target, rng=rng, cone_deg=cone, aim_jitter_mm=0.0,
                                 view_dir_world=[1.0, 0.0, 1.0], image_up_world=[1.0, 0.0, 0.0])
     assert len(frames) == n_poses * fpp
     K = intrinsics_matrix(460.0, 460.0, 319.5, 179.5)
@@ -79,7 +79,7 @@ def test_static_protocol_geometry():
 
 def test_static_protocol_aim_jitter_keeps_target_near_centre():
     rng = np.random.default_rng(1)
-    frames = mo.static_protocol(30, 1, np.zeros(3), rng=rng, aim_jitter_mm=15.0)
+    frames = motion.static_protocol(30, 1, np.zeros(3), rng=rng, aim_jitter_mm=15.0)
     K = intrinsics_matrix(460.0, 460.0, 319.5, 179.5)
     off = []
     for f in frames:
@@ -98,14 +98,14 @@ def test_static_protocol_aim_jitter_keeps_target_near_centre():
 
 def test_static_protocol_rejects_bad_input():
     rng = np.random.default_rng(0)
-    with pytest.raises(mo.MotionError):
-        mo.static_protocol(0, 5, np.zeros(3), rng=rng)
-    with pytest.raises(mo.MotionError, match="distance_range_mm"):
-        mo.static_protocol(2, 5, np.zeros(3), rng=rng, distance_range_mm=(700, 300))
-    with pytest.raises(mo.MotionError, match="target_world"):
-        mo.static_protocol(2, 5, np.zeros(2), rng=rng)
-    with pytest.raises(mo.MotionError, match="cone_deg"):
-        mo.static_protocol(2, 5, np.zeros(3), rng=rng, cone_deg=90)
+    with pytest.raises(motion.MotionError):
+        motion.static_protocol(0, 5, np.zeros(3), rng=rng)
+    with pytest.raises(motion.MotionError, match="distance_range_mm"):
+        motion.static_protocol(2, 5, np.zeros(3), rng=rng, distance_range_mm=(700, 300))
+    with pytest.raises(motion.MotionError, match="target_world"):
+        motion.static_protocol(2, 5, np.zeros(2), rng=rng)
+    with pytest.raises(motion.MotionError, match="cone_deg"):
+        motion.static_protocol(2, 5, np.zeros(3), rng=rng, cone_deg=90)
 
 
 def _ang_vel_acc(T, fps):
@@ -120,7 +120,7 @@ def _ang_vel_acc(T, fps):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_hand_held_motion_ball_joint_smooth_realistic(leg, seed):
-    tr = mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=45.0, fps=30.0,
+    tr = motion.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=45.0, fps=30.0,
                              seed=seed)
     T = tr["T_world_femur"]
     assert T.shape == (1350, 4, 4) and tr["timestamps_s"].shape == (1350,)
@@ -151,7 +151,7 @@ def test_hand_held_motion_ball_joint_smooth_realistic(leg, seed):
 
 
 def test_hand_held_workspace_and_speed_limits(leg):
-    tr = mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=20.0,
+    tr = motion.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=20.0,
                              workspace_radius_mm=40.0, max_speed_mm_s=30.0, seed=3)
     d = tr["distal_centre_world"]
     assert np.linalg.norm(d - d[0], axis=1).max() <= 40.0 + 1e-6
@@ -163,17 +163,17 @@ def test_hand_held_workspace_and_speed_limits(leg):
 def test_hand_held_tracker_time_offset(leg):
     fps = 30.0
     kw = dict(distal_centre_femur=leg["distal"], duration_s=10.0, fps=fps, seed=4)
-    base = mo.hand_held_motion(leg["hip"], leg["T0"], **kw)
+    base = motion.hand_held_motion(leg["hip"], leg["T0"], **kw)
     # An offset of a whole number of frames shifts the tracker trajectory by that many frames exactly.
-    sh = mo.hand_held_motion(leg["hip"], leg["T0"], tracker_time_offset_s=3 / fps, **kw)
+    sh = motion.hand_held_motion(leg["hip"], leg["T0"], tracker_time_offset_s=3 / fps, **kw)
     np.testing.assert_allclose(sh["T_world_femur"], base["T_world_femur"], atol=0)
     np.testing.assert_allclose(sh["T_world_femur_tracker"][:-3], base["T_world_femur"][3:], atol=1e-9)
     np.testing.assert_allclose(sh["tracker_timestamps_s"], base["timestamps_s"] + 0.1)
     # A fractional offset agrees with interpolating the camera-clock trajectory at t + offset.
     off = 0.0437
-    fr = mo.hand_held_motion(leg["hip"], leg["T0"], tracker_time_offset_s=off, **kw)
+    fr = motion.hand_held_motion(leg["hip"], leg["T0"], tracker_time_offset_s=off, **kw)
     inner = fr["tracker_timestamps_s"] <= base["timestamps_s"][-1]
-    Ti = mo.trajectory_poses_at(base, fr["tracker_timestamps_s"][inner])
+    Ti = motion.trajectory_poses_at(base, fr["tracker_timestamps_s"][inner])
     di = Ti[:, :3, :3] @ leg["distal"] + Ti[:, :3, 3]
     dt = fr["T_world_femur_tracker"][inner, :3, :3] @ leg["distal"] + fr["T_world_femur_tracker"][inner, :3, 3]
     # Interpolation error at 30 fps: at most ~ max acceleration * dt^2 / 8 (mm).
@@ -188,13 +188,13 @@ def test_hand_held_tracker_time_offset(leg):
 
 
 def test_trajectory_poses_at_interpolation(leg):
-    tr = mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=5.0, seed=5)
+    tr = motion.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=5.0, seed=5)
     ts = tr["timestamps_s"]
-    np.testing.assert_allclose(mo.trajectory_poses_at(tr, ts[7]), tr["T_world_femur"][7], atol=1e-12)
-    np.testing.assert_allclose(mo.trajectory_poses_at(tr, ts), tr["T_world_femur"], atol=1e-12)
+    np.testing.assert_allclose(motion.trajectory_poses_at(tr, ts[7]), tr["T_world_femur"][7], atol=1e-12)
+    np.testing.assert_allclose(motion.trajectory_poses_at(tr, ts), tr["T_world_femur"], atol=1e-12)
     # Geodesic interpolation keeps the ball joint fixed between samples.
     tq = np.linspace(0.0, ts[-1], 333)
-    Tq = mo.trajectory_poses_at(tr, tq)
+    Tq = motion.trajectory_poses_at(tr, tq)
     hip_q = Tq[:, :3, :3] @ leg["head"] + Tq[:, :3, 3]
     assert np.abs(hip_q - leg["hip"]).max() < 1e-6
     # Midpoint of two rotations about a common axis is the half rotation (analytic).
@@ -202,30 +202,30 @@ def test_trajectory_poses_at_interpolation(leg):
     T1[:3, :3] = se3_np.so3_exp(np.array([0.0, 0.0, 0.6]))
     T1[:3, 3] = [10.0, 0.0, 0.0]
     toy = {"timestamps_s": np.array([0.0, 1.0]), "T_world_femur": np.stack([np.eye(4), T1]), "x": np.array([0.0, 2.0])}
-    mid = mo.trajectory_poses_at(toy, 0.5)
+    mid = motion.trajectory_poses_at(toy, 0.5)
     np.testing.assert_allclose(mid[:3, :3], se3_np.so3_exp(np.array([0.0, 0.0, 0.3])), atol=1e-12)
     np.testing.assert_allclose(mid @ mid, T1, atol=1e-9)  # half the screw motion, twice, is the whole
-    assert mo.trajectory_poses_at(toy, 0.25, key="x") == pytest.approx(0.5)
-    with pytest.raises(mo.MotionError, match="outside"):
-        mo.trajectory_poses_at(tr, ts[-1] + 0.1)
+    assert motion.trajectory_poses_at(toy, 0.25, key="x") == pytest.approx(0.5)
+    with pytest.raises(motion.MotionError, match="outside"):
+        motion.trajectory_poses_at(tr, ts[-1] + 0.1)
 
 
 def test_hand_held_rejects_bad_input(leg):
-    with pytest.raises(mo.MotionError, match="hip_centre_world"):
-        mo.hand_held_motion(np.zeros(2), leg["T0"], distal_centre_femur=leg["distal"])
-    with pytest.raises(mo.MotionError, match="T_world_femur0"):
-        mo.hand_held_motion(leg["hip"], np.eye(3), distal_centre_femur=leg["distal"])
-    with pytest.raises(mo.MotionError, match="frequency_range_hz"):
-        mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], frequency_range_hz=(0.1, 20.0))
-    with pytest.raises(mo.MotionError, match="from the hip"):
-        mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["head"])
+    with pytest.raises(motion.MotionError, match="hip_centre_world"):
+        motion.hand_held_motion(np.zeros(2), leg["T0"], distal_centre_femur=leg["distal"])
+    with pytest.raises(motion.MotionError, match="T_world_femur0"):
+        motion.hand_held_motion(leg["hip"], np.eye(3), distal_centre_femur=leg["distal"])
+    with pytest.raises(motion.MotionError, match="frequency_range_hz"):
+        motion.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], frequency_range_hz=(0.1, 20.0))
+    with pytest.raises(motion.MotionError, match="from the hip"):
+        motion.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["head"])
 
 
 def test_still_camera_leg_poses_evaluate_the_motion_at_any_time(leg):
-    tr = mo.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=3.0, seed=6,
+    tr = motion.hand_held_motion(leg["hip"], leg["T0"], distal_centre_femur=leg["distal"], duration_s=3.0, seed=6,
                              flexion_range_deg=(20.0, 40.0))
     T_wc = se3_np.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 900.0], [1.0, 0.0, 0.0])
-    pose_at = mo.StillCameraLegPoses(tr["leg_motion"], T_wc)
+    pose_at = motion.StillCameraLegPoses(tr["leg_motion"], T_wc)
     for i in (0, 17, 89):
         T_c, T_f, flex = pose_at(tr["timestamps_s"][i])
         np.testing.assert_array_equal(T_c, T_wc)
@@ -239,7 +239,7 @@ def test_still_camera_leg_poses_evaluate_the_motion_at_any_time(leg):
 
 def test_lift_about_hip_raises_the_knee_and_keeps_the_hip():
     hip, knee = np.array([0.0, 0.0, 0.0]), np.array([400.0, 0.0, 0.0])
-    T = mo.lift_about_hip(hip, [0.0, -1.0, 0.0], 15.0)  # about -y: +x turns towards +z
+    T = motion.lift_about_hip(hip, [0.0, -1.0, 0.0], 15.0)  # about -y: +x turns towards +z
     np.testing.assert_allclose(T[:3, :3] @ hip + T[:3, 3], hip, atol=1e-12)
     lifted = T[:3, :3] @ knee + T[:3, 3]
     assert lifted[2] == pytest.approx(400.0 * np.sin(np.radians(15.0)))
