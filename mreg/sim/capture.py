@@ -74,7 +74,7 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
     cam = d415.d415(int(cfg.camera.width), int(cfg.camera.height))
     noise_cfg = d415_noise.default_noise_config()
     noise_cfg.enabled = bool(cfg.camera.noise)
-    noise_cfg.device_seed = int(cfg.camera.get("device_seed", noise_cfg.device_seed))  # one D415 per bench
+    noise_cfg.device_seed = int(cfg.camera.device_seed)  # one D415 per bench
 
     fr = knee.femur_frame
     tr = cfg.tracker
@@ -99,9 +99,9 @@ def make_bench(cfg, session=0, *, flexion_deg=None, exposure=None, seed=None):
                  T_world_tracker=T_world_tracker, T_camMarker_cam=T_camMarker_cam, T_camMarker_cam_calibrated=T_cal,
                  T_femurMarker_femur=T_femurMarker_femur, probe_points_femurMarker=P_f, tracker_model=model,
                  camera_marker=optical_tracker.default_camera_marker(), femur_marker=optical_tracker.default_femur_marker(),
-                 align=str(cfg.camera.get("align", "resample")),
-                 adaptive_cast=_cast_mode(cfg.camera.get("cast", "adaptive")),
-                 colour_worker=_colour_worker_mode(cfg.camera.get("colour_worker", "thread")),
+                 align=str(cfg.camera.align),
+                 adaptive_cast=_cast_mode(cfg.camera.cast),
+                 colour_worker=_colour_worker_mode(cfg.camera.colour_worker),
                  motion_effects=motion_effects.motion_effects_config(cfg.camera.motion, seed, session),
                  knee_at=functools.partial(anatomy.session_knee, cfg, session, seed=seed),
                  colour=draw_session_colour(cfg.colour, seed, session, fr.distal_centre, axes.up),
