@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mreg.geometry.se3_np import as_pose
+
 
 class PoseErrorError(ValueError):
     """Bad input to the pose-error metrics (shapes, side, frame)."""
@@ -54,12 +56,7 @@ def _anat_transform(femur_frame_or_T_femur_anat, side):
 
 
 def _check_poses(T, name):
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape[-2:] != (4, 4):
-        raise PoseErrorError(f"{name} must have shape (..., 4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise PoseErrorError(f"{name} holds NaN or inf")
-    return T
+    return as_pose(T, name, PoseErrorError)
 
 
 def cardan_xyz(R):

@@ -16,6 +16,16 @@ class GeometryError(ValueError):
     """Degenerate geometric input: a zero direction, parallel vectors, too few points for a fit."""
 
 
+
+def as_pose(T, name="T", error=GeometryError):
+    """``T`` as float64 (..., 4, 4) transforms; ``error(message)`` raised for another shape or a NaN / inf."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape[-2:] != (4, 4):
+        raise error(f"{name} must be a 4x4 homogeneous transform (..., 4, 4), got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise error(f"{name} holds NaN or inf")
+    return T
+
 def unit(v):
     """Unit vectors along v (..., 3) float64; a zero vector stays zero."""
     v = np.asarray(v, dtype=np.float64)

@@ -24,7 +24,7 @@ import dataclasses
 import numpy as np
 
 from mreg.geometry.normals import point_cloud_normals
-from mreg.geometry.se3_np import axis_angle, from_rt, inverse, transform_points, unit
+from mreg.geometry.se3_np import as_pose, axis_angle, from_rt, inverse, transform_points, unit
 
 
 class TrackerError(ValueError):
@@ -32,12 +32,7 @@ class TrackerError(ValueError):
 
 
 def _as_pose(T, name="T"):
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape[-2:] != (4, 4):
-        raise TrackerError(f"{name} must be a 4x4 homogeneous transform (..., 4, 4), got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise TrackerError(f"{name} holds NaN or inf")
-    return T
+    return as_pose(T, name, TrackerError)
 
 
 def kabsch(points_src, points_dst, weights=None):
