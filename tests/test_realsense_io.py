@@ -2,6 +2,7 @@
 recordings, a live pipeline replaced by a software device, the record/export commands."""
 
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -197,6 +198,33 @@ def test_broken_recordings_raise_source_error(tmp_path):
         assert name in str(e.value)
 
 
+def _keep_topics(src, out, where):
+    """A copy of the recording ``src`` with only the topics (and their messages) that match ``where``."""
+    shutil.copy(src, out)
+    with sqlite3.connect(out) as db:
+        db.execute(f"DELETE FROM messages WHERE topic_id NOT IN (SELECT id FROM topics WHERE {where})")
+        db.execute(f"DELETE FROM topics WHERE NOT ({where})")
+
+
+@pytest.mark.parametrize("where, missing", [
+    ("name = '/file_version'", "no device description and no depth stream and no colour stream"),
+    ("name NOT LIKE '%Color%'", "no colour stream")])
+def test_recording_cut_before_its_descriptions_is_refused_before_librealsense_reads_it(tmp_path, where, missing):
+    """A .db3 cut before the recorder wrote the device's description (librealsense's loader spins on
+    it forever, holding Python's lock) or one of its streams: a SourceError that names what is missing.
+    Run in a subprocess, so that a regression fails this test instead of hanging the suite."""
+    good = tmp_path / "good.db3"
+    export_recording(synthetic_frames(3), good)
+    cut = tmp_path / "cut.db3"
+    _keep_topics(good, cut, where)
+    code = (f"import sys; sys.path.insert(0, {os.path.dirname(os.path.dirname(__file__))!r})\n"
+            "from mreg.io.realsense import RecordingSource\nfrom mreg.io.sources import SourceError\n"
+            f"try:\n    RecordingSource({str(cut)!r})\nexcept SourceError as e:\n    print(e)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"cut.db3: the recording holds {missing} (the recorder stopped before writing them)" in proc.stdout
+
+
 def _corrupt_depth_message(path, frame_position):
     with sqlite3.connect(path) as db:
         ids = [r[0] for r in db.execute("SELECT m.id FROM messages m JOIN topics t ON m.topic_id = t.id "
@@ -250,8 +278,9 @@ def test_recording_cut_by_a_crash_plays_back_to_its_last_frame(tmp_path, sig, de
     if sig == "SIGKILL" and delay == 0.0:
         try:
             played, stats, info = _within(20, _read, out)
-        except SourceError as e:  # killed before the recorder wrote its streams (a loaded machine): said so
-            assert "no z16 depth stream" in str(e) or "no rgb8/bgr8 colour stream" in str(e) or "no depth" in str(e)
+        except SourceError as e:  # killed before the recorder wrote its descriptions (a loaded machine): said so
+            said = ("the recorder stopped before writing them", "has no z16 depth stream", "has no rgb8/bgr8 colour stream")
+            assert any(text in str(e) for text in said), str(e)
             return
     else:
         played, stats, info = _within(20, _read, out)

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import fnmatch
 import itertools
 import queue
 import sqlite3
@@ -207,6 +208,21 @@ def db3_depth_frame_count(path):
         return None
 
 
+def db3_missing_descriptions(path):
+    """What a .db3 recording lacks of the descriptions librealsense needs before any frame: the
+    device's info and the depth and colour streams' info topics. [] when all are there; None when
+    the file's tables cannot be read. (librealsense's loader spins forever, holding Python's lock,
+    on a file cut before these were written, so they are checked here first.)"""
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{Path(path).resolve()}?mode=ro", uri=True)) as db:
+            names = [row[0] for row in db.execute("SELECT name FROM topics")]
+    except sqlite3.Error:
+        return None
+    wanted = {"device description": "/device_*/info", "depth stream": "/device_*/sensor_*/Depth_*/info",
+              "colour stream": "/device_*/sensor_*/Color_*/info"}
+    return [what for what, pattern in wanted.items() if not any(fnmatch.fnmatchcase(n, pattern) for n in names)]
+
+
 def _is_identity(extrinsics, tol=1e-6):
     return (np.allclose(np.reshape(extrinsics.rotation, 9), np.eye(3).ravel(), atol=tol)
             and np.allclose(extrinsics.translation, 0.0, atol=tol))
@@ -228,7 +244,8 @@ class RecordingSource(FrameSource):
     with ``rs.align(rs.stream.color)``.
 
     Raises SourceError: missing file, not a librealsense recording (foreign or truncated
-    file), no z16 depth or no rgb8/bgr8 colour stream; from ``frames()``: playback that stops
+    file; a .db3 cut before its device and stream descriptions), no z16 depth or no
+    rgb8/bgr8 colour stream; from ``frames()``: playback that stops
     before the file's last depth frame (.db3: corrupt or truncated there), or stalls.
     """
 
@@ -241,6 +258,13 @@ class RecordingSource(FrameSource):
             raise SourceError(f"recording not found: {self.path}")
         if self.path.suffix.lower() not in (".bag", ".db3"):
             raise SourceError(f"{self.path}: a recording must be a .db3 or .bag file")
+        if self.path.suffix.lower() == ".db3":
+            missing = db3_missing_descriptions(self.path)
+            if missing is None:
+                raise SourceError(f"{self.path}: not a readable librealsense recording (not an sqlite file, or corrupt)")
+            if missing:
+                raise SourceError(f"{self.path}: the recording holds no {' and no '.join(missing)} "
+                                  "(the recorder stopped before writing them)")
         self._ctx = rs.context()
         try:
             self._device = self._ctx.load_device(str(self.path))
