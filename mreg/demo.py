@@ -57,48 +57,70 @@ def _update_ms(poses_path):
     return [r["stage_ms"].get("total") for r in rows]
 
 
-def run(cfg, out_dir, args=None):
-    """The `mreg demo` command."""
-    import jax
+SEQUENCES = ("static", "dynamic")
 
+
+def track_sequences(cfg, out_dir, names=SEQUENCES):
+    """Render (cached) and track the named sequences of the demo config's bench with the shipped models,
+    as `mreg track` does (every static frame; the motion offered in real time). Writes each run into
+    DIR/NAME; returns ({name: the run's results}, the bench's knee)."""
     from mreg.io.sources import FrameDirSource
     from mreg.sim.capture import make_bench
     from mreg.tracking.pipeline import Pipeline
     from mreg.tracking.run import track
     from mreg.tracking.setup import load_model_for
 
-    t_start = time.perf_counter()
     out_dir = Path(out_dir)
-    sims = {name: sequence_config(cfg, name) for name in ("static", "dynamic")}
+    sims = {name: sequence_config(cfg, name) for name in names}
     frames = {name: rendered(s, cfg.cache_dir, out_dir / f"frames_{name}") for name, s in sims.items()}
-    knee = make_bench(sims["static"], 0).knee  # the patient: both sequences are of this bench
+    knee = make_bench(sims[names[0]], 0).knee  # the patient: every sequence is of this bench
     tcfg = cfg.track.copy_and_resolve_references()
     pipeline = Pipeline.build(tcfg, load_model_for(tcfg, knee))
     runs = {}
-    for name in ("static", "dynamic"):
+    for name in names:
         tcfg.pace = "fast" if name == "static" else "real_time"  # every static frame; the motion as a live camera
         tcfg.output.overlay_every = int(cfg.overlay_every) if name == "dynamic" else 0
         runs[name] = track(tcfg, out_dir / name, pipeline=pipeline, source=FrameDirSource(frames[name]))
-    static_err = report.read_errors(out_dir / "static" / "errors.jsonl", "error")
-    dynamic_err = report.read_errors(out_dir / "dynamic" / "errors.jsonl", "error_delivered")
-    upd = {name: _update_ms(out_dir / name / "poses.jsonl") for name in runs}
-    res = {
-        "static": dict(report.error_summary(static_err), accepted=runs["static"]["accepted"]),
-        "dynamic": dict(report.error_summary(dynamic_err, report.ERROR_KEYS[:2]),
-                        frames_without_pose=runs["dynamic"]["frames_without_pose"]),
-        "update_ms": dict(report.summary(upd["static"] + upd["dynamic"]),
-                          static=report.summary(upd["static"]), dynamic=report.summary(upd["dynamic"])),
-        "false_accepts": int(runs["static"]["false_accepts"] + runs["dynamic"]["false_accepts"]),
-        "throughput_hz": runs["dynamic"]["throughput_hz"],
-        "latency_ms_median": runs["dynamic"]["latency_ms"]["median"],
-        "files": {"static_errors": "static/errors.jsonl", "dynamic_errors": "dynamic/errors.jsonl"},
-        "run": {"static_frames": runs["static"]["n_frames"], "static_poses": int(cfg.static.n_poses),
-                "dynamic_frames": runs["dynamic"]["n_frames"] + runs["dynamic"]["frames_dropped_by_pacing"],
-                "dynamic_frames_processed": runs["dynamic"]["n_frames"], "dynamic_s": float(cfg.dynamic.duration_s),
-                "femur": knee.femur_source.instance, "femur_mesh": knee.femur_source.path,
-                "device": f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, "
-                          f"{platform.processor() or platform.machine()}"},
-    }
+    return runs, knee
+
+
+def sequence_results(runs, out_dir):
+    """The error and timing summaries of tracked sequences (``track_sequences``' runs in DIR): ``static``
+    (accepted registrations at each frame's time), ``dynamic`` (the pose as delivered), ``update_ms``,
+    ``false_accepts``; the dynamic run's throughput and latency."""
+    out_dir = Path(out_dir)
+    res, upd = {}, {name: _update_ms(out_dir / name / "poses.jsonl") for name in runs}
+    if "static" in runs:
+        err = report.read_errors(out_dir / "static" / "errors.jsonl", "error")
+        res["static"] = dict(report.error_summary(err), accepted=runs["static"]["accepted"],
+                             frames=runs["static"]["n_frames"])
+    if "dynamic" in runs:
+        err = report.read_errors(out_dir / "dynamic" / "errors.jsonl", "error_delivered")
+        res["dynamic"] = dict(report.error_summary(err, report.ERROR_KEYS[:2]),
+                              frames_without_pose=runs["dynamic"]["frames_without_pose"])
+        res["throughput_hz"] = runs["dynamic"]["throughput_hz"]
+        res["latency_ms_median"] = runs["dynamic"]["latency_ms"]["median"]
+    res["update_ms"] = dict(report.summary([u for name in runs for u in upd[name]]),
+                            **{name: report.summary(upd[name]) for name in runs})
+    res["false_accepts"] = int(sum(run["false_accepts"] for run in runs.values()))
+    return res
+
+
+def run(cfg, out_dir, args=None):
+    """The `mreg demo` command."""
+    import jax
+
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    runs, knee = track_sequences(cfg, out_dir)
+    res = sequence_results(runs, out_dir)
+    res["files"] = {"static_errors": "static/errors.jsonl", "dynamic_errors": "dynamic/errors.jsonl"}
+    res["run"] = {"static_frames": runs["static"]["n_frames"], "static_poses": int(cfg.static.n_poses),
+                  "dynamic_frames": runs["dynamic"]["n_frames"] + runs["dynamic"]["frames_dropped_by_pacing"],
+                  "dynamic_frames_processed": runs["dynamic"]["n_frames"], "dynamic_s": float(cfg.dynamic.duration_s),
+                  "femur": knee.femur_source.instance, "femur_mesh": knee.femur_source.path,
+                  "device": f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, "
+                            f"{platform.processor() or platform.machine()}"}
     overlays = sorted((out_dir / "dynamic" / "overlays").glob("*.png"))
     if overlays:
         shutil.copy(overlays[0], out_dir / "overlay.png")

@@ -160,12 +160,18 @@ class Segment:
         return self._fn(xyz_c, valid_c, np.ascontiguousarray(np.asarray(rgb)[win]), med), o
 
 
-def crop_points(xyz, prob, origin_rc, size, stride=1, min_prob=0.5):
+WEIGHTINGS = ("probability", "uniform")
+
+
+def crop_points(xyz, prob, origin_rc, size, stride=1, min_prob=0.5, weighting="probability"):
     """Points (n, 3) float32 and weights (n,) of a segmented crop: the crop's pixels (every ``stride``-th
-    row and column), weight = probability where it is at least ``min_prob``, else 0. Fixed n =
+    row and column), weight 0 where the probability is below ``min_prob``, else the probability
+    (``weighting="probability"``, the paper's) or 1 (``"uniform"``: a binary mask). Fixed n =
     (size // stride)^2 for a given size, so the ICP compiles once. Works on NumPy or JAX arrays."""
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, not {weighting!r}")
     xp = jnp if isinstance(prob, jax.Array) else np
     r0, c0 = int(origin_rc[0]), int(origin_rc[1])
     pts = xyz[r0:r0 + size:stride, c0:c0 + size:stride].reshape(-1, 3)
     p = prob[::stride, ::stride].reshape(-1)
-    return pts, xp.where(p >= min_prob, p, 0.0)
+    return pts, xp.where(p >= min_prob, p if weighting == "probability" else xp.ones_like(p), 0.0)

@@ -69,6 +69,22 @@ def test_crop_points_has_a_fixed_size_and_zero_weight_below_the_threshold():
     assert pts.shape == (64, 3) and w.shape == (64,)
     np.testing.assert_array_equal(pts.reshape(8, 8, 3), xyz[3:19:2, 5:21:2])
     assert np.all((w == 0) == (prob[::2, ::2].reshape(-1) < 0.5))
+    np.testing.assert_array_equal(w[w > 0], prob[::2, ::2].reshape(-1)[w > 0])
+
+
+def test_uniform_weighting_keeps_the_points_and_mask_with_weight_one():
+    import jax.numpy as jnp
+
+    xyz = np.random.default_rng(1).normal(size=(40, 50, 3)).astype(np.float32)
+    prob = np.random.default_rng(2).uniform(size=(16, 16)).astype(np.float32)
+    pts_p, w_p = inference.crop_points(xyz, prob, (3, 5), 16, stride=2, min_prob=0.4)
+    pts_u, w_u = inference.crop_points(xyz, prob, (3, 5), 16, stride=2, min_prob=0.4, weighting="uniform")
+    np.testing.assert_array_equal(pts_u, pts_p)
+    np.testing.assert_array_equal(w_u, (w_p > 0).astype(np.float32))
+    _, w_jax = inference.crop_points(jnp.asarray(xyz), jnp.asarray(prob), (3, 5), 16, 2, 0.4, "uniform")
+    np.testing.assert_array_equal(np.asarray(w_jax), w_u)
+    with pytest.raises(ValueError, match="weighting must be one of"):
+        inference.crop_points(xyz, prob, (3, 5), 16, weighting="binary")
 
 
 def test_point_map_median_matches_the_in_graph_median():

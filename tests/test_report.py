@@ -1,6 +1,7 @@
 """mreg.report (the paper beside mreg) and `mreg report` / `mreg demo` end to end."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -71,3 +72,35 @@ def test_demo_runs_end_to_end_and_writes_the_keys_it_promises(tmp_path):
     assert res["run"]["static_frames"] == 4 and res["run"]["dynamic_frames"] == 30
     assert (out / "report.md").is_file() and (out / "overlay.png").is_file()
     assert json.loads((out / "config.json").read_text())["static"]["n_poses"] == 2
+
+
+@pytest.mark.slow
+def test_ablations_track_each_variant_as_the_demo_does(tmp_path):
+    """Three variants on one bench: a pipeline variant on the default's static frames (its frame count
+    and the rendered cache shared), a dynamic-only variant; the table and the distance bins cover them."""
+    import importlib.util
+
+    import ml_collections
+
+    from mreg.config import load_config
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("ablations", root / "experiments" / "ablations.py")
+    ablations = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ablations)
+    cfg = load_config(ablations.CONFIG, ["demo.static.n_poses=2", "demo.dynamic.duration_s=1.0",
+                                         f"demo.cache_dir={tmp_path / 'cache'}", "distance_bins_mm=(300.0, 700.0, 1100.0)"])
+    cfg.variants = ml_collections.ConfigDict({
+        "default": ((), ("static", "dynamic")), "uniform_weights": (("track.tracking.weighting=uniform",), ("static",)),
+        "filter_none": (("track.tracking.filter=none",), ("dynamic",))})
+    out = tmp_path / "abl"
+    res = ablations.main(cfg, out)
+    v = res["variants"]
+    assert list(v) == ["default", "uniform_weights", "filter_none"]
+    assert v["default"]["static"]["frames"] == v["uniform_weights"]["static"]["frames"] == 2
+    assert "dynamic" not in v["uniform_weights"] and "static" not in v["filter_none"]
+    assert len(list((tmp_path / "cache").iterdir())) == 2  # one static and one dynamic sequence rendered
+    assert sum(b["n"] for b in res["distance"]) == 2
+    text = (out / "table.md").read_text()
+    assert all(f"| {name} |" in text for name in v)
+    assert (out / "ablations.png").stat().st_size > 1000 and (out / "distance.png").stat().st_size > 1000

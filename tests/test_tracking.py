@@ -213,3 +213,13 @@ def test_depth_correction_undoes_a_known_device_bias(setup):
         assert moved < 0.3, moved
         if c.T_cam_femur is not None:
             assert np.linalg.norm(c.T_cam_femur[:3, 3] - a.T_cam_femur[:3, 3]) > 1.0
+
+
+@pytest.mark.parametrize("override, message", [("tracking.weighting=binary", "tracking.weighting must be one of"),
+                                               ("tracking.filter=median", "tracking.filter: unknown pose filter")])
+def test_unknown_tracking_choices_are_refused_before_anything_loads(override, message):
+    from mreg.config import ConfigError
+
+    cfg = load_config("mreg/configs/track.py", [override, "models.segmenter=/nonexistent"])
+    with pytest.raises(ConfigError, match=message):
+        pipeline.Pipeline.build(cfg)

@@ -49,6 +49,7 @@ def get_config():
     c.tracking.moving_average_n = 5  # frames in the moving average
     c.tracking.point_stride = 2  # register every 2nd row and column of the crop (64 x 64 = 4,096 points)
     c.tracking.min_prob = 0.5  # pixels below this femur probability get weight 0
+    c.tracking.weighting = "probability"  # the other points' ICP weight: probability (the paper's) | uniform (1)
     c.tracking.min_valid_pixels = 2000  # fewer valid depth pixels: the frame is flagged no_depth
     c.tracking.min_points = 150  # fewer segmented points: few_points, no registration
     c.tracking.local_restarts = 8  # starts about the prediction when the tracked registration is rejected

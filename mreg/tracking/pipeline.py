@@ -106,6 +106,18 @@ def global_config(cfg):
                         decision=decision_config(cfg.decision))
 
 
+def _check_tracking(tcfg):
+    """The ``tracking`` block's named choices, checked before anything is loaded."""
+    from mreg.config import ConfigError
+
+    try:
+        filters.check_filter(tcfg.filter)
+    except filters.FilterError as e:
+        raise ConfigError(f"tracking.filter: {e}") from None
+    if tcfg.weighting not in inference.WEIGHTINGS:
+        raise ConfigError(f"tracking.weighting must be one of {', '.join(inference.WEIGHTINGS)}, not {tcfg.weighting!r}")
+
+
 def _ms(t0):
     return round(1e3 * (time.perf_counter() - t0), 3)
 
@@ -127,6 +139,7 @@ class Pipeline:
         from mreg.data import depth_correction
         from mreg.tracking.setup import load_model_for
 
+        _check_tracking(cfg.tracking)
         model = load_model_for(cfg) if model is None else model
         tta = cfg.models.tta
         return cls(cfg=cfg, model=model,
@@ -174,7 +187,7 @@ class Pipeline:
     def _points(self, frame, prob, origin):
         s = self.segment.crop
         pts, w = inference.crop_points(frame.xyz, np.asarray(prob), origin, s, int(self.tcfg.point_stride),
-                                 float(self.tcfg.min_prob))
+                                       float(self.tcfg.min_prob), str(self.tcfg.weighting))
         return np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(w, np.float32)
 
     def _judge(self, result, points, weights, T_cam_femur_pred, gap_s):
