@@ -1,4 +1,4 @@
-"""ICP solver tests: Open3D oracle, exact recovery, vmap/jit equivalence, robust kernels, bad input, gradients."""
+"""ICP solver tests: Open3D oracle, exact recovery, vmap/jit equivalence, robust kernels, bad input, gradients, point-to-point."""
 
 import numpy as np
 import jax
@@ -36,8 +36,9 @@ def vertex_model(mesh, dtype=jnp.float32):
     return correspondences.VertexModel(jnp.asarray(mesh.vertices, dtype), jnp.asarray(vn, dtype)), vn
 
 
-@pytest.mark.slow
-def test_matches_open3d_point_to_plane_with_exact_nn(mesh):
+@pytest.mark.parametrize("metric, correspondence", [pytest.param("point_to_plane", "vertex_nn", marks=pytest.mark.slow),
+                                                    ("point_to_point", "vertex_kdtree")])
+def test_matches_open3d_with_exact_nn(mesh, metric, correspondence):
     import open3d as o3d
 
     pts, T_cf = synthetic.partial_view(mesh, n_points=800, noise_mm=0.3, seed=3)
@@ -49,11 +50,13 @@ def test_matches_open3d_point_to_plane_with_exact_nn(mesh):
     tgt.normals = o3d.utility.Vector3dVector(vn)
     reg = o3d.pipelines.registration
     crit = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=30)
-    cfg = icp.ICPConfig(correspondence="vertex_nn", max_iterations=30, step_tol_mm=0.0, step_tol_rad=0.0,
-                      damping=0.0, max_distance_mm=10.0)
+    cfg = icp.ICPConfig(correspondence=correspondence, max_iterations=30, step_tol_mm=0.0, step_tol_rad=0.0,
+                      damping=0.0, max_distance_mm=10.0, metric=metric)
+    estimation = {"point_to_plane": reg.TransformationEstimationPointToPlane,
+                  "point_to_point": reg.TransformationEstimationPointToPoint}[metric]()
     for seed in range(2):
         T0 = synthetic.perturb(T_true, np.radians(6), 6, c, np.random.default_rng(seed))
-        ref = reg.registration_icp(src, tgt, 10.0, T0, reg.TransformationEstimationPointToPlane(), crit)
+        ref = reg.registration_icp(src, tgt, 10.0, T0, estimation, crit)
         r = icp.icp(model, jnp.asarray(pts, jnp.float32), None, jnp.asarray(T0, jnp.float32), cfg=cfg)
         dmm, ddeg = synthetic.pose_error(np.asarray(r.pose), ref.transformation, c)
         assert dmm < 0.01 and ddeg < 0.01, (dmm, ddeg)
@@ -236,3 +239,141 @@ def test_statistics_belong_to_the_returned_pose(field, view):
     assert int(r.n_inliers) == int(z.n_inliers)
     np.testing.assert_allclose(float(r.rmse_mm), float(z.rmse_mm), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(r.hessian), np.asarray(z.hessian), rtol=1e-3, atol=1e-3 * float(np.abs(z.hessian).max()))
+
+
+# ---------------------------------------------------------------- point-to-point
+
+def _indexed(model, x):
+    """Known correspondences: point i's match is model[0][i] with normal model[1][i]."""
+    q, n = model
+    return q.astype(x.dtype), n.astype(x.dtype), jnp.all(jnp.isfinite(x), -1)
+
+
+def _indexed_pairs(dtype, n=300, seed=0):
+    """Points (N, 3) in a 60 mm box, a known T_model_points and the exact matches (model targets, unit normals)."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-30.0, 30.0, (n, 3)) + np.array([10.0, -20.0, 400.0])
+    T_true = synthetic.perturb(np.eye(4), np.radians(20), 20.0, pts.mean(0), rng)
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    model = (jnp.asarray(pts @ T_true[:3, :3].T + T_true[:3, 3], dtype), jnp.asarray(nrm, dtype))
+    return jnp.asarray(pts, dtype), T_true, model
+
+
+def test_point_to_point_recovers_a_known_pose_from_exact_correspondences():
+    with jax.enable_x64(True):
+        P, T_true, model = _indexed_pairs(jnp.float64)
+        c = np.asarray(P).mean(0)
+        cfg = icp.ICPConfig(metric="point_to_point", max_iterations=30, step_tol_mm=1e-9, step_tol_rad=1e-11,
+                            max_distance_mm=1e3)
+        T0 = synthetic.perturb(T_true, np.radians(15), 15.0, c, np.random.default_rng(1))
+        r = icp.icp(model, P, None, jnp.asarray(T0), cfg=cfg, correspond=_indexed)
+        dmm, ddeg = synthetic.pose_error(np.asarray(r.pose), T_true, c)
+        assert dmm < 1e-4 and np.radians(ddeg) < 1e-5, (dmm, ddeg)
+        assert bool(r.converged) and int(r.iterations) < 15 and float(r.rmse_mm) < 1e-6
+        assert synthetic.pose_error(T0, T_true, c)[1] > 5.0
+
+
+def test_point_to_point_normal_equations_are_point_to_plane_summed_over_three_axes():
+    with jax.enable_x64(True):
+        P, T_true, (Q, _) = _indexed_pairs(jnp.float64, n=50)
+        pp = icp._prepare(P, jnp.linspace(0.5, 1.0, 50), None)
+        A = jnp.asarray(synthetic.perturb(T_true, np.radians(5), 5.0, np.zeros(3), np.random.default_rng(2)))
+        cfg = icp.ICPConfig(max_distance_mm=1e3)
+        args = (A, pp.pc, pp.w0, pp.valid, None, pp.centroid)
+        p2p = icp._normal_equations(_indexed, (Q, jnp.zeros_like(Q)), *args, cfg._replace(metric="point_to_point"))
+        axes = [icp._normal_equations(_indexed, (Q, jnp.broadcast_to(jnp.eye(3)[k], Q.shape)), *args, cfg)
+                for k in range(3)]
+        np.testing.assert_allclose(p2p.H, sum(a.H for a in axes), rtol=1e-10, atol=1e-8)
+        np.testing.assert_allclose(p2p.g, sum(a.g for a in axes), rtol=1e-10, atol=1e-8)
+        np.testing.assert_allclose(p2p.wsq, sum(float(jnp.sum(a.w * a.r ** 2)) for a in axes), rtol=1e-10)
+
+
+def test_point_to_point_robust_kernel_weighs_the_signed_distance():
+    with jax.enable_x64(True):
+        P, T_true, (Q, N) = _indexed_pairs(jnp.float64, n=40)
+        Q = Q + 2.0 * jnp.asarray(np.random.default_rng(3).normal(size=Q.shape))  # matches 0-7 mm off
+        pp = icp._prepare(P, None, jnp.asarray(T_true))
+        A = pp.T0 @ icp._translation(pp.centroid)
+        cfg = icp.ICPConfig(metric="point_to_point", kernel="huber", kernel_scale_mm=1.5, kernel_scale_behind_mm=3.0,
+                            max_distance_mm=1e3)
+        M, w, gate, _ = icp._evaluate(_indexed, (Q, N), A, pp.pc, pp.w0, pp.valid, cfg)
+        d = np.asarray(P) @ T_true[:3, :3].T + T_true[:3, 3] - np.asarray(Q)
+        dist, r = np.linalg.norm(d, axis=1), np.sum(np.asarray(N) * d, 1)
+        k = np.where(r < 0, 3.0, 1.5)
+        np.testing.assert_allclose(w, np.minimum(1.0, k / dist), rtol=1e-9)
+        np.testing.assert_allclose(M[-1], r, atol=1e-9)  # the point-to-plane residual, for rmse_mm
+        assert bool(jnp.all(gate))
+
+
+def test_point_to_point_reports_the_point_to_plane_rmse():
+    P, T_true, (Q, N) = _indexed_pairs(jnp.float32)
+    model = (Q + 0.5 * jnp.asarray(np.random.default_rng(4).normal(size=Q.shape), jnp.float32), N)
+    T0 = jnp.asarray(T_true, jnp.float32)
+    cfg = icp.ICPConfig(max_iterations=0, max_distance_mm=1e3)
+    plane = icp.icp(model, P, None, T0, cfg=cfg, correspond=_indexed)
+    point = icp.icp(model, P, None, T0, cfg=cfg._replace(metric="point_to_point"), correspond=_indexed)
+    assert int(point.n_inliers) == int(plane.n_inliers) == len(P)
+    np.testing.assert_allclose(float(point.rmse_mm), float(plane.rmse_mm), rtol=1e-6)
+    assert 0.4 < float(point.rmse_mm) < 0.6  # ~ the 0.5 mm noise along the normals
+    assert not np.allclose(np.asarray(point.hessian), np.asarray(plane.hessian), rtol=0.1)  # its own objective's
+    # sigma^2 per scalar residual: the 0.5 mm noise of each coordinate
+    s2 = float(np.linalg.eigvalsh(np.asarray(point.covariance @ point.hessian, np.float64)).mean())
+    assert 0.2 < s2 < 0.3, s2
+
+
+def test_point_to_point_batches_under_vmap_like_the_loop():
+    P, T_true, model = _indexed_pairs(jnp.float32)
+    c = np.asarray(P).mean(0)
+    rng = np.random.default_rng(5)
+    T0 = jnp.asarray(np.stack([synthetic.perturb(T_true, np.radians(5), 5, c, rng) for _ in range(3)]), jnp.float32)
+    cfg = icp.ICPConfig(metric="point_to_point", max_distance_mm=1e3)
+    batch = icp.icp_batch(model, P, None, T0, cfg=cfg, correspond=_indexed)
+    for k in range(3):
+        single = icp.icp(model, P, None, T0[k], cfg=cfg, correspond=_indexed)
+        np.testing.assert_allclose(batch.pose[k], single.pose, atol=2e-4)
+        assert int(batch.iterations[k]) == int(single.iterations)
+        assert synthetic.pose_error(np.asarray(single.pose), T_true, c)[0] < 1e-2
+
+
+def test_an_unknown_metric_is_refused():
+    P, _, model = _indexed_pairs(jnp.float32, n=20)
+    with pytest.raises(icp.RegistrationError, match="unknown ICP metric 'point_to_line'.*point_to_point"):
+        icp.icp(model, P, cfg=icp.ICPConfig(metric="point_to_line"), correspond=_indexed)
+
+
+def test_the_configs_metric_reaches_every_icp_they_build():
+    from mreg.config import load_config
+    from mreg.configs import CONFIGS_DIR
+    from mreg.registration import register_cli
+    from mreg.tracking import pipeline
+
+    track = load_config(CONFIGS_DIR / "track.py", ["icp.metric=point_to_point"])
+    assert pipeline.icp_config(track.icp).metric == "point_to_point"  # the tracked ICP
+    assert pipeline.global_config(track).icp.metric == "point_to_point"  # the initialisation's
+    assert pipeline.icp_config(load_config(CONFIGS_DIR / "track.py").icp).metric == "point_to_plane"
+    register = load_config(CONFIGS_DIR / "register.py", ["icp.metric=point_to_point"])
+    assert register_cli.global_config(register).icp.metric == "point_to_point"
+    assert register_cli.icp_config(register).metric == "point_to_point"
+
+
+@pytest.mark.slow
+def test_point_to_point_implicit_gradient_matches_finite_differences():
+    with jax.enable_x64(True):
+        P, T_true, (Q, N) = _indexed_pairs(jnp.float64, n=60)
+        model = (Q + 0.5 * jnp.asarray(np.random.default_rng(6).normal(size=Q.shape)), N)  # a nonzero residual
+        cfg = icp.ICPConfig(metric="point_to_point", max_iterations=30, step_tol_mm=1e-10, step_tol_rad=1e-12,
+                            damping=0.0, max_distance_mm=1e3)
+        w = jnp.asarray(np.random.default_rng(7).uniform(0.5, 1.0, len(P)))
+        T0 = jnp.asarray(T_true)
+        M = jnp.asarray(np.random.default_rng(8).standard_normal((3, 4)))
+        loss = lambda pose: jnp.sum(pose[:3, :] * M)  # noqa: E731
+        gp, gw = jax.grad(lambda p, ww: loss(diff.implicit_pose(model, p, ww, T0, cfg, _indexed)), (0, 1))(P, w)
+        rng = np.random.default_rng(9)
+        Vp, Vw = jnp.asarray(rng.standard_normal(P.shape)), jnp.asarray(rng.standard_normal(w.shape))
+        f = lambda p, ww: float(loss(icp.icp(model, p, ww, T0, cfg=cfg, correspond=_indexed).pose))  # noqa: E731
+        eps = 1e-5
+        fd_p = (f(P + eps * Vp, w) - f(P - eps * Vp, w)) / (2 * eps)
+        fd_w = (f(P, w + eps * Vw) - f(P, w - eps * Vw)) / (2 * eps)
+        assert abs(float(jnp.sum(gp * Vp)) - fd_p) < 1e-6 * max(1.0, abs(fd_p)), (float(jnp.sum(gp * Vp)), fd_p)
+        assert abs(float(jnp.sum(gw * Vw)) - fd_w) < 1e-6 * max(1.0, abs(fd_w)), (float(jnp.sum(gw * Vw)), fd_w)

@@ -46,6 +46,7 @@ def get_config():
         min_fitness=0.0,
         max_condition=1e7,
         min_thickness_mm=0.3,
+        metric="point_to_plane",  # the ICP's objective: point_to_plane (the paper's) | point_to_point
     ))
     c.decision = ml_collections.ConfigDict(dict(
         min_points=150,

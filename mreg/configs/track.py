@@ -41,6 +41,7 @@ def get_config():
     c.field = ml_collections.ConfigDict(dict(voxel_mm=1.0, length_mm=120.0, margin_mm=15.0, cache_dir=""))
     c.icp = ml_collections.ConfigDict(ICPConfig()._asdict())  # the tracked frame-to-frame ICP
     c.icp.kernel = "huber"
+    # c.icp.metric: the ICP's objective (tracked and initialisation): point_to_plane (the paper's) | point_to_point
     c.init = ml_collections.ConfigDict({k: v for k, v in GlobalConfig()._asdict().items() if k not in ("icp", "decision")})
     c.decision = ml_collections.ConfigDict(DecisionConfig()._asdict())
 

@@ -2,7 +2,8 @@
 
 Two ways:
 - ``implicit_pose``: a custom_vjp through the fixed point. At convergence the gradient of
-  the objective E(xi) = 1/2 sum_i w_i k_i (n_i . (T exp(xi) p_i - q_i))^2 vanishes; with the
+  the objective E(xi) = 1/2 sum_i w_i k_i (n_i . (T exp(xi) p_i - q_i))^2 (point-to-plane; point-to-point:
+  1/2 sum_i w_i k_i |T exp(xi) p_i - q_i|^2, the config's ``metric``) vanishes; with the
   correspondences (q_i, n_i), the gate and the robust-kernel weights k_i frozen at the
   solution, the implicit function theorem gives d pose / d(p, w) by one 6x6 solve with
   the Hessian of E. For plain L2 that is the exact derivative of the fixed point (for
@@ -40,7 +41,10 @@ def _frozen_objective(correspond, model, pose, points, weights, cfg):
     d = x - q
     dist = jnp.linalg.norm(d, axis=-1)
     gate = valid & inside & (dist <= cfg.max_distance_mm)
-    k = jnp.where(gate, kernel_weight(jnp.sum(n * d, -1), cfg.kernel, cfg.kernel_scale_mm), 0.0)
+    r = jnp.sum(n * d, -1)
+    if cfg.metric == "point_to_point":  # the kernel of the distance, signed as r (icp._evaluate)
+        r = jnp.copysign(dist, r)
+    k = jnp.where(gate, kernel_weight(r, cfg.kernel, cfg.kernel_scale_mm), 0.0)
     q, n, k = jax.lax.stop_gradient((q, n, k))
     Tc = se3.from_rt(jnp.eye(3, dtype=pose.dtype), c)
     Tmc = se3.from_rt(jnp.eye(3, dtype=pose.dtype), -c)
@@ -51,7 +55,10 @@ def _frozen_objective(correspond, model, pose, points, weights, cfg):
     def energy(xi, p, w):
         p = jnp.where(valid[:, None], p, 0.0)
         w = jnp.where(valid, w, 0.0)
-        r = jnp.sum(n * (se3.transform_points(pose_of(xi), p) - q), -1)
+        e = se3.transform_points(pose_of(xi), p) - q
+        if cfg.metric == "point_to_point":
+            return 0.5 * jnp.sum(w * k * jnp.sum(e * e, -1))
+        r = jnp.sum(n * e, -1)
         return 0.5 * jnp.sum(w * k * r * r)
 
     return pose_of, energy

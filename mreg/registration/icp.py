@@ -1,24 +1,32 @@
-"""Gauss-Newton point-to-plane ICP on SE(3), jitted, fixed shapes, vmap-able.
+"""Gauss-Newton ICP on SE(3), point-to-plane (the default) or point-to-point; jitted, fixed shapes, vmap-able.
 
 What is solved for: ``pose = T_model_points``, the transform mapping the input points'
 frame into the model frame. For camera-frame points of the femur that is
 ``T_femur_cam`` (so ``T_cam_femur = se3.inverse(pose)``); the initial guess ``T_init`` is
 the same kind of transform.
 
-Residuals ``r_i = n_i . (T p_i - q_i)`` with ``(q_i, n_i)`` the correspondence of
-``T p_i`` (closest-point field by default). Weights: input weight (segmentation
+Residuals (``metric``): point-to-plane ``r_i = n_i . (T p_i - q_i)`` (the paper's), or
+point-to-point, the vector ``T p_i - q_i`` (three scalar residuals per point, along the model
+frame's axes), with ``(q_i, n_i)`` the correspondence of ``T p_i`` (closest-point field by
+default). The point-to-point normal equations are the point-to-plane ones summed over the three
+axes of the model frame as normals; they are assembled from the weighted moments of the points
+and of their residual vectors (one 8 x 8 product per evaluation). Weights: input weight (segmentation
 probability, 0 = invalid) x robust kernel weight x inlier gate (distance to the match
 below ``max_distance_mm``, optionally only the closest ``trim_keep`` fraction, and with
 ``min_normal_cos`` only pairs whose normals agree: ``correspondences.normal_compatible`` of
 the model normal and the point's own normal, ``normals``). The kernel may be
-occlusion-aware (``kernel_scale_behind_mm``, kernels.py). A prior term (``prior``: a
+occlusion-aware (``kernel_scale_behind_mm``, kernels.py); point-to-point weighs a point by the
+kernel of its distance ``|T p_i - q_i|``, signed as its point-to-plane residual (so the scale
+behind the surface still applies to the points behind it). A prior term (``prior``: a
 ``priors.HipPrior``, ``priors.PosePrior`` or a tuple of them) adds its Hessian and gradient
 to the data term's (priors.py). Damped
 normal equations ``(H + lambda diag(H)) delta = -g`` and ``T <- T @ exp(delta)`` with the
 (v, w) ordering of mreg.geometry.se3 (v in mm, w in rad). Internally the points are
 centred on their weighted centroid (better conditioning in float32); the returned
-Hessian and covariance are for a right perturbation of the returned pose,
-``pose @ exp(delta)``, in the (v, w) ordering.
+Hessian and covariance are those of the solved objective, for a right perturbation of the
+returned pose, ``pose @ exp(delta)``, in the (v, w) ordering. ``rmse_mm`` is the RMS
+point-to-plane residual of the inliers whatever the metric: the decision compares it with the
+depth noise expected along the model normals (decision.expected_residual_mm).
 
 Stopping: when the pending step has ``|delta_v| < step_tol_mm`` and ``|delta_w| <
 step_tol_rad`` (that last step is not applied), or after ``max_iterations`` steps, in a
@@ -69,12 +77,16 @@ class RegistrationError(ValueError):
     """A registration whose input or result cannot be used; the message says why."""
 
 
+METRICS = ("point_to_plane", "point_to_point")
+
+
 class ICPConfig(NamedTuple):
     """Static solver settings (hashable; one compiled function per distinct config).
 
     correspondence: "field_nearest" | "field_trilinear" | "vertex_nn" | "vertex_kdtree".
     kernel_scale_behind_mm: the kernel's scale for residuals behind the model surface (None: kernel_scale_mm).
     min_normal_cos: pairs need |model normal . point normal| >= this (None: no normal gate; needs normals).
+    metric: the objective, "point_to_plane" (the paper's) | "point_to_point" (see the module docstring).
     """
 
     max_iterations: int = 30
@@ -94,6 +106,7 @@ class ICPConfig(NamedTuple):
     min_thickness_mm: float = 0.3
     kernel_scale_behind_mm: Optional[float] = None
     min_normal_cos: Optional[float] = None
+    metric: str = "point_to_plane"
 
 
 class ICPResult(NamedTuple):
@@ -104,9 +117,9 @@ class ICPResult(NamedTuple):
     n_valid: jax.Array       # () int32, input points with weight > 0 and finite
     n_outside: jax.Array     # () int32, valid points outside the field at the final pose
     fitness: jax.Array       # () n_inliers / n_valid
-    rmse_mm: jax.Array       # () RMS point-to-plane residual of the inliers
-    hessian: jax.Array       # (6, 6) J^T W J at the final pose (right perturbation, (v, w))
-    covariance: jax.Array    # (6, 6) sigma^2 H^-1, sigma^2 = weighted residual variance
+    rmse_mm: jax.Array       # () RMS point-to-plane residual of the inliers (whatever the metric)
+    hessian: jax.Array       # (6, 6) J^T W J of the solved objective at the final pose (right perturbation, (v, w))
+    covariance: jax.Array    # (6, 6) sigma^2 H^-1, sigma^2 = weighted variance of its scalar residuals
     condition: jax.Array     # () condition number of the scaled Hessian
     radius_mm: jax.Array     # () weighted RMS distance of the valid points from their centroid
     thickness_mm: jax.Array  # () their smallest weighted standard deviation (0 for a plane)
@@ -148,7 +161,9 @@ def _evaluate(correspond, model, A, pcT, w0, valid, cfg, normals_T=None):
     """Correspondences and weighted residuals at pose A for centred points pcT (3, N) (their normals
     normals_T (3, N), used by the normal gate).
 
-    Returns (M (7, N) = Jacobian rows then residual, w (N,), gate (N,), inside (N,)); zero off the gate.
+    Returns (M, w (N,), gate (N,), inside (N,)), M zero off the gate and its last row the point-to-plane
+    residual: point_to_plane M (7, N) = Jacobian rows then residual; point_to_point M (8, N) = rows
+    (1, p, e, r), p the centred point and e = R^T (T p - q) its residual vector in the points' frame.
     """
     R, t = A[:3, :3], A[:3, 3]
     xT = R @ pcT + t[:, None]
@@ -166,9 +181,16 @@ def _evaluate(correspond, model, A, pcT, w0, valid, cfg, normals_T=None):
         gate = gate & (dist2 <= jnp.sort(dg)[k])
     r = jnp.where(gate, r, 0.0)
     w = jnp.where(gate, w0, 0.0)
+    p0, p1, p2 = pcT[0], pcT[1], pcT[2]
+    if cfg.metric == "point_to_point":
+        if cfg.kernel != "l2":
+            dist = jnp.where(gate, jnp.copysign(jnp.sqrt(jnp.maximum(dist2, 1e-30)), r), 0.0)
+            w = w * kernel_weight(dist, cfg.kernel, cfg.kernel_scale_mm, cfg.kernel_scale_behind_mm)
+        e = R.T @ d
+        M = jnp.stack([jnp.ones_like(p0), p0, p1, p2, e[0], e[1], e[2], r], 0)
+        return jnp.where(gate[None, :], M, 0.0), w, gate, inside
     if cfg.kernel != "l2":
         w = w * kernel_weight(r, cfg.kernel, cfg.kernel_scale_mm, cfg.kernel_scale_behind_mm)
-    p0, p1, p2 = pcT[0], pcT[1], pcT[2]
     cx = p1 * m[2] - p2 * m[1]
     cy = p2 * m[0] - p0 * m[2]
     cz = p0 * m[1] - p1 * m[0]
@@ -186,16 +208,36 @@ class _Evaluation(NamedTuple):
     w: jax.Array       # (N,) total weight (0 off the gate)
     gate: jax.Array    # (N,) bool, inlier
     inside: jax.Array  # (N,) bool, inside the field
+    wsq: Optional[jax.Array] = None  # () point_to_point: sum_i w_i |T p_i - q_i|^2 (None for point_to_plane)
 
 
 def _normal_equations(correspond, model, A, pc, w0, valid, prior, centroid, cfg, normals_T=None):
     M, w, gate, inside = _evaluate(correspond, model, A, pc, w0, valid, cfg, normals_T)
-    MtM = jnp.sum((M * w[None, :])[:, None, :] * M[None, :, :], -1)  # (7, 7): H and g; a fused reduce
-    H, g = MtM[:6, :6], MtM[:6, 6]
+    MtM = jnp.sum((M * w[None, :])[:, None, :] * M[None, :, :], -1)  # (7, 7) or (8, 8); a fused reduce
+    wsq = None
+    if cfg.metric == "point_to_point":
+        H, g, wsq = _point_to_point_normal_equations(MtM)
+    else:
+        H, g = MtM[:6, :6], MtM[:6, 6]
     if prior is not None:
         Hp, gp, _ = prior_normal_equations(prior, A, centroid)
         H, g = H + Hp, g + gp
-    return _Evaluation(H, g, M[6], w, gate, inside)
+    return _Evaluation(H, g, M[-1], w, gate, inside, wsq)
+
+
+def _point_to_point_normal_equations(S):
+    """(H (6, 6), g (6,), sum w |e|^2) of point-to-point from the weighted moments S (8, 8) of the rows
+    (1, p, e, r) (_evaluate).
+
+    The Jacobian of a point's residual vector for a right step (v, w) is R [I, -skew(p)], so
+    J^T J = [[I, -skew(p)], [skew(p), |p|^2 I - p p^T]] and J^T (T p - q) = (e, p x e).
+    """
+    sw, s, P, ge, C = S[0, 0], S[0, 1:4], S[1:4, 1:4], S[0, 4:7], S[1:4, 4:7]  # C = sum w p e^T
+    eye = jnp.eye(3, dtype=S.dtype)
+    K = se3.skew(s)
+    H = jnp.block([[sw * eye, -K], [K, jnp.trace(P) * eye - P]])
+    gw = jnp.stack([C[1, 2] - C[2, 1], C[2, 0] - C[0, 2], C[0, 1] - C[1, 0]])  # sum w p x e
+    return H, jnp.concatenate([ge, gw]), jnp.trace(S[4:7, 4:7])
 
 
 def _step(H, g, cfg):
@@ -319,7 +361,10 @@ def _icp(correspond, model, points, weights, T_init, prior, cfg, normals=None):
     # Hessian for a right perturbation of pose = A @ Tr(-c): delta_A = Ad(Tr(-c)) delta_pose
     Ad = se3.adjoint(_translation(-centroid))
     H_pose = Ad.T @ H @ Ad
-    sigma2 = s[4] / jnp.maximum(s[3], 1e-30) * n_inl / jnp.maximum(n_inl - 6, 1)
+    if cfg.metric == "point_to_point":  # three scalar residuals a point
+        sigma2 = ev.wsq / 3.0 / jnp.maximum(s[3], 1e-30) * 3 * n_inl / jnp.maximum(3 * n_inl - 6, 1)
+    else:
+        sigma2 = s[4] / jnp.maximum(s[3], 1e-30) * n_inl / jnp.maximum(n_inl - 6, 1)
     # invert the well-conditioned centred Hessian, then map: cov_pose = Ad^-1 cov_A Ad^-T
     Adinv = se3.adjoint(_translation(centroid))
     cov_A = sigma2 * jnp.linalg.inv(H + 1e-12 * jnp.trace(H) * jnp.eye(6, dtype=dtype))
@@ -343,6 +388,12 @@ def _icp(correspond, model, points, weights, T_init, prior, cfg, normals=None):
                      thickness_mm=pp.thickness, iterations=iters, converged=conv, status=status)
 
 
+def check_metric(metric):
+    """Raise RegistrationError for an unknown ICP metric (ICPConfig.metric)."""
+    if metric not in METRICS:
+        raise RegistrationError(f"unknown ICP metric {metric!r}; known: {', '.join(METRICS)}")
+
+
 @functools.partial(jax.jit, static_argnames=("cfg", "correspond"))
 def icp(model, points, weights=None, T_init=None, prior=None, cfg=ICPConfig(), correspond=None, normals=None):
     """Register points to the model; jitted (cfg and correspond static).
@@ -356,6 +407,7 @@ def icp(model, points, weights=None, T_init=None, prior=None, cfg=ICPConfig(), c
     (points' frame), needed by ``cfg.min_normal_cos``. Returns ICPResult.
     """
     check_kernel(cfg.kernel, cfg.kernel_scale_mm, cfg.kernel_scale_behind_mm)
+    check_metric(cfg.metric)
     if correspond is None:
         if cfg.correspondence not in correspondences.CORRESPONDENCES:
             raise RegistrationError(f"unknown correspondence {cfg.correspondence!r}; known: {sorted(correspondences.CORRESPONDENCES)}")
