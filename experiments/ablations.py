@@ -129,7 +129,8 @@ def main(cfg, out_dir):
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     results = {"variants": {}}
-    for name in tqdm(list(cfg.variants), desc="variants"):
+    names = sorted(cfg.variants, key=lambda n: (n != "default", n))  # the default first: the others compare with it
+    for name in tqdm(names, desc="variants"):
         overrides, sequences = cfg.variants[name]
         demo_cfg = cfg.demo.copy_and_resolve_references()
         apply_overrides(demo_cfg, list(overrides))

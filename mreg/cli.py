@@ -111,7 +111,7 @@ def _resolve(target):
     return getattr(importlib.import_module(mod), fn)
 
 
-def _persistent_compilation_cache():
+def persistent_compilation_cache():
     """Compiled XLA programs kept on disk between runs ($MREG_CACHE_DIR/jax, else ~/.cache/mreg/jax), so a
     command's jitted solvers and networks compile once per machine, not once per run. JAX reads these
     settings from the environment when it is first imported; an explicit setting wins."""
@@ -156,7 +156,7 @@ def run_experiment(argv):
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if "jax" not in sys.modules:
-        _persistent_compilation_cache()
+        persistent_compilation_cache()
     try:
         if argv and argv[0] == "experiment":
             return run_experiment(argv[1:])

@@ -96,7 +96,7 @@ def test_ablations_track_each_variant_as_the_demo_does(tmp_path):
     out = tmp_path / "abl"
     res = ablations.main(cfg, out)
     v = res["variants"]
-    assert list(v) == ["default", "uniform_weights", "filter_none"]
+    assert list(v) == ["default", "filter_none", "uniform_weights"]
     assert v["default"]["static"]["frames"] == v["uniform_weights"]["static"]["frames"] == 2
     assert "dynamic" not in v["uniform_weights"] and "static" not in v["filter_none"]
     assert len(list((tmp_path / "cache").iterdir())) == 2  # one static and one dynamic sequence rendered

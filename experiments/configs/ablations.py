@@ -23,7 +23,7 @@ def get_config():
         default=((), both),
         # the pipeline, on the default's frames
         uniform_weights=(("track.tracking.weighting=uniform",), both),  # a binary mask, not the probabilities
-        point_to_point=(("track.icp.metric=point_to_point",), both),  # the tracked ICP's and the initialisation's
+        point_to_point=(("track.icp.metric=point_to_point", "track.icp.max_iterations=100"), both),  # both ICPs; 100 steps: it converges in ~40
         filter_none=(("track.tracking.filter=none",), dynamic),  # the registration as delivered
         filter_moving_average=(("track.tracking.filter=moving_average",), dynamic),  # the paper's, 5 frames
         camera_10hz=(("track.sim.hand_held.fps=10.0",), dynamic),  # the update rate the camera allows
