@@ -14,8 +14,8 @@ from mreg.configs import CONFIGS_DIR
 def get_config():
     c = ml_collections.ConfigDict()
     c.demo = load_config(CONFIGS_DIR / "demo.py")  # the bench, its two protocols and the pipeline
-    c.demo.static.n_poses, c.demo.static.frames_per_pose = 40, 1  # 40 camera positions, one frame each
-    c.demo.dynamic.duration_s = 12.0  # the hand-held motion (30 Hz, offered in real time)
+    c.demo.static.n_poses, c.demo.static.frames_per_pose = 40, 5  # 40 camera positions, 5 frames each
+    c.demo.dynamic.duration_s = 30.0  # the hand-held motion (30 Hz, offered in real time)
     c.demo.overlay_every = 0
     dev, scene = "track.sim.camera.device.", "track.sim.scene."
     both, static, dynamic = ("static", "dynamic"), ("static",), ("dynamic",)
