@@ -270,3 +270,27 @@ def test_hand_held_protocol_flexion_varies_within_the_configured_range():
     cfg.hand_held.flexion_amplitude_deg = -1.0
     with pytest.raises(ValueError, match="flexion_amplitude_deg"):
         protocol_frames(b, cfg)
+
+
+def test_hand_held_motion_seed_draws_another_motion_on_the_same_bench():
+    from mreg.config import load_config
+    from mreg.sim import capture
+    from mreg.sim.run import protocol_frames
+
+    base = ["protocol=hand_held", "hand_held.duration_s=2.0", "tracker.probe_points=300"]
+    cfg = load_config("mreg/configs/simulate.py", base)
+    assert cfg.hand_held.motion_seed == -1
+    b = capture.make_bench(cfg, 0)
+
+    def femur_poses(*overrides):
+        return np.stack([s["T_world_femur"] for s in protocol_frames(b, load_config("mreg/configs/simulate.py",
+                                                                                    base + list(overrides)))])
+
+    default = femur_poses()
+    np.testing.assert_array_equal(default, femur_poses(f"hand_held.motion_seed={int(cfg.seed)}"))  # -1: the bench's seed
+    one, two = femur_poses("hand_held.motion_seed=1"), femur_poses("hand_held.motion_seed=2")
+    distal = b.knee.femur_frame.distal_centre
+    knee_one, knee_two = one[:, :3, :3] @ distal + one[:, :3, 3], two[:, :3, :3] @ distal + two[:, :3, 3]
+    assert np.linalg.norm(knee_one - knee_two, axis=1).max() > 5.0  # another motion of the knee
+    with pytest.raises(ValueError, match="motion_seed"):
+        femur_poses("hand_held.motion_seed=-2")

@@ -23,6 +23,7 @@ def get_config():
 
     c.hand_held = ml_collections.ConfigDict()
     c.hand_held.duration_s = 45.0
+    c.hand_held.motion_seed = -1  # the hand-held motion's random draw; -1 = the bench's seed
     c.hand_held.fps = 30.0
     c.hand_held.amplitude_deg = (15.0, 12.0, 8.0)  # peak swing, swing, axial twist
     c.hand_held.frequency_range_hz = (0.05, 1.0)  # band of the random sinusoids that make each rotation

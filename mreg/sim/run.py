@@ -65,7 +65,7 @@ def protocol_frames(bench, cfg):
                                        frequency_range_hz=tuple(h.frequency_range_hz), max_speed_mm_s=float(h.max_speed_mm_s),
                                        flexion_range_deg=flex_range,
                                        flexion_frequency_range_hz=tuple(h.flexion_frequency_range_hz),
-                                       tracker_time_offset_s=float(h.tracker_time_offset_s), seed=int(cfg.seed))
+                                       tracker_time_offset_s=float(h.tracker_time_offset_s), seed=motion_seed(cfg))
         distal0 = T0[:3, :3] @ fr.distal_centre + T0[:3, 3]
         eye = distal0 + float(h.camera_distance_mm) * (T0[:3, :3] @ axes.up)
         T_world_cam = look_at(eye, distal0, T0[:3, :3] @ axes.thigh_up)
@@ -75,6 +75,15 @@ def protocol_frames(bench, cfg):
                      T_world_femur_tracker=traj["T_world_femur_tracker"][i], timestamp_s=float(traj["timestamps_s"][i]),
                      camera_pose_id=0, frame_in_pose=i, motion=frame_motion) for i in range(len(traj["timestamps_s"]))]
     raise ValueError(f"protocol must be 'static' or 'hand_held', got {cfg.protocol!r}")
+
+
+def motion_seed(cfg):
+    """The seed of the hand-held motion's random draw: ``hand_held.motion_seed``, or the bench's ``seed``
+    where that is -1 (so that several motions can be recorded on one bench)."""
+    seed = int(cfg.hand_held.motion_seed)
+    if seed < -1:
+        raise ValueError(f"hand_held.motion_seed must be >= 0 or -1 (the bench's seed), got {seed}")
+    return int(cfg.seed) if seed == -1 else seed
 
 
 _BENCH = {}
