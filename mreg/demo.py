@@ -52,7 +52,8 @@ def rendered(sim_cfg, cache_dir, fallback_dir):
     return out / "frames"
 
 
-def _update_ms(poses_path):
+def update_times_ms(poses_path):
+    """The pipeline's update time (ms) of every frame of a run's poses.jsonl."""
     rows = [json.loads(line) for line in Path(poses_path).read_text().splitlines() if line.strip()]
     return [r["stage_ms"].get("total") for r in rows]
 
@@ -60,10 +61,11 @@ def _update_ms(poses_path):
 SEQUENCES = ("static", "dynamic")
 
 
-def track_sequences(cfg, out_dir, names=SEQUENCES):
+def track_sequences(cfg, out_dir, names=SEQUENCES, sims=None):
     """Render (cached) and track the named sequences of the demo config's bench with the shipped models,
-    as `mreg track` does (every static frame; the motion offered in real time). Writes each run into
-    DIR/NAME; returns ({name: the run's results}, the bench's knee)."""
+    as `mreg track` does (every static frame; a motion offered in real time). ``sims``: {name: simulate
+    config} of sequences other than ``sequence_config(cfg, name)`` (e.g. another motion of the bench).
+    Writes each run into DIR/NAME; returns ({name: the run's results}, the bench's knee)."""
     from mreg.io.sources import FrameDirSource
     from mreg.sim.capture import make_bench
     from mreg.tracking.pipeline import Pipeline
@@ -71,15 +73,17 @@ def track_sequences(cfg, out_dir, names=SEQUENCES):
     from mreg.tracking.setup import load_model_for
 
     out_dir = Path(out_dir)
-    sims = {name: sequence_config(cfg, name) for name in names}
+    given = sims or {}
+    sims = {name: given[name] if name in given else sequence_config(cfg, name) for name in names}
     frames = {name: rendered(s, cfg.cache_dir, out_dir / f"frames_{name}") for name, s in sims.items()}
     knee = make_bench(sims[names[0]], 0).knee  # the patient: every sequence is of this bench
     tcfg = cfg.track.copy_and_resolve_references()
     pipeline = Pipeline.build(tcfg, load_model_for(tcfg, knee))
     runs = {}
     for name in names:
-        tcfg.pace = "fast" if name == "static" else "real_time"  # every static frame; the motion as a live camera
-        tcfg.output.overlay_every = int(cfg.overlay_every) if name == "dynamic" else 0
+        still = sims[name].protocol == "static"
+        tcfg.pace = "fast" if still else "real_time"  # every static frame; a motion as a live camera
+        tcfg.output.overlay_every = 0 if still else int(cfg.overlay_every)
         runs[name] = track(tcfg, out_dir / name, pipeline=pipeline, source=FrameDirSource(frames[name]))
     return runs, knee
 
@@ -89,21 +93,26 @@ def sequence_results(runs, out_dir):
     (accepted registrations at each frame's time), ``dynamic`` (the pose as delivered), ``update_ms``,
     ``false_accepts``; the dynamic run's throughput and latency."""
     out_dir = Path(out_dir)
-    res, upd = {}, {name: _update_ms(out_dir / name / "poses.jsonl") for name in runs}
+    res, upd = {}, {name: update_times_ms(out_dir / name / "poses.jsonl") for name in runs}
     if "static" in runs:
         err = report.read_errors(out_dir / "static" / "errors.jsonl", "error")
         res["static"] = dict(report.error_summary(err), accepted=runs["static"]["accepted"],
                              frames=runs["static"]["n_frames"])
     if "dynamic" in runs:
-        err = report.read_errors(out_dir / "dynamic" / "errors.jsonl", "error_delivered")
-        res["dynamic"] = dict(report.error_summary(err, report.ERROR_KEYS[:2]),
-                              frames_without_pose=runs["dynamic"]["frames_without_pose"])
+        res["dynamic"] = motion_summary(runs["dynamic"], out_dir / "dynamic")
         res["throughput_hz"] = runs["dynamic"]["throughput_hz"]
         res["latency_ms_median"] = runs["dynamic"]["latency_ms"]["median"]
     res["update_ms"] = dict(report.summary([u for name in runs for u in upd[name]]),
                             **{name: report.summary(upd[name]) for name in runs})
     res["false_accepts"] = int(sum(run["false_accepts"] for run in runs.values()))
     return res
+
+
+def motion_summary(run, run_dir):
+    """The error summary of a tracked motion (DIR/errors.jsonl: the pose as delivered, latency counts) and
+    its frames without a pose."""
+    err = report.read_errors(Path(run_dir) / "errors.jsonl", "error_delivered")
+    return dict(report.error_summary(err, report.ERROR_KEYS[:2]), frames_without_pose=run["frames_without_pose"])
 
 
 def run(cfg, out_dir, args=None):

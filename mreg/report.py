@@ -69,15 +69,18 @@ def error_summary(errors, keys=ERROR_KEYS):
     return {k: summary([e[k] for e in errors if k in e]) for k in keys}
 
 
-def _fmt(s, nd=2):
+def summary_cell(s, nd=2):
+    """A table cell of a ``summary``: "mean ± sd" ("none accepted" without values)."""
     return "none accepted" if s is None or s["mean"] is None else f"{s['mean']:.{nd}f} ± {s['sd']:.{nd}f}"
 
 
-def _ci(s, nd=2):
+def ci_cell(s, nd=2):
+    """A table cell of a ``summary``'s 95 % confidence interval ("—" without one)."""
     return "—" if s is None or s["ci95"] is None else f"[{s['ci95'][0]:.{nd}f}, {s['ci95'][1]:.{nd}f}]"
 
 
-def _target_cell(section, key, s):
+def target_cell(section, key, s):
+    """A table cell of mreg's target (``TARGETS[section][key]``) for a ``summary``: met, or missed by how much."""
     t = TARGETS.get(section, {}).get(key)
     if t is None or s is None:
         return ""
@@ -93,19 +96,19 @@ def paper_table(res):
     lines = ["| | paper (cadaver) | mreg (twin) | 95 % CI (mreg) | target |", "|---|---|---|---|---|"]
     for k in ERROR_KEYS:
         p = PAPER["static"][k]
-        lines.append(f"| static: {LABELS[k]} | {p['mean']:.2f} ± {p['sd']:.2f} | {_fmt(st.get(k))} | {_ci(st.get(k))} | "
-                     f"{_target_cell('static', k, st.get(k))} |")
+        lines.append(f"| static: {LABELS[k]} | {p['mean']:.2f} ± {p['sd']:.2f} | {summary_cell(st.get(k))} | {ci_cell(st.get(k))} | "
+                     f"{target_cell('static', k, st.get(k))} |")
     for k in ("translation_mm", "rotation_deg"):
         p = PAPER["dynamic"][k]
         paper = ", ".join(f"{m['mean']:.2f}" for m in p)
-        lines.append(f"| dynamic, as delivered: {LABELS[k]} | {paper} (motions 1-3) | {_fmt(dy.get(k))} | "
-                     f"{_ci(dy.get(k))} | {_target_cell('dynamic', k, dy.get(k))} |")
+        lines.append(f"| dynamic, as delivered: {LABELS[k]} | {paper} (motions 1-3) | {summary_cell(dy.get(k))} | "
+                     f"{ci_cell(dy.get(k))} | {target_cell('dynamic', k, dy.get(k))} |")
     up = res["update_ms"]
     for name, key in (("fixed", "static"), ("moving", "dynamic")):
         p = PAPER["update_ms"][name]
         s = up.get(key)
         lines.append(f"| update time, knee {name} (ms) | {p['mean']:.1f} ± {p['sd']:.1f} (4-core CPU) | "
-                     f"{_fmt(s, 1)} | {_ci(s, 1)} | |")
+                     f"{summary_cell(s, 1)} | {ci_cell(s, 1)} | |")
     return "\n".join(lines)
 
 
