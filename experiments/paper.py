@@ -221,11 +221,13 @@ def main(cfg, out_dir):
                    "device": f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, "
                              f"{platform.processor() or platform.machine()}"},
            "files": {name: f"{name}/errors.jsonl" for name in names}}
-    report.plot_static(truth_errors, out_dir / "static_errors.png")
-    report.plot_static(chain_errors, out_dir / "static_errors_tracker_chain.png")
+    report.plot_static(truth_errors, out_dir / "static_errors.png", "static errors against the simulator's truth")
+    report.plot_static(chain_errors, out_dir / "static_errors_tracker_chain.png",
+                       "static errors against the tracker chain (marker + hand-eye calibration)")
     for name in names[1:]:
         report.plot_dynamic(report.read_errors(out_dir / name / "errors.jsonl", "error_delivered"),
-                            out_dir / f"dynamic_error_{name}.png")
+                            out_dir / f"dynamic_error_{name}.png", f"{name.replace('_', ' ')} (motion seed "
+                            f"{dynamic[name]['motion_seed']}): error of the pose as delivered (latency counts)")
     res["seconds"] = round(time.perf_counter() - t0, 1)
     write_markdown(table(res), out_dir, docs_path=cfg.docs_path)
     print(table(res))

@@ -112,7 +112,7 @@ def paper_table(res):
     return "\n".join(lines)
 
 
-def plot_static(errors, path):
+def plot_static(errors, path, title="static registration errors"):
     """Box plots of the static errors (the paper's Fig. 7): translation, rotation and its three planes."""
     import matplotlib
 
@@ -134,13 +134,13 @@ def plot_static(errors, path):
     axes[1].set_xticks(range(1, len(keys) + 1), ["3D rotation", "coronal", "sagittal", "transverse"])
     axes[1].axhline(0.0, color="0.7", lw=0.8)
     axes[1].set_ylabel("degrees")
-    fig.suptitle(f"static registration errors ({len(errors)} accepted frames)", fontsize=10)
+    fig.suptitle(f"{title} ({len(errors)} accepted frames)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_dynamic(errors, path):
+def plot_dynamic(errors, path, title="hand-held motion: error of the pose as delivered (latency counts)"):
     """Translation and rotation error of the delivered pose over time."""
     import matplotlib
 
@@ -154,7 +154,7 @@ def plot_dynamic(errors, path):
         ax.set_ylabel(f"{k.split('_')[0]} ({unit})")
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
-    fig.suptitle("hand-held motion: error of the pose as delivered (latency counts)", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
