@@ -76,7 +76,7 @@ def test_paper_experiment_end_to_end_at_tiny_sizes(paper, tmp_path):
     from mreg import demo
     from mreg.config import load_config
 
-    cfg = load_config(paper.CONFIG, ["demo.static.n_poses=2", "demo.static.frames_per_pose=2", "demo.dynamic.duration_s=1.0",
+    cfg = load_config(paper.CONFIG, ["demo.static.n_poses=2", "demo.static.frames_per_pose=2", "demo.dynamic.duration_s=0.5",
                                      f"demo.cache_dir={tmp_path / 'cache'}", "demo.track.sim.workers=1", "motions=(1, 2)",
                                      f"docs_path={tmp_path / 'paper_table.md'}"])
     out = tmp_path / "paper"
@@ -89,7 +89,7 @@ def test_paper_experiment_end_to_end_at_tiny_sizes(paper, tmp_path):
     chain_mm = st["tracker_chain_vs_truth"]["translation_mm"]
     assert chain_mm["n"] == 4 and 0.0 < chain_mm["mean"] < 20.0  # the hand-eye calibration's error, at the knee
     assert list(res["dynamic"]) == ["motion_1", "motion_2"]
-    assert all(m["frames"] == 30 and m["motion_seed"] == k for k, m in enumerate(res["dynamic"].values(), 1))
+    assert all(m["frames"] == 15 and m["motion_seed"] == k for k, m in enumerate(res["dynamic"].values(), 1))
     sims = paper.sequence_configs(cfg.demo, (1, 2))
     one, two = (np.stack([T for *_, T in paper.frame_poses(demo.rendered(sims[name], cfg.demo.cache_dir, "")).values()])
                 for name in ("motion_1", "motion_2"))

@@ -88,7 +88,7 @@ def test_ablations_track_each_variant_as_the_demo_does(tmp_path):
     spec = importlib.util.spec_from_file_location("ablations", root / "experiments" / "ablations.py")
     ablations = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ablations)
-    cfg = load_config(ablations.CONFIG, ["demo.static.n_poses=2", "demo.dynamic.duration_s=1.0",
+    cfg = load_config(ablations.CONFIG, ["demo.static.n_poses=2", "demo.static.frames_per_pose=1", "demo.dynamic.duration_s=1.0",
                                          f"demo.cache_dir={tmp_path / 'cache'}", "distance_bins_mm=(300.0, 700.0, 1100.0)"])
     cfg.variants = ml_collections.ConfigDict({
         "default": ((), ("static", "dynamic")), "uniform_weights": (("track.tracking.weighting=uniform",), ("static",)),
