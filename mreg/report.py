@@ -140,17 +140,22 @@ def plot_static(errors, path, title="static registration errors"):
     plt.close(fig)
 
 
-def plot_dynamic(errors, path, title="hand-held motion: error of the pose as delivered (latency counts)"):
-    """Translation and rotation error of the delivered pose over time."""
+def plot_dynamic(errors, path, title="hand-held motion: error of the pose as delivered (latency counts)", gap_s=0.25):
+    """Translation and rotation error of the delivered pose over time; the line breaks where no pose was
+    delivered for more than ``gap_s`` (frames without a pose are not joined across)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = np.array([e["timestamp_s"] for e in errors])
+    t = np.array([e["timestamp_s"] for e in errors], np.float64)
+    t = t - (t[0] if t.size else 0.0)
+    breaks = np.flatnonzero(np.diff(t) > gap_s) + 1  # a NaN before each of these samples
     fig, axes = plt.subplots(2, 1, figsize=(9, 4.5), sharex=True)
     for ax, k, unit in zip(axes, ("translation_mm", "rotation_deg"), ("mm", "°")):
-        ax.plot(t - (t[0] if t.size else 0.0), [e[k] for e in errors], lw=0.9, color="#3b7dd8")
+        y = np.array([e[k] for e in errors], np.float64)
+        ax.plot(np.insert(t, breaks, np.nan), np.insert(y, breaks, np.nan), lw=0.9, marker=".", ms=2.5,
+                color="#3b7dd8")
         ax.set_ylabel(f"{k.split('_')[0]} ({unit})")
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
