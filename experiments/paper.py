@@ -25,8 +25,6 @@ DIR/dynamic_error_motion_N.png; each sequence's run in DIR/NAME (poses.jsonl, er
 from __future__ import annotations
 
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -194,8 +192,6 @@ def table(res):
 
 
 def main(cfg, out_dir):
-    import jax
-
     from mreg import demo
     from mreg.tracking.setup import load_model_for
 
@@ -206,8 +202,7 @@ def main(cfg, out_dir):
     names = tuple(sims)
     runs, knee = demo.track_sequences(demo_cfg, out_dir, names, sims=sims)  # each run starts from acquisition
     femur_frame = load_model_for(demo_cfg.track, knee).frame
-    # a fresh config: rendering resolves the anatomy of the one it renders in place (and so its cache key)
-    frames_static = demo.rendered(sequence_configs(demo_cfg, ())["static"], demo_cfg.cache_dir, out_dir / "frames_static")
+    frames_static = demo.rendered(sims["static"], demo_cfg.cache_dir, out_dir / "frames_static")
     static, truth_errors, chain_errors = static_results(runs["static"], out_dir / "static", frames_static, femur_frame)
     dynamic = {name: motion_results(runs[name], out_dir / name, sims[name].hand_held.motion_seed) for name in names[1:]}
     moving = [u for name in names[1:] for u in demo.update_times_ms(out_dir / name / "poses.jsonl")]
@@ -218,8 +213,7 @@ def main(cfg, out_dir):
            "run": {"static_poses": int(demo_cfg.static.n_poses), "frames_per_pose": int(demo_cfg.static.frames_per_pose),
                    "dynamic_s": float(demo_cfg.dynamic.duration_s), "femur": knee.femur_source.instance,
                    "femur_mesh": knee.femur_source.path,
-                   "device": f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, "
-                             f"{platform.processor() or platform.machine()}"},
+                   "device": demo.device_description()},
            "files": {name: f"{name}/errors.jsonl" for name in names}}
     report.plot_static(truth_errors, out_dir / "static_errors.png", "static errors against the simulator's truth")
     report.plot_static(chain_errors, out_dir / "static_errors_tracker_chain.png",

@@ -47,9 +47,16 @@ def rendered(sim_cfg, cache_dir, fallback_dir):
     else:
         out = Path(fallback_dir)
     if not (out / "results.json").is_file():
-        res = simulate(sim_cfg, out)
+        res = simulate(sim_cfg.copy_and_resolve_references(), out)  # simulate resolves its copy (anatomy), not the key's
         (out / "results.json").write_text(json.dumps(res, default=str))
     return out / "frames"
+
+
+def device_description():
+    """The machine a run measured on: "CPU, 2 cores, x86_64" (JAX's platform, the cores, the processor)."""
+    import jax
+
+    return f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, {platform.processor() or platform.machine()}"
 
 
 def update_times_ms(poses_path):
@@ -117,8 +124,6 @@ def motion_summary(run, run_dir):
 
 def run(cfg, out_dir, args=None):
     """The `mreg demo` command."""
-    import jax
-
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     runs, knee = track_sequences(cfg, out_dir)
@@ -128,8 +133,7 @@ def run(cfg, out_dir, args=None):
                   "dynamic_frames": runs["dynamic"]["n_frames"] + runs["dynamic"]["frames_dropped_by_pacing"],
                   "dynamic_frames_processed": runs["dynamic"]["n_frames"], "dynamic_s": float(cfg.dynamic.duration_s),
                   "femur": knee.femur_source.instance, "femur_mesh": knee.femur_source.path,
-                  "device": f"{jax.devices()[0].platform.upper()}, {os.cpu_count()} cores, "
-                            f"{platform.processor() or platform.machine()}"}
+                  "device": device_description()}
     overlays = sorted((out_dir / "dynamic" / "overlays").glob("*.png"))
     if overlays:
         shutil.copy(overlays[0], out_dir / "overlay.png")
